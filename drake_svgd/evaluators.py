@@ -1,0 +1,729 @@
+"""Batched evaluation of MathematicalProgram bindings, one fast path per binding type.
+
+Public entry points (signatures fixed; other modules already code against them):
+
+    AddVectorizedCost(prog, batch_func, vars, func=None, description="") -> Binding[Cost]
+    AddVectorizedConstraint(prog, batch_func, lb, ub, vars, func=None, description="")
+        -> Binding[Constraint]
+    attach_vectorized_evaluator(binding, batch_func) -> None
+
+``batch_func(Z)`` takes ``Z`` of shape (n, k) (the binding's variables, in the order given)
+and returns ``(values, jacobian)`` with shapes (n, m) and (n, m, k); for a cost ``m == 1``
+and (n,), (n, k) are accepted too.
+
+Kernels
+-------
+:func:`make_kernel` turns one binding into a :class:`BindingKernel`: a callable
+``kernel(Z, gradients) -> (values (n, m), jacobian (n, m, k) or None)`` that evaluates the
+binding's *evaluator output* ``c(z)`` (Drake's ``Eval``, before any bounds are applied) at all
+``n`` rows of ``Z`` at once, in the binding's local variable order. Mapping to the program's
+variables and to ``h``/``g`` rows is :mod:`drake_svgd.program`'s job.
+
+Non-smooth points use a fixed subgradient: ``‖r‖`` (L2NormCost, Lorentz cones) has gradient
+0 at ``r == 0``; ``|r_i|`` (L1NormCost, LInfNormCost) uses ``sign(0) == 0``; LInfNormCost
+picks the first maximiser on ties. Drake's own AutoDiff may differ exactly at those points.
+
+How ``batch_func`` is associated with a binding
+-----------------------------------------------
+pybind11 returns the *same* Python wrapper object for a C++ evaluator for as long as one
+wrapper is alive. :func:`attach_vectorized_evaluator` stores a strong reference to
+``binding.evaluator()`` in a module-level registry keyed by ``id(wrapper)``; because the
+wrapper is kept alive, every later ``prog.GetAllCosts()[i].evaluator()`` (or a cloned
+program's) returns that very object and is found with ``registry[id(ev)].evaluator is ev``.
+The registry keeps the evaluator (and ``batch_func``) alive for the life of the process;
+:func:`detach_vectorized_evaluator` releases it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence, Tuple
+
+import numpy as np
+import scipy.sparse
+
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import (
+    BoundingBoxConstraint,
+    ExpressionConstraint,
+    ExpressionCost,
+    L1NormCost,
+    L2NormCost,
+    LInfNormCost,
+    LinearConstraint,
+    LinearCost,
+    LorentzConeConstraint,
+    MathematicalProgram,
+    PerspectiveQuadraticCost,
+    QuadraticConstraint,
+    QuadraticCost,
+    RotatedLorentzConeConstraint,
+)
+
+__all__ = [
+    "AddVectorizedCost",
+    "AddVectorizedConstraint",
+    "attach_vectorized_evaluator",
+    "detach_vectorized_evaluator",
+    "get_vectorized_evaluator",
+    "BindingKernel",
+    "make_kernel",
+    "binding_label",
+]
+
+KernelOutput = Tuple[np.ndarray, Optional[np.ndarray]]
+
+
+def binding_label(binding, index: Optional[int] = None) -> str:
+    """Readable name of a binding for error messages: ``Type[i] 'description'``."""
+    ev = binding.evaluator()
+    tname = type(ev).__name__
+    idx = "" if index is None else f"[{index}]"
+    return f"{tname}{idx} '{ev.get_description()}'"
+
+
+def _dense(M) -> np.ndarray:
+    if scipy.sparse.issparse(M):
+        return np.asarray(M.toarray(), dtype=float)
+    return np.asarray(M, dtype=float)
+
+
+# --------------------------------------------------------------------------------------
+# Kernels
+# --------------------------------------------------------------------------------------
+class BindingKernel:
+    """Vectorised evaluator of one binding's raw output ``c(z)``.
+
+    Attributes
+    ----------
+    kind : str
+        Which path is used ("linear", "quadratic", ..., "expression", "vectorized",
+        "generic"); handy for tests and benchmarks.
+    num_vars, num_outputs : int
+        ``k`` and ``m``.
+    constant_jacobian : bool
+        True when the Jacobian does not depend on ``z`` (linear kernels).
+    """
+
+    kind = "base"
+    constant_jacobian = False
+
+    def __init__(self, num_vars: int, num_outputs: int):
+        self.num_vars = int(num_vars)
+        self.num_outputs = int(num_outputs)
+
+    def __call__(self, Z: np.ndarray, gradients: bool = True) -> KernelOutput:
+        raise NotImplementedError
+
+
+class _LinearCostKernel(BindingKernel):
+    kind = "linear"
+    constant_jacobian = True
+
+    def __init__(self, ev: LinearCost):
+        a = np.asarray(ev.a(), float).reshape(-1)
+        super().__init__(a.size, 1)
+        self._a = a
+        self._b = float(ev.b())
+
+    def __call__(self, Z, gradients=True):
+        n = Z.shape[0]
+        vals = (Z @ self._a + self._b).reshape(n, 1)
+        J = np.broadcast_to(self._a, (n, 1, self.num_vars)) if gradients else None
+        return vals, J
+
+
+class _QuadraticCostKernel(BindingKernel):
+    kind = "quadratic"
+
+    def __init__(self, ev: QuadraticCost):
+        Q = np.asarray(ev.Q(), float)
+        super().__init__(Q.shape[0], 1)
+        # Drake already symmetrises Q (tested); symmetrising again keeps us correct anyway.
+        self._Q = 0.5 * (Q + Q.T)
+        self._b = np.asarray(ev.b(), float).reshape(-1)
+        self._c = float(ev.c())
+
+    def __call__(self, Z, gradients=True):
+        n = Z.shape[0]
+        QZ = Z @ self._Q
+        vals = (0.5 * np.einsum("ij,ij->i", QZ, Z) + Z @ self._b + self._c).reshape(n, 1)
+        J = (QZ + self._b)[:, None, :] if gradients else None
+        return vals, J
+
+
+class _AffineResidualKernel(BindingKernel):
+    """Base for kernels of the form f(r) with r = A z + b."""
+
+    def __init__(self, A, b, num_outputs: int):
+        A = _dense(A)
+        super().__init__(A.shape[1], num_outputs)
+        self._A = A
+        self._AT = np.ascontiguousarray(A.T)
+        self._b = np.asarray(b, float).reshape(-1)
+
+    def _r(self, Z):
+        return Z @ self._AT + self._b
+
+
+class _L2NormCostKernel(_AffineResidualKernel):
+    """‖Az+b‖; gradient Aᵀr/‖r‖, subgradient 0 at r == 0."""
+
+    kind = "l2norm"
+
+    def __init__(self, ev: L2NormCost):
+        super().__init__(ev.GetDenseA(), ev.b(), 1)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        nr = np.sqrt(np.einsum("ij,ij->i", r, r))
+        vals = nr[:, None]
+        if not gradients:
+            return vals, None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(nr[:, None] > 0, r / nr[:, None], 0.0)
+        return vals, (u @ self._A)[:, None, :]
+
+
+class _L1NormCostKernel(_AffineResidualKernel):
+    """Σ|r_i|; subgradient Aᵀ sign(r) with sign(0) = 0."""
+
+    kind = "l1norm"
+
+    def __init__(self, ev: L1NormCost):
+        super().__init__(ev.A(), ev.b(), 1)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        vals = np.abs(r).sum(axis=1)[:, None]
+        if not gradients:
+            return vals, None
+        return vals, (np.sign(r) @ self._A)[:, None, :]
+
+
+class _LInfNormCostKernel(_AffineResidualKernel):
+    """max|r_i|; subgradient sign(r_j) A_j at the first maximiser j."""
+
+    kind = "linfnorm"
+
+    def __init__(self, ev: LInfNormCost):
+        super().__init__(ev.A(), ev.b(), 1)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        ar = np.abs(r)
+        j = np.argmax(ar, axis=1)
+        rows = np.arange(Z.shape[0])
+        vals = ar[rows, j][:, None]
+        if not gradients:
+            return vals, None
+        J = np.sign(r[rows, j])[:, None] * self._A[j]
+        return vals, J[:, None, :]
+
+
+class _PerspectiveQuadraticCostKernel(_AffineResidualKernel):
+    """(r_1² + ... + r_m²) / r_0 with r = Az + b (Drake's PerspectiveQuadraticCost)."""
+
+    kind = "perspective_quadratic"
+
+    def __init__(self, ev: PerspectiveQuadraticCost):
+        super().__init__(ev.A(), ev.b(), 1)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        r0 = r[:, 0]
+        s = np.einsum("ij,ij->i", r[:, 1:], r[:, 1:])
+        vals = (s / r0)[:, None]
+        if not gradients:
+            return vals, None
+        dr = np.empty_like(r)
+        dr[:, 0] = -s / r0 ** 2
+        dr[:, 1:] = 2.0 * r[:, 1:] / r0[:, None]
+        return vals, (dr @ self._A)[:, None, :]
+
+
+class _LinearConstraintKernel(BindingKernel):
+    kind = "linear"
+    constant_jacobian = True
+
+    def __init__(self, ev: LinearConstraint):
+        A = _dense(ev.GetDenseA())
+        super().__init__(A.shape[1], A.shape[0])
+        self._A = A
+        self._AT = np.ascontiguousarray(A.T)
+
+    def __call__(self, Z, gradients=True):
+        n = Z.shape[0]
+        vals = Z @ self._AT
+        J = np.broadcast_to(self._A, (n,) + self._A.shape) if gradients else None
+        return vals, J
+
+
+class _QuadraticConstraintKernel(BindingKernel):
+    kind = "quadratic"
+
+    def __init__(self, ev: QuadraticConstraint):
+        Q = np.asarray(ev.Q(), float)
+        super().__init__(Q.shape[0], 1)
+        self._Q = 0.5 * (Q + Q.T)
+        self._b = np.asarray(ev.b(), float).reshape(-1)
+
+    def __call__(self, Z, gradients=True):
+        QZ = Z @ self._Q
+        vals = (0.5 * np.einsum("ij,ij->i", QZ, Z) + Z @ self._b)[:, None]
+        J = (QZ + self._b)[:, None, :] if gradients else None
+        return vals, J
+
+
+class _LorentzConeKernel(_AffineResidualKernel):
+    """Drake's LorentzConeConstraint output, r = Az + b.
+
+    kConvex / kConvexSmooth: one output ``r0 - ‖r_{1:}‖`` in [0, inf) (subgradient of the
+    norm 0 at the tip). kNonconvex: two outputs ``[r0, r0² - ‖r_{1:}‖²]`` in [0, inf).
+    """
+
+    kind = "lorentz_cone"
+
+    def __init__(self, ev: LorentzConeConstraint):
+        self._nonconvex = ev.eval_type() == LorentzConeConstraint.EvalType.kNonconvex
+        super().__init__(ev.A(), ev.b(), 2 if self._nonconvex else 1)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        r0, rt = r[:, 0], r[:, 1:]
+        sq = np.einsum("ij,ij->i", rt, rt)
+        if self._nonconvex:
+            vals = np.stack([r0, r0 * r0 - sq], axis=1)
+            if not gradients:
+                return vals, None
+            dr = np.zeros((r.shape[0], 2, r.shape[1]))
+            dr[:, 0, 0] = 1.0
+            dr[:, 1, 0] = 2.0 * r0
+            dr[:, 1, 1:] = -2.0 * rt
+            return vals, dr @ self._A
+        nr = np.sqrt(sq)
+        vals = (r0 - nr)[:, None]
+        if not gradients:
+            return vals, None
+        dr = np.empty_like(r)
+        dr[:, 0] = 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dr[:, 1:] = np.where(nr[:, None] > 0, -rt / nr[:, None], 0.0)
+        return vals, (dr @ self._A)[:, None, :]
+
+
+class _RotatedLorentzConeKernel(_AffineResidualKernel):
+    """Drake's RotatedLorentzConeConstraint: ``[r0, r1, r0 r1 - ‖r_{2:}‖²]`` in [0, inf)."""
+
+    kind = "rotated_lorentz_cone"
+
+    def __init__(self, ev: RotatedLorentzConeConstraint):
+        super().__init__(ev.A(), ev.b(), 3)
+
+    def __call__(self, Z, gradients=True):
+        r = self._r(Z)
+        r0, r1, rt = r[:, 0], r[:, 1], r[:, 2:]
+        vals = np.stack([r0, r1, r0 * r1 - np.einsum("ij,ij->i", rt, rt)], axis=1)
+        if not gradients:
+            return vals, None
+        dr = np.zeros((r.shape[0], 3, r.shape[1]))
+        dr[:, 0, 0] = 1.0
+        dr[:, 1, 1] = 1.0
+        dr[:, 2, 0] = r1
+        dr[:, 2, 1] = r0
+        dr[:, 2, 2:] = -2.0 * rt
+        return vals, dr @ self._A
+
+
+class _ExpressionKernel(BindingKernel):
+    """Symbolic expressions compiled once into vectorised numpy via SymPy.
+
+    Values and the Jacobian (SymPy ``diff``) are lambdified with common-subexpression
+    elimination. Entries that are constants are stored once and broadcast to (n,), because
+    ``lambdify`` returns plain scalars for them.
+    """
+
+    kind = "expression"
+
+    def __init__(self, expressions: Sequence, variables: Sequence):
+        import sympy
+        from pydrake.symbolic import to_sympy
+
+        k, m = len(variables), len(expressions)
+        super().__init__(k, m)
+        syms = [sympy.Symbol(f"z{j}", real=True) for j in range(k)]
+        memo = {v.get_id(): s for v, s in zip(variables, syms)}
+        if len(memo) != k:
+            raise ValueError("expression kernel needs distinct variables")
+        exprs = [sympy.sympify(to_sympy(e, memo=memo)) for e in expressions]
+        jac = [[sympy.diff(e, s) for s in syms] for e in exprs]
+        self._val_const, self._val_pos, self._val_fn = self._compile(exprs, syms, (m,))
+        flat = [entry for row in jac for entry in row]
+        self._jac_const, self._jac_pos, self._jac_fn = self._compile(flat, syms, (m * k,))
+        # Both lambdified together for the gradients=True path (shared subexpressions).
+        self._both_fn = None
+        nv = len(self._val_pos)
+        both = [exprs[i] for i in self._val_pos] + [flat[i] for i in self._jac_pos]
+        if both:
+            self._both_fn = sympy.lambdify(syms, both, modules="numpy", cse=True)
+        self._nv = nv
+
+    @staticmethod
+    def _compile(entries, syms, shape):
+        import sympy
+
+        const = np.zeros(shape)
+        pos = []
+        live = []
+        for i, e in enumerate(entries):
+            if not e.free_symbols:
+                const[i] = float(e)
+            else:
+                pos.append(i)
+                live.append(e)
+        fn = sympy.lambdify(syms, live, modules="numpy", cse=True) if live else None
+        return const, np.asarray(pos, dtype=int), fn
+
+    @staticmethod
+    def _fill(out, pos, results):
+        n = out.shape[0]
+        for p, r in zip(pos, results):
+            out[:, p] = np.broadcast_to(np.asarray(r, dtype=float), (n,))
+
+    def __call__(self, Z, gradients=True):
+        # NaN/inf (log of a negative, 1/0, ...) are reported by the adapter, naming the
+        # binding; numpy's own warnings/raising would not.
+        with np.errstate(all="ignore"):
+            return self._call(Z, gradients)
+
+    def _call(self, Z, gradients):
+        n, k = Z.shape
+        m = self.num_outputs
+        cols = [Z[:, j] for j in range(k)]
+        vals = np.empty((n, m))
+        vals[:] = self._val_const
+        if not gradients:
+            if self._val_fn is not None:
+                self._fill(vals, self._val_pos, self._val_fn(*cols))
+            return vals, None
+        J = np.empty((n, m * k))
+        J[:] = self._jac_const
+        if self._both_fn is not None:
+            res = self._both_fn(*cols)
+            self._fill(vals, self._val_pos, res[: self._nv])
+            self._fill(J, self._jac_pos, res[self._nv:])
+        return vals, J.reshape(n, m, k)
+
+
+class _GenericKernel(BindingKernel):
+    """Per-particle ``evaluator.Eval`` (AutoDiffXd for gradients, doubles otherwise).
+
+    All particles' AutoDiff inputs are created with one ``InitializeAutoDiff`` call and all
+    outputs are extracted with one ``ExtractValue``/``ExtractGradient`` call, so the Python
+    loop contains nothing but the ``Eval`` calls.
+    """
+
+    kind = "generic"
+
+    def __init__(self, evaluator):
+        super().__init__(evaluator.num_vars(), evaluator.num_outputs())
+        self._eval = evaluator.Eval
+        self._seed_cache = {}
+
+    def _seed(self, n: int, k: int) -> np.ndarray:
+        # InitializeAutoDiff(value, gradient) reads value in column-major order: entry j is
+        # Z[j % n, j // n], so its gradient row is e_{j // n}.
+        s = self._seed_cache.get(n)
+        if s is None:
+            s = np.repeat(np.eye(k), n, axis=0)
+            self._seed_cache = {n: s}
+        return s
+
+    def __call__(self, Z, gradients=True):
+        n, k = Z.shape
+        m = self.num_outputs
+        E = self._eval
+        if n == 0:
+            return np.zeros((0, m)), (np.zeros((0, m, k)) if gradients else None)
+        if not gradients:
+            vals = np.array([E(z) for z in Z], dtype=float).reshape(n, m)
+            return vals, None
+        Ad = InitializeAutoDiff(Z, self._seed(n, k))
+        Y = np.array([E(a) for a in Ad])
+        if Y.dtype != object:  # an evaluator returning plain floats: zero derivatives
+            return np.asarray(Y, float).reshape(n, m), np.zeros((n, m, k))
+        Y = Y.reshape(n, m)
+        vals = np.asarray(ExtractValue(Y), float).reshape(n, m)
+        G = ExtractGradient(Y)
+        if G.shape[1] == 0:
+            J = np.zeros((n, m, k))
+        elif G.shape[1] != k:
+            raise ValueError(
+                f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
+                f"expected {k} (one per bound variable)")
+        else:
+            J = G.reshape(m, n, k).transpose(1, 0, 2)
+        return vals, J
+
+
+# --------------------------------------------------------------------------------------
+# Vectorised user evaluators
+# --------------------------------------------------------------------------------------
+@dataclass
+class _VectorizedEntry:
+    evaluator: object  # strong reference: keeps the pybind11 wrapper (and its id) alive
+    batch_func: Callable
+    num_vars: int
+    num_outputs: int
+    is_cost: bool
+
+
+_REGISTRY: dict = {}
+
+
+def _is_cost_evaluator(ev) -> bool:
+    from pydrake.solvers import Constraint, Cost
+
+    if isinstance(ev, Cost):
+        return True
+    if isinstance(ev, Constraint):
+        return False
+    raise TypeError(f"expected a Binding[Cost] or Binding[Constraint]; got evaluator of type "
+                    f"{type(ev).__name__}")
+
+
+def attach_vectorized_evaluator(binding, batch_func: Callable) -> None:
+    """Tell the adapter to evaluate ``binding`` with ``batch_func`` instead of per particle.
+
+    Parameters
+    ----------
+    binding : Binding[Cost] or Binding[Constraint]
+        A binding already added to a program. Its evaluator's outputs must be what
+        ``batch_func`` computes (the adapter trusts it; Drake's solvers keep using the
+        evaluator itself).
+    batch_func : callable
+        ``Z (n, k) -> (values (n, m), jacobian (n, m, k))``; costs may return (n,), (n, k).
+    """
+    if not callable(batch_func):
+        raise TypeError(f"batch_func must be callable; got {type(batch_func).__name__}")
+    ev = binding.evaluator()
+    is_cost = _is_cost_evaluator(ev)
+    k = len(binding.variables())
+    if k != ev.num_vars():
+        raise ValueError(f"binding {binding_label(binding)} has {k} variables but its "
+                         f"evaluator expects {ev.num_vars()}")
+    _REGISTRY[id(ev)] = _VectorizedEntry(ev, batch_func, k, int(ev.num_outputs()), is_cost)
+
+
+def detach_vectorized_evaluator(binding) -> None:
+    """Forget a ``batch_func`` attached to ``binding`` (releases the strong reference)."""
+    ev = binding.evaluator()
+    entry = _REGISTRY.get(id(ev))
+    if entry is not None and entry.evaluator is ev:
+        del _REGISTRY[id(ev)]
+
+
+def get_vectorized_evaluator(evaluator) -> Optional[Callable]:
+    """The ``batch_func`` attached to ``evaluator`` (from ``binding.evaluator()``), or None."""
+    entry = _REGISTRY.get(id(evaluator))
+    if entry is not None and entry.evaluator is evaluator:
+        return entry.batch_func
+    return None
+
+
+def _check_batch_output(out, n: int, m: int, k: int, is_cost: bool, name: str):
+    """Normalise ``batch_func`` output to (n, m), (n, m, k) or raise naming the binding."""
+    if not (isinstance(out, (tuple, list)) and len(out) == 2):
+        raise ValueError(f"batch_func of {name} must return a tuple (values, jacobian); "
+                         f"received {type(out).__name__}")
+    vals = np.asarray(out[0], dtype=float)
+    jac = np.asarray(out[1], dtype=float)
+    if is_cost and vals.shape == (n,):
+        vals = vals.reshape(n, 1)
+    if is_cost and jac.shape == (n, k):
+        jac = jac.reshape(n, 1, k)
+    if vals.shape != (n, m):
+        extra = f" or ({n},)" if is_cost else ""
+        raise ValueError(f"batch_func of {name} returned values of shape {vals.shape}; "
+                         f"expected ({n}, {m}){extra}")
+    if jac.shape != (n, m, k):
+        extra = f" or ({n}, {k})" if is_cost else ""
+        raise ValueError(f"batch_func of {name} returned a jacobian of shape {jac.shape}; "
+                         f"expected ({n}, {m}, {k}){extra}")
+    return vals, jac
+
+
+class _VectorizedKernel(BindingKernel):
+    kind = "vectorized"
+
+    def __init__(self, batch_func: Callable, num_vars: int, num_outputs: int, is_cost: bool,
+                 name: str):
+        super().__init__(num_vars, num_outputs)
+        self._f = batch_func
+        self._is_cost = is_cost
+        self._name = name
+
+    def __call__(self, Z, gradients=True):
+        n = Z.shape[0]
+        out = self._f(np.array(Z, dtype=float))  # a private copy: user code may write to it
+        vals, jac = _check_batch_output(out, n, self.num_outputs, self.num_vars,
+                                        self._is_cost, self._name)
+        return vals, (jac if gradients else None)
+
+
+def _point_func_from_batch(batch_func: Callable, k: int, m: int, is_cost: bool,
+                           name: str) -> Callable:
+    """Per-point function for Drake (floats or AutoDiffXd) built from ``batch_func``."""
+
+    def func(z):
+        z = np.asarray(z)
+        if z.dtype == object:
+            v = np.asarray(ExtractValue(z), float).reshape(1, k)
+            dz = ExtractGradient(z)  # (k, p)
+            vals, jac = _check_batch_output(batch_func(v), 1, m, k, is_cost, name)
+            out = InitializeAutoDiff(vals[0].reshape(m, 1), jac[0] @ dz).reshape(m)
+            return out[0] if is_cost else out
+        vals, _ = _check_batch_output(batch_func(np.asarray(z, float).reshape(1, k)), 1, m,
+                                      k, is_cost, name)
+        return float(vals[0, 0]) if is_cost else vals[0].copy()
+
+    return func
+
+
+def _as_var_array(vars) -> np.ndarray:
+    arr = np.asarray(vars, dtype=object).reshape(-1)
+    return arr
+
+
+def AddVectorizedCost(prog: MathematicalProgram, batch_func: Callable, vars,
+                      func: Optional[Callable] = None, description: str = ""):
+    """Add a cost Drake evaluates per point and drake_svgd evaluates in batches.
+
+    Parameters
+    ----------
+    prog : MathematicalProgram
+    batch_func : callable
+        ``Z (n, k) -> (values (n,) or (n, 1), gradient (n, k) or (n, 1, k))``.
+    vars : sequence of Variable
+        The ``k`` variables, in the column order of ``Z``.
+    func : callable, optional
+        Per-point function for Drake's solvers (float and AutoDiffXd arrays). Built from
+        ``batch_func`` (chain rule on AutoDiff input) when omitted.
+    description : str
+
+    Returns
+    -------
+    Binding[Cost]
+    """
+    v = _as_var_array(vars)
+    k = v.size
+    name = f"vectorized cost '{description}'"
+    if func is None:
+        func = _point_func_from_batch(batch_func, k, 1, True, name)
+    binding = prog.AddCost(func, vars=v, description=description)
+    attach_vectorized_evaluator(binding, batch_func)
+    return binding
+
+
+def AddVectorizedConstraint(prog: MathematicalProgram, batch_func: Callable, lb, ub, vars,
+                            func: Optional[Callable] = None, description: str = ""):
+    """Add a constraint ``lb <= c(z) <= ub`` evaluated in batches by drake_svgd.
+
+    Parameters
+    ----------
+    prog : MathematicalProgram
+    batch_func : callable
+        ``Z (n, k) -> (values (n, m), jacobian (n, m, k))``.
+    lb, ub : array_like (m,)
+    vars : sequence of Variable
+        The ``k`` variables, in the column order of ``Z``.
+    func : callable, optional
+        Per-point function for Drake's solvers; built from ``batch_func`` when omitted.
+    description : str
+
+    Returns
+    -------
+    Binding[Constraint]
+    """
+    lb = np.asarray(lb, dtype=float).reshape(-1)
+    ub = np.asarray(ub, dtype=float).reshape(-1)
+    if lb.shape != ub.shape:
+        raise ValueError(f"AddVectorizedConstraint '{description}': lb has shape {lb.shape} "
+                         f"but ub has shape {ub.shape}; expected the same (m,)")
+    v = _as_var_array(vars)
+    k, m = v.size, lb.size
+    name = f"vectorized constraint '{description}'"
+    if func is None:
+        func = _point_func_from_batch(batch_func, k, m, False, name)
+    binding = prog.AddConstraint(func, lb=lb, ub=ub, vars=v, description=description)
+    attach_vectorized_evaluator(binding, batch_func)
+    return binding
+
+
+# --------------------------------------------------------------------------------------
+# Dispatch
+# --------------------------------------------------------------------------------------
+_COST_KERNELS = (
+    (LinearCost, _LinearCostKernel),
+    (QuadraticCost, _QuadraticCostKernel),
+    (L2NormCost, _L2NormCostKernel),
+    (L1NormCost, _L1NormCostKernel),
+    (LInfNormCost, _LInfNormCostKernel),
+    (PerspectiveQuadraticCost, _PerspectiveQuadraticCostKernel),
+)
+_CONSTRAINT_KERNELS = (
+    (LinearConstraint, _LinearConstraintKernel),  # includes LinearEqualityConstraint
+    (QuadraticConstraint, _QuadraticConstraintKernel),
+    (LorentzConeConstraint, _LorentzConeKernel),
+    (RotatedLorentzConeConstraint, _RotatedLorentzConeKernel),
+)
+
+
+def _expression_kernel(ev, exprs) -> Optional[BindingKernel]:
+    """Compile an Expression{Cost,Constraint}; None if SymPy cannot take it or disagrees
+    with Drake at a probe point (then the generic path is used)."""
+    try:
+        kern = _ExpressionKernel(list(exprs), list(ev.vars()))
+    except Exception:  # noqa: BLE001  unsupported symbolic function etc.: use generic path
+        return None
+    probe = np.linspace(0.3, 0.7, kern.num_vars).reshape(1, -1) if kern.num_vars else \
+        np.zeros((1, 0))
+    try:
+        ref = np.asarray(ev.Eval(probe[0]), float).reshape(-1)
+        with np.errstate(all="ignore"):
+            got, _ = kern(probe, gradients=False)
+    except Exception:  # noqa: BLE001
+        return None
+    ok = np.isfinite(ref)
+    if not np.allclose(got[0][ok], ref[ok], rtol=1e-9, atol=1e-9):
+        return None
+    return kern
+
+
+def make_kernel(binding, name: Optional[str] = None) -> BindingKernel:
+    """Pick the fastest correct kernel for ``binding``.
+
+    Order: an attached ``batch_func``; a closed-form fast path for the evaluator's type;
+    a SymPy-compiled Expression{Cost,Constraint}; the generic per-particle AutoDiff loop.
+    BoundingBoxConstraint is not a kernel: the program adapter turns it into the box.
+    """
+    ev = binding.evaluator()
+    name = name or binding_label(binding)
+    if isinstance(ev, BoundingBoxConstraint):
+        raise ValueError(f"{name}: BoundingBoxConstraint belongs in the box, not a kernel")
+    entry = _REGISTRY.get(id(ev))
+    if entry is not None and entry.evaluator is ev:
+        return _VectorizedKernel(entry.batch_func, entry.num_vars, entry.num_outputs,
+                                 entry.is_cost, name)
+    table = _COST_KERNELS if _is_cost_evaluator(ev) else _CONSTRAINT_KERNELS
+    for cls, kernel_cls in table:
+        if isinstance(ev, cls):
+            return kernel_cls(ev)
+    if isinstance(ev, ExpressionCost):
+        kern = _expression_kernel(ev, [ev.expression()])
+        if kern is not None:
+            return kern
+    elif isinstance(ev, ExpressionConstraint):
+        kern = _expression_kernel(ev, list(np.asarray(ev.expressions()).reshape(-1)))
+        if kern is not None:
+            return kern
+    return _GenericKernel(ev)

@@ -1,0 +1,384 @@
+"""Drake adapter: a :class:`~drake_svgd.stein.problem.BatchedProblem` read from a
+``MathematicalProgram``.
+
+This is the only module that reads a program. Every cost and constraint comes from
+``prog.GetAllCosts()`` / ``prog.GetAllConstraints()``; nothing is restated by the user. Each
+binding's variables are mapped to the program's decision-variable order with
+``prog.FindDecisionVariableIndices`` (a variable listed twice in a binding gets the sum of
+both derivative columns).
+
+Sign convention (see :mod:`drake_svgd.stein.problem`)
+-----------------------------------------------------
+A Drake constraint row ``lb <= c(x) <= ub`` becomes
+
+* an **equality** row ``h = c - lb`` (satisfied at ``h == 0``) when ``lb == ub`` exactly;
+* otherwise one **inequality** row per finite side, satisfied at ``g <= 0``:
+  ``g = c - ub`` (name suffix ``upper``) and ``g = lb - c`` (suffix ``lower``);
+* no row at all when both sides are infinite.
+
+Within a binding the upper rows come first, then the lower rows. ``BoundingBoxConstraint``
+bindings are not rows: they are intersected into the box ``lower <= x <= upper`` (equal
+bounds stay in the box).
+
+Costs are summed: ``cost = Σ_b c_b(x)``; the target density is the Stein core's business.
+
+Evaluation paths per binding are chosen by :func:`drake_svgd.evaluators.make_kernel`: an
+attached ``batch_func``, closed-form numpy for Linear/Quadratic/L1/L2/LInf/Perspective costs
+and Linear/LinearEquality/Quadratic/(Rotated)LorentzCone constraints, SymPy-compiled
+Expression costs/constraints, and a per-particle AutoDiff loop for everything else.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from pydrake.solvers import (
+    BoundingBoxConstraint,
+    ExponentialConeConstraint,
+    LinearComplementarityConstraint,
+    LinearMatrixInequalityConstraint,
+    MathematicalProgram,
+    PositiveSemidefiniteConstraint,
+)
+from pydrake.symbolic import Variable
+
+from drake_svgd.evaluators import BindingKernel, make_kernel
+from drake_svgd.stein.problem import Evaluation
+
+__all__ = ["ProgramAdapter"]
+
+_UNSUPPORTED = (
+    PositiveSemidefiniteConstraint,
+    LinearMatrixInequalityConstraint,
+    ExponentialConeConstraint,
+    LinearComplementarityConstraint,
+)
+
+_SUPPORTED_TEXT = (
+    "supported: LinearCost, QuadraticCost, L1NormCost, L2NormCost, LInfNormCost, "
+    "PerspectiveQuadraticCost, ExpressionCost, LinearConstraint, LinearEqualityConstraint, "
+    "BoundingBoxConstraint, QuadraticConstraint, LorentzConeConstraint, "
+    "RotatedLorentzConeConstraint, ExpressionConstraint, and any other evaluator whose "
+    "Eval accepts AutoDiffXd (Python functions, IK constraints, ...) via the generic path"
+)
+
+
+@dataclass
+class _Entry:
+    """One cost or constraint binding with its kernel and index maps."""
+
+    binding: object
+    name: str
+    kernel: BindingKernel
+    idx: np.ndarray        # (k,) program columns of the binding's variables
+    ucols: np.ndarray      # (u,) distinct program columns
+    merge: Optional[np.ndarray]  # (k, u) 0/1 matrix summing repeated columns; None if none
+    # constraints only
+    eq_sel: Optional[np.ndarray] = None
+    eq_off: Optional[np.ndarray] = None
+    h0: int = 0
+    in_sel: Optional[np.ndarray] = None
+    in_sign: Optional[np.ndarray] = None
+    in_off: Optional[np.ndarray] = None
+    g0: int = 0
+
+    def local_jacobian_to_unique(self, J: np.ndarray) -> np.ndarray:
+        return J if self.merge is None else J @ self.merge
+
+
+class ProgramAdapter:
+    """Batched evaluation of a ``MathematicalProgram`` (implements ``BatchedProblem``).
+
+    Parameters
+    ----------
+    prog : MathematicalProgram
+        Read once at construction. Adding costs/constraints afterwards is not seen: build
+        a new adapter.
+
+    Attributes
+    ----------
+    num_vars : int
+    lower, upper : (d,) arrays
+        Box from all BoundingBoxConstraints (intersected).
+    num_equalities, num_inequalities : int
+    decision_variables : (d,) array of Variable
+    equality_names, inequality_names : list of str
+        One readable label per row, e.g. ``"QuadraticConstraint[0] 'desc' upper"``.
+    cost_names : list of str
+    initial_guess : (d,) array
+        ``prog.GetInitialGuess``; NaN where unset.
+
+    Raises
+    ------
+    ValueError
+        Non-continuous decision variables; empty box (lower > upper); ``lb > ub`` rows.
+    NotImplementedError
+        PSD, LMI, exponential-cone or linear-complementarity constraints.
+    """
+
+    def __init__(self, prog: MathematicalProgram):
+        if not isinstance(prog, MathematicalProgram):
+            raise TypeError(f"ProgramAdapter expects a MathematicalProgram; got "
+                            f"{type(prog).__name__}")
+        self.prog = prog
+        self.decision_variables = prog.decision_variables()
+        d = self.num_vars = int(prog.num_vars())
+        for i in range(d):
+            v = prog.decision_variable(i)
+            if v.get_type() != Variable.Type.CONTINUOUS:
+                raise ValueError(
+                    f"decision variable {v.get_name()} (index {i}) has type "
+                    f"{v.get_type().name}; drake_svgd samples continuous variables only "
+                    f"(expected {Variable.Type.CONTINUOUS.name})")
+        self.initial_guess = np.asarray(prog.GetInitialGuess(self.decision_variables),
+                                        float).reshape(d)
+
+        type_counts: Dict[str, int] = {}
+
+        def label(binding) -> str:
+            ev = binding.evaluator()
+            t = type(ev).__name__
+            i = type_counts.get(t, 0)
+            type_counts[t] = i + 1
+            return f"{t}[{i}] '{ev.get_description()}'"
+
+        self._costs: List[_Entry] = []
+        self.cost_names: List[str] = []
+        for b in prog.GetAllCosts():
+            name = label(b)
+            self._costs.append(self._make_entry(b, name))
+            self.cost_names.append(name)
+
+        self.lower = np.full(d, -np.inf)
+        self.upper = np.full(d, np.inf)
+        self._constraints: List[_Entry] = []
+        self.equality_names: List[str] = []
+        self.inequality_names: List[str] = []
+        self._box_bindings = []
+        h0 = g0 = 0
+        for b in prog.GetAllConstraints():
+            ev = b.evaluator()
+            name = label(b)
+            if isinstance(ev, _UNSUPPORTED):
+                raise NotImplementedError(
+                    f"constraint {name} (evaluator {type(ev).__name__}) is not supported by "
+                    f"drake_svgd's ProgramAdapter: it is not a vector c(x) with bounds "
+                    f"lb <= c(x) <= ub that can be differentiated particle-wise; "
+                    f"{_SUPPORTED_TEXT}")
+            if isinstance(ev, BoundingBoxConstraint):
+                self._add_box(b, name)
+                continue
+            e = self._make_entry(b, name)
+            lb = np.asarray(ev.lower_bound(), float).reshape(-1)
+            ub = np.asarray(ev.upper_bound(), float).reshape(-1)
+            m = e.kernel.num_outputs
+            if lb.size != m or ub.size != m:
+                raise ValueError(f"constraint {name}: bounds have {lb.size}/{ub.size} entries "
+                                 f"but the evaluator has {m} outputs")
+            bad = np.flatnonzero((lb > ub) | np.isnan(lb) | np.isnan(ub)
+                                 | ((lb == ub) & ~np.isfinite(lb)))
+            if bad.size:
+                r = int(bad[0])
+                raise ValueError(f"constraint {name} row {r}: bounds lb={lb[r]} ub={ub[r]} "
+                                 f"are infeasible; expected lb <= ub with lb == ub finite")
+            eq = np.flatnonzero(lb == ub)
+            up = np.flatnonzero((lb != ub) & np.isfinite(ub))
+            lo = np.flatnonzero((lb != ub) & np.isfinite(lb))
+            e.eq_sel, e.eq_off, e.h0 = eq, -lb[eq], h0
+            e.in_sel = np.concatenate([up, lo])
+            e.in_sign = np.concatenate([np.ones(up.size), -np.ones(lo.size)])
+            e.in_off = np.concatenate([-ub[up], lb[lo]])
+            e.g0 = g0
+            h0 += eq.size
+            g0 += e.in_sel.size
+            row = (lambda r: f" row {r}") if m > 1 else (lambda r: "")
+            self.equality_names += [f"{name}{row(r)}" for r in eq]
+            self.inequality_names += [f"{name}{row(r)} upper" for r in up]
+            self.inequality_names += [f"{name}{row(r)} lower" for r in lo]
+            self._constraints.append(e)
+        self.num_equalities = h0
+        self.num_inequalities = g0
+        empty = np.flatnonzero(self.lower > self.upper)
+        if empty.size:
+            i = int(empty[0])
+            raise ValueError(
+                f"bounding boxes on variable {self.decision_variables[i].get_name()} "
+                f"(index {i}) intersect to lower={self.lower[i]} > upper={self.upper[i]}; "
+                f"expected lower <= upper (from {', '.join(self._box_bindings)})")
+
+    # ----------------------------------------------------------------------------------
+    def _indices(self, binding) -> np.ndarray:
+        return np.asarray(self.prog.FindDecisionVariableIndices(binding.variables()),
+                          dtype=int).reshape(-1)
+
+    def _make_entry(self, binding, name: str) -> _Entry:
+        idx = self._indices(binding)
+        kernel = make_kernel(binding, name)
+        if kernel.num_vars != idx.size:
+            raise ValueError(f"{name}: binding has {idx.size} variables but its evaluator "
+                             f"expects {kernel.num_vars}")
+        ucols, inv = np.unique(idx, return_inverse=True)
+        if ucols.size == idx.size:
+            return _Entry(binding, name, kernel, idx, idx, None)
+        merge = np.zeros((idx.size, ucols.size))
+        merge[np.arange(idx.size), inv.reshape(-1)] = 1.0
+        return _Entry(binding, name, kernel, idx, ucols, merge)
+
+    def _add_box(self, binding, name: str) -> None:
+        ev = binding.evaluator()
+        idx = self._indices(binding)
+        lb = np.asarray(ev.lower_bound(), float).reshape(-1)
+        ub = np.asarray(ev.upper_bound(), float).reshape(-1)
+        np.maximum.at(self.lower, idx, lb)
+        np.minimum.at(self.upper, idx, ub)
+        self._box_bindings.append(name)
+
+    def _check_X(self, X) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != self.num_vars:
+            raise ValueError(f"X must have shape (n, {self.num_vars}) (particles x decision "
+                             f"variables); received {X.shape}")
+        return X
+
+    def _eval_entry(self, e: _Entry, X: np.ndarray, gradients: bool, check: bool):
+        vals, J = e.kernel(X[:, e.idx], gradients)
+        if check:
+            bad_v = ~np.isfinite(vals)
+            bad_j = None if J is None or e.kernel.constant_jacobian else ~np.isfinite(J)
+            if bad_v.any() or (bad_j is not None and bad_j.any()):
+                if bad_v.any():
+                    p, r = np.argwhere(bad_v)[0]
+                    what = f"value {vals[p, r]}"
+                else:
+                    p, r, c = np.argwhere(bad_j)[0]
+                    what = (f"derivative {J[p, r, c]} w.r.t. "
+                            f"{self.decision_variables[e.idx[c]].get_name()}")
+                raise FloatingPointError(
+                    f"binding {e.name} (evaluator {type(e.binding.evaluator()).__name__}, "
+                    f"{e.kernel.kind} path) returned a non-finite {what} at particle {p}, "
+                    f"output row {r}; expected finite values and gradients")
+        return vals, J
+
+    # ----------------------------------------------------------------------------------
+    def evaluate(self, X: np.ndarray, gradients: bool = True) -> Evaluation:
+        """Evaluate cost, ``h`` and ``g`` (and Jacobians) at particles ``X`` (n, d).
+
+        Raises
+        ------
+        FloatingPointError
+            A binding produced NaN/inf; the message names it and the particle.
+        """
+        X = self._check_X(X)
+        return self._evaluate(X, gradients, check=True)
+
+    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:
+        n, d = X.shape
+        mh, mg = self.num_equalities, self.num_inequalities
+        cost = np.zeros(n)
+        h = np.zeros((n, mh))
+        g = np.zeros((n, mg))
+        dcost = Jh = Jg = None
+        if gradients:
+            dcost = np.zeros((n, d))
+            Jh = np.zeros((n, mh, d))
+            Jg = np.zeros((n, mg, d))
+        for e in self._costs:
+            vals, J = self._eval_entry(e, X, gradients, check)
+            cost += vals[:, 0]
+            if gradients:
+                dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
+        for e in self._constraints:
+            vals, J = self._eval_entry(e, X, gradients, check)
+            ne, ni = e.eq_sel.size, e.in_sel.size
+            if gradients:
+                Ju = e.local_jacobian_to_unique(J)
+            if ne:
+                h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
+                if gradients:
+                    Jh[:, e.h0:e.h0 + ne, e.ucols] = Ju[:, e.eq_sel, :]
+            if ni:
+                g[:, e.g0:e.g0 + ni] = vals[:, e.in_sel] * e.in_sign + e.in_off
+                if gradients:
+                    Jg[:, e.g0:e.g0 + ni, e.ucols] = Ju[:, e.in_sel, :] * e.in_sign[:, None]
+        return Evaluation(cost=cost, equalities=h, inequalities=g, cost_gradient=dcost,
+                          equality_jacobian=Jh, inequality_jacobian=Jg)
+
+    def evaluate_binding(self, binding_index: int, X: np.ndarray, gradients: bool = True,
+                         cost: bool = False):
+        """Raw evaluator output of one binding in program coordinates.
+
+        Returns ``(values (n, m), jacobian (n, m, d) or None)`` for the ``binding_index``-th
+        non-box constraint (or cost, with ``cost=True``), i.e. what
+        ``prog.EvalBinding(binding, InitializeAutoDiff(x))`` gives per particle. Useful for
+        tests and for diagnosing a single binding.
+        """
+        X = self._check_X(X)
+        e = (self._costs if cost else self._constraints)[binding_index]
+        vals, J = self._eval_entry(e, X, gradients, check=False)
+        if not gradients:
+            return vals, None
+        full = np.zeros((X.shape[0], vals.shape[1], self.num_vars))
+        full[:, :, e.ucols] = e.local_jacobian_to_unique(J)
+        return vals, full
+
+    @property
+    def cost_bindings(self) -> list:
+        """The cost bindings in evaluation order."""
+        return [e.binding for e in self._costs]
+
+    @property
+    def constraint_bindings(self) -> list:
+        """The non-box constraint bindings in evaluation order."""
+        return [e.binding for e in self._constraints]
+
+    @property
+    def kernel_kinds(self) -> Dict[str, str]:
+        """Which evaluation path each binding uses, by name (e.g. ``"generic"``)."""
+        return {e.name: e.kernel.kind for e in self._costs + self._constraints}
+
+    # ----------------------------------------------------------------------------------
+    def check_satisfied(self, X: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+        """Per-particle feasibility (n,) bool, mirroring ``prog.CheckSatisfied``.
+
+        A particle passes when every constraint row satisfies ``lb - tol <= c <= ub + tol``
+        and ``lower - tol <= x <= upper + tol``; NaN anywhere fails (as in Drake).
+        """
+        X = self._check_X(X)
+        if not tol >= 0:
+            raise ValueError(f"tol must be >= 0; received {tol}")
+        with np.errstate(invalid="ignore"):
+            ev = self._evaluate(X, gradients=False, check=False)
+            ok = np.all((X >= self.lower - tol) & (X <= self.upper + tol), axis=1)
+            ok &= np.all(np.abs(ev.equalities) <= tol, axis=1)
+            ok &= np.all(ev.inequalities <= tol, axis=1)
+        return ok
+
+    def per_binding_violation(self, x: np.ndarray) -> Dict[str, float]:
+        """Violation ``max(lb - c, c - ub, 0)`` of each binding at one point ``x`` (d,).
+
+        Box bounds are reported per variable as ``"box <name>"``. NaN outputs give NaN.
+        """
+        x = np.asarray(x, dtype=float).reshape(-1)
+        X = self._check_X(x.reshape(1, -1))
+        out: Dict[str, float] = {}
+        with np.errstate(invalid="ignore"):
+            for e in self._constraints:
+                vals, _ = self._eval_entry(e, X, gradients=False, check=False)
+                viol = 0.0
+                if e.eq_sel.size:
+                    viol = max(viol, float(np.max(np.abs(vals[0, e.eq_sel] + e.eq_off))))
+                if e.in_sel.size:
+                    viol = max(viol, float(np.max(vals[0, e.in_sel] * e.in_sign + e.in_off)))
+                if not np.all(np.isfinite(vals)):
+                    viol = float("nan")
+                out[e.name] = viol
+            box = np.maximum(np.maximum(x - self.upper, self.lower - x), 0.0)
+        for i in np.flatnonzero(np.isfinite(self.lower) | np.isfinite(self.upper)):
+            out[f"box {self.decision_variables[i].get_name()}"] = float(box[i])
+        return out
+
+    def __repr__(self) -> str:
+        return (f"ProgramAdapter(num_vars={self.num_vars}, costs={len(self._costs)}, "
+                f"equalities={self.num_equalities}, inequalities={self.num_inequalities})")

@@ -1,0 +1,412 @@
+"""Per-binding-type kernels and vectorised evaluators against Drake's own AutoDiff evaluation.
+
+Real pydrake throughout: every reference value is ``prog.EvalBinding(binding,
+InitializeAutoDiff(x))`` at the same particle.
+"""
+import gc
+
+import numpy as np
+import pytest
+
+import pydrake.symbolic as sym
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import (
+    L1NormCost,
+    LInfNormCost,
+    LorentzConeConstraint,
+    MathematicalProgram,
+    PerspectiveQuadraticCost,
+    QuadraticConstraint,
+)
+
+from drake_svgd.evaluators import (
+    AddVectorizedConstraint,
+    AddVectorizedCost,
+    attach_vectorized_evaluator,
+    detach_vectorized_evaluator,
+    get_vectorized_evaluator,
+    make_kernel,
+)
+from drake_svgd.program import ProgramAdapter
+
+N = 7
+TOL = 1e-10
+
+
+def particles(d, n=N, seed=0, scale=1.0):
+    return np.random.default_rng(seed).uniform(-scale, scale, (n, d))
+
+
+def drake_reference(prog, binding, x):
+    y = prog.EvalBinding(binding, InitializeAutoDiff(x))
+    return ExtractValue(y).reshape(-1), ExtractGradient(y)
+
+
+def assert_binding_matches(prog, adapter, X, index, cost):
+    binding = (adapter.cost_bindings if cost else adapter.constraint_bindings)[index]
+    vals, J = adapter.evaluate_binding(index, X, cost=cost)
+    vals_nograd, none = adapter.evaluate_binding(index, X, gradients=False, cost=cost)
+    assert none is None
+    np.testing.assert_allclose(vals_nograd, vals, rtol=0, atol=TOL)
+    for i, x in enumerate(X):
+        v_ref, J_ref = drake_reference(prog, binding, x)
+        np.testing.assert_allclose(vals[i], v_ref, rtol=0, atol=TOL, err_msg=f"particle {i}")
+        np.testing.assert_allclose(J[i], J_ref, rtol=0, atol=TOL, err_msg=f"particle {i}")
+
+
+def _prog(d=4):
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(d, "x")
+    return prog, x
+
+
+# Each builder adds exactly one binding (cost or constraint) to a 4-variable program, with
+# the variables out of order and, where Drake allows it, one variable repeated.
+def b_linear_cost(prog, x):
+    return prog.AddLinearCost(np.array([1.0, -2.0, 0.5]), 3.0, x[[2, 0, 2]])
+
+
+def b_quadratic_cost(prog, x):
+    Q = np.array([[2.0, 1.0, 0.0], [-0.5, 1.0, 0.3], [0.0, 0.7, 3.0]])  # not symmetric
+    return prog.AddQuadraticCost(Q, np.array([0.1, -0.2, 0.3]), 1.5, x[[3, 1, 0]])
+
+
+def b_l2norm_cost(prog, x):
+    A = np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 1.0]])
+    return prog.AddL2NormCost(A, np.array([0.3, -0.1]), x[[1, 3, 1]])
+
+
+def b_l1norm_cost(prog, x):
+    A = np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 1.0]])
+    return prog.AddCost(L1NormCost(A, np.array([0.3, -0.1])), x[[2, 0, 3]])
+
+
+def b_linfnorm_cost(prog, x):
+    A = np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 1.0], [0.5, 0.5, 0.5]])
+    return prog.AddCost(LInfNormCost(A, np.array([0.3, -0.1, 0.0])), x[[2, 0, 3]])
+
+
+def b_perspective_cost(prog, x):
+    A = np.array([[0.1, 0.0, 0.2], [1.0, 2.0, 0.0], [0.0, -1.0, 1.0]])
+    return prog.AddCost(PerspectiveQuadraticCost(A, np.array([3.0, 0.0, 0.5])), x[[3, 0, 1]])
+
+
+def b_expression_cost(prog, x):
+    return prog.AddCost(sym.sin(x[2]) * sym.exp(x[0]) + 3.0 * x[3] + sym.cos(x[0] * x[2]))
+
+
+def b_python_cost(prog, x):
+    return prog.AddCost(lambda z: z[0] ** 2 * z[1] + z[2], x[[3, 0, 3]], description="py")
+
+
+def b_linear_constraint(prog, x):
+    A = np.array([[1.0, 2.0, 0.0], [0.0, -1.0, 1.0]])
+    return prog.AddLinearConstraint(A, [-1.0, 0.0], [1.0, np.inf], x[[3, 1, 3]])
+
+
+def b_linear_equality(prog, x):
+    return prog.AddLinearEqualityConstraint(np.array([[1.0, -1.0, 2.0]]), [0.5], x[[2, 0, 1]])
+
+
+def b_quadratic_constraint(prog, x):
+    return prog.AddConstraint(x[0] ** 2 + x[1] ** 2 <= 2)
+
+
+def b_quadratic_constraint_direct(prog, x):
+    Q = np.array([[2.0, 1.0, 0.0], [-0.5, 1.0, 0.3], [0.0, 0.7, -3.0]])
+    return prog.AddConstraint(QuadraticConstraint(Q, np.array([1.0, 0.0, -1.0]), -1.0, 1.0),
+                              x[[3, 1, 3]])
+
+
+def _lorentz(eval_type):
+    def build(prog, x):
+        A = np.array([[0.2, 0.1, 0.0], [1.0, 2.0, 0.0], [0.0, -1.0, 1.0], [0.5, 0.0, 0.5]])
+        return prog.AddConstraint(LorentzConeConstraint(A, np.array([1.0, 0.1, 0.0, -0.2]),
+                                                        eval_type), x[[1, 3, 1]])
+    build.__name__ = f"b_lorentz_{eval_type.name}"
+    return build
+
+
+def b_rotated_lorentz(prog, x):
+    A = np.array([[1.0, 0.0, 0.2], [0.0, 1.0, 0.1], [1.0, -1.0, 0.0], [0.3, 0.0, 2.0]])
+    return prog.AddRotatedLorentzConeConstraint(A, np.array([1.0, 2.0, 0.0, 0.1]), x[[2, 0, 3]])
+
+
+def b_expression_constraint(prog, x):
+    return prog.AddConstraint(sym.sin(x[3]) * x[0] + sym.exp(x[1]) <= 0.5)
+
+
+def b_python_constraint(prog, x):
+    return prog.AddConstraint(lambda z: np.array([z[0] * z[1], np.sin(z[2]) + z[0]]),
+                              [-1.0, 0.0], [1.0, 0.0], x[[2, 0, 2]], description="pyc")
+
+
+CASES = [
+    (b_linear_cost, True, "linear", "LinearCost"),
+    (b_quadratic_cost, True, "quadratic", "QuadraticCost"),
+    (b_l2norm_cost, True, "l2norm", "L2NormCost"),
+    (b_l1norm_cost, True, "l1norm", "L1NormCost"),
+    (b_linfnorm_cost, True, "linfnorm", "LInfNormCost"),
+    (b_perspective_cost, True, "perspective_quadratic", "PerspectiveQuadraticCost"),
+    (b_expression_cost, True, "expression", "ExpressionCost"),
+    (b_python_cost, True, "generic", "PyFunctionCost"),
+    (b_linear_constraint, False, "linear", "LinearConstraint"),
+    (b_linear_equality, False, "linear", "LinearEqualityConstraint"),
+    (b_quadratic_constraint, False, "quadratic", "QuadraticConstraint"),
+    (b_quadratic_constraint_direct, False, "quadratic", "QuadraticConstraint"),
+    (_lorentz(LorentzConeConstraint.EvalType.kConvex), False, "lorentz_cone",
+     "LorentzConeConstraint"),
+    (_lorentz(LorentzConeConstraint.EvalType.kConvexSmooth), False, "lorentz_cone",
+     "LorentzConeConstraint"),
+    (_lorentz(LorentzConeConstraint.EvalType.kNonconvex), False, "lorentz_cone",
+     "LorentzConeConstraint"),
+    (b_rotated_lorentz, False, "rotated_lorentz_cone", "RotatedLorentzConeConstraint"),
+    (b_expression_constraint, False, "expression", "ExpressionConstraint"),
+    (b_python_constraint, False, "generic", "PyFunctionConstraint"),
+]
+
+
+@pytest.mark.parametrize("builder,cost,kind,type_name", CASES,
+                         ids=[c[0].__name__ for c in CASES])
+def test_binding_matches_drake_autodiff(builder, cost, kind, type_name):
+    prog, x = _prog()
+    binding = builder(prog, x)
+    assert type(binding.evaluator()).__name__ == type_name
+    adapter = ProgramAdapter(prog)
+    assert list(adapter.kernel_kinds.values()) == [kind]
+    assert_binding_matches(prog, adapter, particles(4), 0, cost)
+
+
+def test_drake_symmetrises_quadratic_Q():
+    """The kernels symmetrise Q themselves; this pins that Drake hands back (Q + Qᵀ)/2."""
+    prog, x = _prog()
+    Q = np.array([[2.0, 1.0, 0.0], [-0.5, 1.0, 0.3], [0.0, 0.7, 3.0]])
+    b = b_quadratic_cost(prog, x)
+    np.testing.assert_allclose(b.evaluator().Q(), 0.5 * (Q + Q.T))
+    c = QuadraticConstraint(Q, np.zeros(3), -1.0, 1.0)
+    np.testing.assert_allclose(c.Q(), 0.5 * (Q + Q.T))
+
+
+def test_symbolic_quadratic_inequality_arrives_as_quadratic_constraint():
+    prog, x = _prog(2)
+    b = prog.AddConstraint(x[0] ** 2 + x[1] ** 2 <= 2)
+    assert isinstance(b.evaluator(), QuadraticConstraint)
+    adapter = ProgramAdapter(prog)
+    X = np.array([[1.0, 1.0], [0.5, -0.5], [2.0, 0.0]])
+    e = adapter.evaluate(X)
+    np.testing.assert_allclose(e.inequalities[:, 0], X[:, 0] ** 2 + X[:, 1] ** 2 - 2)
+    np.testing.assert_allclose(e.inequality_jacobian[:, 0, :], 2 * X)
+
+
+def test_expression_kernel_broadcasts_constant_entries():
+    """d/dx3 of ``... + 3 x3`` is the constant 3: lambdify gives a scalar, we need (n,)."""
+    prog, x = _prog()
+    b_expression_cost(prog, x)
+    kern = make_kernel(prog.GetAllCosts()[0])
+    Z = particles(3)
+    vals, J = kern(Z)
+    assert vals.shape == (N, 1) and J.shape == (N, 1, 3)
+    # kernel's local variable order is the evaluator's vars(); find x3's column.
+    names = [v.get_name() for v in prog.GetAllCosts()[0].variables()]
+    np.testing.assert_array_equal(J[:, 0, names.index("x(3)")], 3.0)
+
+
+def test_expression_with_unsupported_sympy_falls_back_to_generic():
+    prog, x = _prog(2)
+    prog.AddCost(sym.if_then_else(x[0] > 0, x[0] * x[1], sym.sin(x[1])))
+    adapter = ProgramAdapter(prog)
+    assert list(adapter.kernel_kinds.values())[0] in ("expression", "generic")
+    assert_binding_matches(prog, adapter, particles(2, seed=3), 0, True)
+
+
+def test_generic_without_gradients_uses_doubles():
+    calls = []
+
+    def f(z):
+        calls.append(z.dtype)
+        return z[0] * z[1]
+
+    prog, x = _prog(2)
+    prog.AddCost(f, x)
+    adapter = ProgramAdapter(prog)
+    X = particles(2)
+    e = adapter.evaluate(X, gradients=False)
+    assert e.cost_gradient is None
+    np.testing.assert_allclose(e.cost, X[:, 0] * X[:, 1], atol=TOL)
+    assert calls and all(dt == np.float64 for dt in calls)
+    calls.clear()
+    adapter.evaluate(X, gradients=True)
+    assert calls and all(dt == object for dt in calls)
+
+
+# ---------------------------------------------------------------------------------------
+# Vectorised user evaluators
+# ---------------------------------------------------------------------------------------
+def ring_batch(Z):
+    """c(z) = [z0² + z1², z0 z1]  (n, 2), jacobian (n, 2, 2)."""
+    vals = np.stack([Z[:, 0] ** 2 + Z[:, 1] ** 2, Z[:, 0] * Z[:, 1]], axis=1)
+    J = np.empty((Z.shape[0], 2, 2))
+    J[:, 0, 0], J[:, 0, 1] = 2 * Z[:, 0], 2 * Z[:, 1]
+    J[:, 1, 0], J[:, 1, 1] = Z[:, 1], Z[:, 0]
+    return vals, J
+
+
+def ring_point(z):
+    """Independent per-point version for Drake (works for float and AutoDiffXd)."""
+    return np.array([z[0] * z[0] + z[1] * z[1], z[0] * z[1]])
+
+
+def quartic_batch(Z):
+    return (Z ** 4).sum(axis=1) + Z[:, 0] * Z[:, 2], 4 * Z ** 3 + np.stack(
+        [Z[:, 2], np.zeros(len(Z)), Z[:, 0]], axis=1)
+
+
+@pytest.mark.parametrize("explicit_func", [True, False])
+def test_vectorized_constraint_matches_drake_autodiff(explicit_func):
+    prog, x = _prog(4)
+    calls = []
+
+    def batch(Z):
+        calls.append(Z.shape)
+        return ring_batch(Z)
+
+    b = AddVectorizedConstraint(prog, batch, [-np.inf, -0.5], [1.0, 0.5], x[[3, 1]],
+                                func=ring_point if explicit_func else None,
+                                description="ring")
+    assert b.evaluator().get_description() == "ring"
+    adapter = ProgramAdapter(prog)
+    assert adapter.kernel_kinds == {"PyFunctionConstraint[0] 'ring'": "vectorized"}
+    calls.clear()
+    adapter.evaluate(particles(4))
+    assert calls == [(N, 2)]  # one batched call per evaluation, not one per particle
+    assert_binding_matches(prog, adapter, particles(4), 0, False)
+    # Drake itself (CheckSatisfied calls func with doubles) agrees with the adapter.
+    X = particles(4, seed=5, n=20, scale=0.8)
+    ours = adapter.check_satisfied(X)
+    theirs = [prog.CheckSatisfied(prog.GetAllConstraints(), xi, 1e-6) for xi in X]
+    assert ours.tolist() == theirs and 0 < sum(theirs) < len(theirs)
+
+
+@pytest.mark.parametrize("explicit_func", [True, False])
+def test_vectorized_cost_matches_drake_autodiff(explicit_func):
+    prog, x = _prog(4)
+
+    def point(z):
+        return (z ** 4).sum() + z[0] * z[2]
+
+    AddVectorizedCost(prog, quartic_batch, x[[2, 0, 3]], func=point if explicit_func else None,
+                      description="quartic")
+    adapter = ProgramAdapter(prog)
+    assert list(adapter.kernel_kinds.values()) == ["vectorized"]
+    assert_binding_matches(prog, adapter, particles(4), 0, True)
+    # float path of the auto-built func
+    xs = particles(4)[0]
+    assert prog.EvalBinding(prog.GetAllCosts()[0], xs)[0] == pytest.approx(
+        quartic_batch(xs[[2, 0, 3]][None])[0][0], abs=TOL)
+
+
+def test_vectorized_cost_accepts_2d_shapes():
+    prog, x = _prog(3)
+
+    def batch(Z):
+        v, g = quartic_batch(Z)
+        return v[:, None], g[:, None, :]
+
+    AddVectorizedCost(prog, batch, x)
+    adapter = ProgramAdapter(prog)
+    assert_binding_matches(prog, adapter, particles(3), 0, True)
+
+
+def test_registry_survives_deleting_user_references():
+    prog, x = _prog(4)
+    prog.AddConstraint(x[0] + x[1] <= 1.0)  # an unrelated binding before ours
+    b = AddVectorizedConstraint(prog, ring_batch, [-np.inf, -0.5], [1.0, 0.5], x[[0, 2]])
+    del b
+    gc.collect()
+    bindings = prog.GetAllConstraints()
+    found = [get_vectorized_evaluator(bb.evaluator()) for bb in bindings]
+    assert found.count(ring_batch) == 1 and found.count(None) == 1
+    del bindings
+    gc.collect()
+    adapter = ProgramAdapter(prog)
+    assert sorted(adapter.kernel_kinds.values()) == ["linear", "vectorized"]
+    idx = [k for k in adapter.kernel_kinds].index("PyFunctionConstraint[0] ''")
+    assert_binding_matches(prog, adapter, particles(4), idx, False)
+
+
+def test_attach_to_existing_binding_and_detach():
+    prog, x = _prog(2)
+    b = prog.AddConstraint(ring_point, [-np.inf, -0.5], [1.0, 0.5], x)
+    assert list(ProgramAdapter(prog).kernel_kinds.values()) == ["generic"]
+    attach_vectorized_evaluator(b, ring_batch)
+    adapter = ProgramAdapter(prog)
+    assert list(adapter.kernel_kinds.values()) == ["vectorized"]
+    assert_binding_matches(prog, adapter, particles(2), 0, False)
+    detach_vectorized_evaluator(b)
+    assert get_vectorized_evaluator(b.evaluator()) is None
+    assert list(ProgramAdapter(prog).kernel_kinds.values()) == ["generic"]
+
+
+def test_vectorized_registry_seen_by_cloned_program():
+    prog, x = _prog(2)
+    AddVectorizedConstraint(prog, ring_batch, [-np.inf, -0.5], [1.0, 0.5], x)
+    clone = prog.Clone()
+    assert list(ProgramAdapter(clone).kernel_kinds.values()) == ["vectorized"]
+
+
+def test_bad_batch_func_jacobian_shape_is_named():
+    prog, x = _prog(2)
+
+    def bad(Z):
+        v, J = ring_batch(Z)
+        return v, J[:, 0, :]  # (n, 2) instead of (n, 2, 2)
+
+    AddVectorizedConstraint(prog, bad, [-1.0, -1.0], [1.0, 1.0], x, func=ring_point,
+                            description="badjac")
+    adapter = ProgramAdapter(prog)
+    with pytest.raises(ValueError, match=r"batch_func of PyFunctionConstraint\[0\] 'badjac' "
+                                         r"returned a jacobian of shape \(7, 2\); "
+                                         r"expected \(7, 2, 2\)"):
+        adapter.evaluate(particles(2))
+
+
+def test_bad_batch_func_value_shape_is_named():
+    prog, x = _prog(3)
+    AddVectorizedCost(prog, lambda Z: (Z, Z), x, func=lambda z: z[0], description="badval")
+    adapter = ProgramAdapter(prog)
+    with pytest.raises(ValueError, match=r"batch_func of PyFunctionCost\[0\] 'badval' returned "
+                                         r"values of shape \(7, 3\); expected \(7, 1\) or "
+                                         r"\(7,\)"):
+        adapter.evaluate(particles(3))
+
+
+def test_bad_batch_func_in_auto_built_func_raises_for_drake_too():
+    prog, x = _prog(2)
+    b = AddVectorizedConstraint(prog, lambda Z: (Z[:, :1], Z), [-1.0, -1.0], [1.0, 1.0], x,
+                                description="auto")
+    with pytest.raises(ValueError, match=r"vectorized constraint 'auto' returned values of "
+                                         r"shape \(1, 1\); expected \(1, 2\)"):
+        prog.EvalBinding(b, np.zeros(2))
+
+
+def test_attach_rejects_non_callable():
+    prog, x = _prog(2)
+    b = prog.AddConstraint(ring_point, [-1.0, -1.0], [1.0, 1.0], x)
+    with pytest.raises(TypeError, match="batch_func must be callable"):
+        attach_vectorized_evaluator(b, 3.0)
+
+
+def test_batch_func_cannot_modify_callers_particles():
+    prog, x = _prog(2)
+
+    def vandal(Z):
+        out = ring_batch(Z)
+        Z[:] = 99.0
+        return out
+
+    AddVectorizedConstraint(prog, vandal, [-1.0, -1.0], [1.0, 1.0], x, func=ring_point)
+    adapter = ProgramAdapter(prog)
+    X = particles(2)
+    X0 = X.copy()
+    adapter.evaluate(X)
+    np.testing.assert_array_equal(X, X0)

@@ -1,0 +1,343 @@
+"""ProgramAdapter: reading a whole MathematicalProgram, the h/g/box mapping, validation."""
+import numpy as np
+import pytest
+
+import pydrake.symbolic as sym
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import BoundingBoxConstraint, MathematicalProgram
+
+from drake_svgd.program import ProgramAdapter
+from drake_svgd.stein.problem import BatchedProblem, max_violation
+
+N = 7
+TOL = 1e-10
+
+
+def particles(d, n=N, seed=0, scale=1.0):
+    return np.random.default_rng(seed).uniform(-scale, scale, (n, d))
+
+
+def drake_ad(prog, binding, x):
+    y = prog.EvalBinding(binding, InitializeAutoDiff(x))
+    return ExtractValue(y).reshape(-1), ExtractGradient(y)
+
+
+def expected_rows(prog, x):
+    """h, Jh, g, Jg, cost, dcost at one point from Drake alone, using the documented
+    convention and order (per binding: equalities; upper rows then lower rows)."""
+    d = x.size
+    h, Jh, g, Jg = [], [], [], []
+    for b in prog.GetAllConstraints():
+        ev = b.evaluator()
+        if isinstance(ev, BoundingBoxConstraint):
+            continue
+        c, J = drake_ad(prog, b, x)
+        lb, ub = ev.lower_bound(), ev.upper_bound()
+        for r in range(c.size):
+            if lb[r] == ub[r]:
+                h.append(c[r] - lb[r])
+                Jh.append(J[r])
+        for r in range(c.size):
+            if lb[r] != ub[r] and np.isfinite(ub[r]):
+                g.append(c[r] - ub[r])
+                Jg.append(J[r])
+        for r in range(c.size):
+            if lb[r] != ub[r] and np.isfinite(lb[r]):
+                g.append(lb[r] - c[r])
+                Jg.append(-J[r])
+    cost, dcost = 0.0, np.zeros(d)
+    for b in prog.GetAllCosts():
+        c, J = drake_ad(prog, b, x)
+        cost += c[0]
+        dcost += J[0]
+    return (np.array(h), np.array(Jh).reshape(-1, d), np.array(g), np.array(Jg).reshape(-1, d),
+            cost, dcost)
+
+
+def mixed_program():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(5, "x")
+    prog.AddCost(sym.sin(x[4]) + sym.exp(0.3 * x[1]) * x[0])           # ExpressionCost
+    prog.AddQuadraticCost(np.diag([1.0, 2.0, 3.0]), np.ones(3), x[[3, 0, 2]])
+    prog.AddL2NormCost(np.array([[1.0, 1.0]]), np.array([0.2]), x[[2, 2]])  # repeated var
+    prog.AddLinearCost(x[1] - 2 * x[3] + 1)
+    prog.AddCost(lambda z: z[0] * z[1] ** 2, x[[4, 1]], description="pycost")
+    prog.AddConstraint(x[0] ** 2 + x[1] ** 2 <= 2)                      # QuadraticConstraint
+    prog.AddConstraint(sym.sin(x[3]) * x[2] >= -0.5)                    # ExpressionConstraint
+    prog.AddLinearConstraint(np.array([[1.0, 2.0, 0.0], [0.0, 1.0, 1.0], [1.0, 0.0, 1.0]]),
+                             [0.0, -np.inf, -1.0], [0.0, 1.0, 1.0], x[[4, 2, 4]])
+    prog.AddLinearEqualityConstraint(x[3] + x[1] == 0.25)
+    prog.AddLorentzConeConstraint(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+                                  np.array([3.0, 0.0, 0.0]), x[[2, 0, 1]])
+    prog.AddConstraint(lambda z: np.array([z[0] * z[1] - z[2]]), [-np.inf], [0.5],
+                       x[[3, 4, 0]], description="pycon")
+    prog.AddBoundingBoxConstraint(-2.0, 2.0, x)
+    prog.AddBoundingBoxConstraint([-1.5, -3.0], [3.0, 1.0], x[[0, 1]])
+    return prog, x
+
+
+def test_mixed_program_matches_drake_binding_by_binding():
+    prog, x = mixed_program()
+    adapter = ProgramAdapter(prog)
+    assert isinstance(adapter, BatchedProblem)
+    kinds = adapter.kernel_kinds
+    assert kinds["PyFunctionCost[0] 'pycost'"] == "generic"
+    assert kinds["PyFunctionConstraint[0] 'pycon'"] == "generic"
+    assert kinds["ExpressionCost[0] ''"] == "expression"
+    assert kinds["QuadraticConstraint[0] ''"] == "quadratic"
+    X = particles(5)
+    e = adapter.evaluate(X)
+    assert e.cost.shape == (N,) and e.cost_gradient.shape == (N, 5)
+    assert e.equalities.shape == (N, adapter.num_equalities)
+    assert e.inequality_jacobian.shape == (N, adapter.num_inequalities, 5)
+    for i, xi in enumerate(X):
+        h, Jh, g, Jg, c, dc = expected_rows(prog, xi)
+        np.testing.assert_allclose(e.equalities[i], h, rtol=0, atol=TOL)
+        np.testing.assert_allclose(e.equality_jacobian[i], Jh, rtol=0, atol=TOL)
+        np.testing.assert_allclose(e.inequalities[i], g, rtol=0, atol=TOL)
+        np.testing.assert_allclose(e.inequality_jacobian[i], Jg, rtol=0, atol=TOL)
+        assert e.cost[i] == pytest.approx(c, abs=TOL)
+        np.testing.assert_allclose(e.cost_gradient[i], dc, rtol=0, atol=TOL)
+
+
+def test_mixed_program_without_gradients():
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(5, seed=2)
+    a, b = adapter.evaluate(X), adapter.evaluate(X, gradients=False)
+    assert not b.has_gradients and b.equality_jacobian is None and b.inequality_jacobian is None
+    np.testing.assert_allclose(b.cost, a.cost, atol=TOL)
+    np.testing.assert_allclose(b.equalities, a.equalities, atol=TOL)
+    np.testing.assert_allclose(b.inequalities, a.inequalities, atol=TOL)
+
+
+def test_row_mapping_equality_two_sided_one_sided_and_free():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    A = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, -1.0], [2.0, 0.0]])
+    lb = [0.5, -1.0, -np.inf, 0.0, -np.inf]
+    ub = [0.5, 2.0, 3.0, np.inf, np.inf]
+    prog.AddLinearConstraint(A, lb, ub, x).evaluator().set_description("lin")
+    adapter = ProgramAdapter(prog)
+    assert adapter.num_equalities == 1 and adapter.num_inequalities == 4
+    assert adapter.equality_names == ["LinearConstraint[0] 'lin' row 0"]
+    assert adapter.inequality_names == [
+        "LinearConstraint[0] 'lin' row 1 upper", "LinearConstraint[0] 'lin' row 2 upper",
+        "LinearConstraint[0] 'lin' row 1 lower", "LinearConstraint[0] 'lin' row 3 lower"]
+    X = np.array([[0.1, 0.7], [2.0, -3.0]])
+    e = adapter.evaluate(X)
+    c = X @ A.T
+    np.testing.assert_allclose(e.equalities, c[:, [0]] - 0.5)
+    np.testing.assert_allclose(e.inequalities,
+                               np.stack([c[:, 1] - 2.0, c[:, 2] - 3.0, -1.0 - c[:, 1],
+                                         0.0 - c[:, 3]], axis=1))
+    np.testing.assert_allclose(e.inequality_jacobian[0], np.stack([A[1], A[2], -A[1], -A[3]]))
+    np.testing.assert_allclose(e.equality_jacobian[1], A[[0]])
+
+
+def test_scalar_names_have_no_row_suffix():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    b = prog.AddConstraint(x[0] ** 2 + x[1] ** 2 <= 2)
+    b.evaluator().set_description("disk")
+    prog.AddConstraint(sym.sin(x[0]) == 0.1)
+    adapter = ProgramAdapter(prog)
+    assert adapter.inequality_names == ["QuadraticConstraint[0] 'disk' upper"]
+    assert adapter.equality_names == ["ExpressionConstraint[0] ''"]
+
+
+def test_box_is_intersection_and_keeps_equal_bounds():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(4, "x")
+    prog.AddBoundingBoxConstraint(-1.0, 1.0, x[[0, 1, 2]])
+    prog.AddBoundingBoxConstraint([0.0, -5.0], [2.0, 0.5], x[[0, 1]])
+    prog.AddBoundingBoxConstraint(0.3, 0.3, x[2])
+    adapter = ProgramAdapter(prog)
+    np.testing.assert_array_equal(adapter.lower, [0.0, -1.0, 0.3, -np.inf])
+    np.testing.assert_array_equal(adapter.upper, [1.0, 0.5, 0.3, np.inf])
+    assert adapter.num_equalities == 0 and adapter.num_inequalities == 0
+    X = np.array([[0.5, 0.0, 0.3, 9.0], [1.5, 0.0, 0.3, 0.0]])
+    assert adapter.check_satisfied(X).tolist() == [True, False]
+    e = adapter.evaluate(X)
+    assert max_violation(e, X, adapter.lower, adapter.upper) == pytest.approx([0.0, 0.5])
+
+
+def test_empty_box_raises_naming_variable():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "q")
+    prog.AddBoundingBoxConstraint(0.0, 1.0, x)
+    prog.AddBoundingBoxConstraint(2.0, 3.0, x[1])
+    with pytest.raises(ValueError, match=r"variable q\(1\) \(index 1\) intersect to "
+                                         r"lower=2.0 > upper=1.0"):
+        ProgramAdapter(prog)
+
+
+def test_infeasible_row_bounds_raise():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddConstraint(lambda z: np.array([z[0] * z[1]]), [np.inf], [np.inf], x,
+                       description="atinf")
+    with pytest.raises(ValueError, match=r"PyFunctionConstraint\[0\] 'atinf'.*infeasible"):
+        ProgramAdapter(prog)
+
+
+def test_binary_variable_raises_naming_it():
+    prog = MathematicalProgram()
+    prog.NewContinuousVariables(2, "x")
+    prog.NewBinaryVariables(1, "flag")
+    # (Drake itself refuses INTEGER decision variables, so BINARY is the case to pin.)
+    with pytest.raises(ValueError, match=r"decision variable flag\(0\) \(index 2\) has type "
+                                         r"BINARY; .*continuous variables only"):
+        ProgramAdapter(prog)
+
+
+def _add_psd(prog, x):
+    prog.AddPositiveSemidefiniteConstraint(np.array([[x[0], x[1]], [x[1], x[2]]]))
+    return "PositiveSemidefiniteConstraint"
+
+
+def _add_lmi(prog, x):
+    prog.AddLinearMatrixInequalityConstraint([np.eye(2)] * 4, x)
+    return "LinearMatrixInequalityConstraint"
+
+
+def _add_exp(prog, x):
+    prog.AddExponentialConeConstraint(x[:3])
+    return "ExponentialConeConstraint"
+
+
+def _add_lcp(prog, x):
+    prog.AddLinearComplementarityConstraint(np.eye(3), np.zeros(3), x[:3])
+    return "LinearComplementarityConstraint"
+
+
+@pytest.mark.parametrize("add", [_add_psd, _add_lmi, _add_exp, _add_lcp],
+                         ids=["psd", "lmi", "expcone", "lcp"])
+def test_unsupported_constraint_raises_naming_binding(add):
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    name = add(prog, x)
+    with pytest.raises(NotImplementedError,
+                       match=rf"constraint {name}\[0\] '' \(evaluator {name}\) is not "
+                             rf"supported.*supported: LinearCost"):
+        ProgramAdapter(prog)
+
+
+def test_psd_description_appears_in_message():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    b = prog.AddPositiveSemidefiniteConstraint(np.array([[x[0], x[1]], [x[1], x[2]]]))
+    b.evaluator().set_description("gram")
+    with pytest.raises(NotImplementedError, match=r"PositiveSemidefiniteConstraint\[0\] 'gram'"):
+        ProgramAdapter(prog)
+
+
+def test_nan_from_python_cost_raises_floating_point_error():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddCost(lambda z: z[0] * np.nan if z[1] > 0 else z[0], x, description="nancost")
+    adapter = ProgramAdapter(prog)
+    X = np.array([[1.0, -1.0], [1.0, 1.0]])
+    with pytest.raises(FloatingPointError,
+                       match=r"PyFunctionCost\[0\] 'nancost' \(evaluator PyFunctionCost, "
+                             r"generic path\) returned a non-finite value nan at particle 1"):
+        adapter.evaluate(X)
+    with pytest.raises(FloatingPointError, match="'nancost'"):
+        adapter.evaluate(X, gradients=False)
+
+
+def test_infinite_gradient_raises_naming_variable():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddConstraint(sym.sqrt(x[1]) <= 1.0)
+    adapter = ProgramAdapter(prog)
+    with pytest.raises(FloatingPointError, match=r"ExpressionConstraint\[0\] ''.*non-finite "
+                                                 r"derivative inf w\.r\.t\. x\(1\)"):
+        adapter.evaluate(np.array([[0.3, 0.0]]))
+
+
+def test_check_satisfied_mirrors_drake():
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    # feasible points are rare in the mixed program; use a simpler one plus a few exact ones
+    prog2 = MathematicalProgram()
+    y = prog2.NewContinuousVariables(3, "y")
+    prog2.AddConstraint(y[0] ** 2 + y[1] ** 2 <= 1)
+    prog2.AddConstraint(sym.sin(y[2]) >= -0.2)
+    prog2.AddLinearEqualityConstraint(y[0] - y[1] == 0.0)
+    prog2.AddBoundingBoxConstraint(-0.9, 0.9, y)
+    a2 = ProgramAdapter(prog2)
+    X = particles(3, n=40, seed=4)
+    X[:20, 1] = X[:20, 0]  # on the equality plane
+    X[5, 1] = X[5, 0] + 1e-7  # within tol
+    X[6, 1] = X[6, 0] + 1e-5  # outside tol
+    for ad, p in ((a2, prog2), (adapter, prog)):
+        Xp = X if p is prog2 else particles(5, n=40, seed=4)
+        ours = ad.check_satisfied(Xp, tol=1e-6)
+        theirs = [p.CheckSatisfied(p.GetAllConstraints(), xi, 1e-6) for xi in Xp]
+        assert ours.tolist() == theirs
+    ours = a2.check_satisfied(X)
+    assert 0 < ours.sum() < len(X) and ours[5] == (abs(X[5, 0]) <= 0.9 and ours[5])
+    assert not ours[6]
+
+
+def test_per_binding_violation():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddConstraint(x[0] ** 2 + x[1] ** 2 <= 2).evaluator().set_description("disk")
+    prog.AddLinearEqualityConstraint(x[0] - x[1] == 1.0)
+    prog.AddBoundingBoxConstraint(-1.0, 1.0, x[0])
+    v = ProgramAdapter(prog).per_binding_violation(np.array([2.0, 0.5]))
+    assert v == pytest.approx({"QuadraticConstraint[0] 'disk'": 2.25,
+                               "LinearEqualityConstraint[0] ''": 0.5, "box x(0)": 1.0})
+
+
+def test_attributes_and_initial_guess():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    prog.SetInitialGuess(x[1], 0.25)
+    adapter = ProgramAdapter(prog)
+    assert adapter.num_vars == 3
+    assert [v.get_name() for v in adapter.decision_variables] == ["x(0)", "x(1)", "x(2)"]
+    assert np.isnan(adapter.initial_guess[[0, 2]]).all() and adapter.initial_guess[1] == 0.25
+    e = adapter.evaluate(np.zeros((4, 3)))
+    assert e.cost.tolist() == [0.0] * 4
+    assert e.equalities.shape == (4, 0) and e.inequality_jacobian.shape == (4, 0, 3)
+
+
+def test_bad_X_shape_raises():
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    with pytest.raises(ValueError, match=r"X must have shape \(n, 5\).*received \(5,\)"):
+        adapter.evaluate(np.zeros(5))
+    with pytest.raises(ValueError, match=r"received \(3, 4\)"):
+        adapter.evaluate(np.zeros((3, 4)))
+
+
+def test_callers_X_is_not_modified():
+    prog, _ = mixed_program()
+    X = particles(5)
+    X0 = X.copy()
+    ProgramAdapter(prog).evaluate(X)
+    np.testing.assert_array_equal(X, X0)
+
+
+def test_repeated_variable_in_generic_binding_sums_columns():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddCost(lambda z: z[0] * z[1] + z[2], x[[1, 1, 0]])
+    adapter = ProgramAdapter(prog)
+    X = particles(2)
+    e = adapter.evaluate(X)
+    np.testing.assert_allclose(e.cost, X[:, 1] ** 2 + X[:, 0], atol=TOL)
+    np.testing.assert_allclose(e.cost_gradient, np.stack([np.ones(N), 2 * X[:, 1]], 1),
+                               atol=TOL)
+
+
+def test_adapter_ignores_visualization_callbacks():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddVisualizationCallback(lambda z: None, x)
+    prog.AddQuadraticCost(x[0] ** 2 + x[1] ** 2)
+    adapter = ProgramAdapter(prog)
+    np.testing.assert_allclose(adapter.evaluate(np.ones((1, 2))).cost, [2.0])
