@@ -1,0 +1,156 @@
+"""SvgdOptions: every setting of a run, validated once, readable from pydrake SolverOptions."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Mapping, Optional, Union
+
+__all__ = ["SvgdOptions", "SOLVER_NAME", "METHODS"]
+
+SOLVER_NAME = "SVGD"
+
+#: ``"Q"`` and ``"p"`` are the paper's Algorithms 1 and 2. ``"hybrid"`` runs the p method
+#: (accurate distribution, shared parameters) and then restores exact feasibility of the
+#: few particles left just outside by per-particle Gauss-Newton steps (``stein.restoration``).
+METHODS = ("hybrid", "Q", "p")
+KERNELS = ("rbf", "independent")
+BOX_CHOICES = ("project", "tanh", "sigmoid", "sin", "inequalities")
+
+
+def _frozen(mapping: Optional[Mapping]) -> Mapping:
+    return MappingProxyType(dict(mapping or {}))
+
+
+@dataclass(frozen=True)
+class SvgdOptions:
+    """Options of :meth:`drake_svgd.SvgdSolver.Solve`.
+
+    Parameters
+    ----------
+    num_particles : int
+        Number of particles n (ignored when ``initial_guess`` is an (n, d) array).
+    alpha : float
+        Inverse temperature of the target p(x) ∝ exp(-alpha f(x)) on the feasible set.
+    seed : int or None
+        Seed of the ``numpy.random.Generator`` that draws initial particles.
+    method : {"hybrid", "Q", "p"}
+    formulation : str or object
+        ``"augmented_lagrangian"``, ``"quadratic_penalty"``, ``"log_barrier"``,
+        ``"relaxed_log_barrier"``, or an object with the formulation protocol.
+    formulation_parameters : mapping
+        Keyword arguments of the formulation (e.g. ``initial_penalty``, ``penalty_growth``).
+    kernel : {"rbf", "independent"} or a kernel object (``kernel(X) -> KernelEvaluation``).
+    bandwidth_factor : float
+        Multiplies the median-heuristic bandwidth of the RBF kernel.
+    step_rule : {"line_search", "fixed", "adam"} or a step-rule object.
+    step_parameters : mapping
+        Keyword arguments of the step rule.
+    box : {"project", "tanh", "sigmoid", "sin", "inequalities"} or None
+        Box-bound handling; None picks ``"project"`` for Q and ``"tanh"`` for p and hybrid.
+    include_log_det : bool
+        Include log|det m'(x)| of a box map so the density is right in the unbounded space.
+    pooling : {"min", "max", "mean"}
+        How the p method pools per-particle multiplier updates into shared ones.
+    tolerance : float
+        Max constraint violation (equalities, inequalities, box) for a particle to count as
+        feasible.
+    max_steps, max_outer_iterations, inner_max_steps : int
+        Budgets of gradient steps in total, outer iterations, steps per inner loop.
+    inner_tolerance : float
+        Inner loop stops when a step's RMS displacement is below this times the particles'
+        RMS spread.
+    initial_std : float
+        Standard deviation of the initial Gaussian draw in unbounded coordinates.
+    feasibility_phase : bool
+        For barriers: move infeasible initial particles strictly inside first (otherwise a
+        log barrier with an infeasible start raises).
+    record_particles : bool
+        Keep a copy of the particles in each history entry (for figures).
+    verbose : bool
+        Show a progress bar.
+    """
+
+    num_particles: int = 100
+    alpha: float = 1.0
+    seed: Optional[int] = 0
+    method: str = "hybrid"
+    formulation: Any = "augmented_lagrangian"
+    formulation_parameters: Mapping = field(default_factory=dict)
+    kernel: Any = "rbf"
+    bandwidth_factor: float = 1.0
+    step_rule: Any = "line_search"
+    step_parameters: Mapping = field(default_factory=dict)
+    box: Optional[str] = None
+    include_log_det: bool = True
+    pooling: str = "min"
+    tolerance: float = 1e-6
+    max_steps: int = 5000
+    max_outer_iterations: int = 50
+    inner_max_steps: int = 200
+    inner_tolerance: float = 1e-3
+    initial_std: float = 1.0
+    feasibility_phase: bool = False
+    record_particles: bool = False
+    verbose: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "formulation_parameters", _frozen(self.formulation_parameters))
+        object.__setattr__(self, "step_parameters", _frozen(self.step_parameters))
+        if not (isinstance(self.num_particles, int) and self.num_particles >= 1):
+            raise ValueError(f"`num_particles` must be a positive int, got {self.num_particles!r}")
+        for name in ("alpha", "tolerance", "inner_tolerance", "initial_std", "bandwidth_factor"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
+                raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
+        for name in ("max_steps", "max_outer_iterations", "inner_max_steps"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"`{name}` must be a positive int, got {value!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}")
+        if isinstance(self.kernel, str) and self.kernel not in KERNELS:
+            raise ValueError(f"`kernel` must be one of {KERNELS} or a kernel object, "
+                             f"got {self.kernel!r}")
+        if self.box is not None and self.box not in BOX_CHOICES:
+            raise ValueError(f"`box` must be one of {BOX_CHOICES} or None, got {self.box!r}")
+        if self.method == "Q" and self.box not in (None, "project"):
+            raise ValueError(f"the Q method handles the box by projection; `box`={self.box!r} "
+                             "is for the p method")
+        if self.pooling not in ("min", "max", "mean"):
+            raise ValueError(f"`pooling` must be 'min', 'max' or 'mean', got {self.pooling!r}")
+        if self.seed is not None and not isinstance(self.seed, int):
+            raise ValueError(f"`seed` must be an int or None, got {self.seed!r}")
+
+    @property
+    def resolved_box(self) -> str:
+        if self.box is not None:
+            return self.box
+        return "project" if self.method == "Q" else "tanh"
+
+    def replace(self, **changes) -> "SvgdOptions":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_solver_options(cls, solver_options, solver_id=None) -> "SvgdOptions":
+        """Read the options keyed by ``SvgdSolver.id()`` from a pydrake ``SolverOptions``.
+
+        Only scalar fields can travel this way (SolverOptions holds int, float and str);
+        unknown option names raise rather than being silently ignored.
+        """
+        name = SOLVER_NAME if solver_id is None else solver_id.name()
+        given = dict(solver_options.options.get(name, {}))
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(given) - set(fields))
+        if unknown:
+            raise ValueError(f"unknown SVGD option(s) {unknown} in SolverOptions; known: "
+                             f"{sorted(fields)}")
+        kwargs = {}
+        for key, value in given.items():
+            default = fields[key].default
+            if isinstance(default, bool):
+                value = bool(value)
+            elif isinstance(default, float) and isinstance(value, int):
+                value = float(value)
+            kwargs[key] = value
+        return cls(**kwargs)

@@ -1,0 +1,303 @@
+"""The Q and p drivers: one Stein step shared by both, inner and outer loops.
+
+With U_i = alpha f(y_i) + L_theta(y_i) - log|det m'(x_i)| (y = m(x) the box map; the
+log-determinant is 0 under projection), both methods move particles along
+
+* Q method (paper Alg. 1): phi_i = stein(K, -alpha grad f)_i - grad L_theta_i(x_i);
+  theta is per particle and the box is a projection after each step;
+* p method (paper Alg. 2): phi_i = stein(K, -grad U)_i; theta is shared by all particles
+  (pooled over particles in the outer update) and the box is a map m or inequality rows;
+
+where stein(K, G) = (K G + repulsion) / n. The line search objective is sum_i U_i in both.
+The inner loop runs until the RMS displacement of ``inner_patience`` consecutive steps falls
+below ``inner_tolerance`` times the particles' RMS spread (at least ``inner_min_steps``,
+at most ``inner_max_steps``; a step that no step size passes ends it unconverged); then
+theta is updated. The run succeeds when, at the end of an inner loop, every particle is feasible
+to ``tolerance`` and that inner loop converged.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, List, NamedTuple, Optional
+
+import numpy as np
+
+from .box import Projection, make_box_handler
+from .kernels import Kernel, stein_direction
+from .problem import BatchedProblem, Evaluation, max_violation
+
+__all__ = ["METHODS", "SteinSettings", "DriverOutput", "run_driver", "InequalityBox"]
+
+METHODS = ("Q", "p")
+
+
+@dataclass(frozen=True)
+class SteinSettings:
+    """Plain settings of a driver run (validated by ``SvgdOptions``)."""
+
+    method: str = "Q"
+    alpha: float = 1.0
+    tolerance: float = 1e-6
+    max_steps: int = 5000
+    max_outer_iterations: int = 50
+    inner_max_steps: int = 200
+    inner_min_steps: int = 10
+    inner_patience: int = 3
+    collapsed_step_ratio: float = 1e-2
+    inner_tolerance: float = 1e-3
+    pooling: str = "min"
+    box: str = "project"
+    include_log_det: bool = True
+    record_particles: bool = False
+
+
+class StepRecord(NamedTuple):
+    """What one Stein step reports (info, never needed by the next step)."""
+
+    step_size: float
+    num_trials: int
+    accepted: bool
+    displacement: float
+
+
+@dataclass
+class DriverOutput:
+    particles: np.ndarray            # (n, d) in the problem space
+    evaluation: Evaluation           # at those particles, with gradients
+    violation: np.ndarray            # (n,)
+    params: Any                      # formulation parameters at the end
+    history: List[dict]
+    num_steps: int
+    num_outer_iterations: int
+    inner_converged: bool
+    num_evaluations: int
+    wall_time: float
+
+
+class InequalityBox:
+    """Wrap a problem so its finite box sides become inequality rows and the box is free.
+
+    Used by the p method with ``box="inequalities"``: the formulation then treats bounds like
+    any other inequality.
+    """
+
+    def __init__(self, problem: BatchedProblem):
+        self.inner = problem
+        d = problem.num_vars
+        self.num_vars = d
+        self.num_equalities = problem.num_equalities
+        lo, up = np.asarray(problem.lower, float), np.asarray(problem.upper, float)
+        self._lo_idx = np.flatnonzero(np.isfinite(lo))
+        self._up_idx = np.flatnonzero(np.isfinite(up))
+        self._lo, self._up = lo[self._lo_idx], up[self._up_idx]
+        self.num_inequalities = (problem.num_inequalities + self._lo_idx.size
+                                 + self._up_idx.size)
+        self.lower = np.full(d, -np.inf)
+        self.upper = np.full(d, np.inf)
+        rows = np.zeros((self._lo_idx.size + self._up_idx.size, d))
+        rows[np.arange(self._lo_idx.size), self._lo_idx] = -1.0
+        rows[self._lo_idx.size + np.arange(self._up_idx.size), self._up_idx] = 1.0
+        self._box_jacobian = rows
+
+    def evaluate(self, X: np.ndarray, gradients: bool = True) -> Evaluation:
+        E = self.inner.evaluate(X, gradients)
+        g_box = np.concatenate([self._lo - X[:, self._lo_idx], X[:, self._up_idx] - self._up],
+                               axis=1)
+        g = np.concatenate([E.inequalities, g_box], axis=1)
+        Jg = None
+        if gradients:
+            Jg = np.concatenate([E.inequality_jacobian, np.broadcast_to(
+                self._box_jacobian, (X.shape[0],) + self._box_jacobian.shape)], axis=1)
+        return Evaluation(E.cost, E.equalities, g, E.cost_gradient, E.equality_jacobian, Jg)
+
+
+class _ParticleSpace:
+    """Evaluates the problem at particles x through the box handler y = m(x)."""
+
+    def __init__(self, problem: BatchedProblem, box):
+        self.problem = problem
+        self.box = box
+        self.num_evaluations = 0
+
+    def evaluate(self, X: np.ndarray, gradients: bool):
+        Y = self.box.to_problem(X)
+        E = self.problem.evaluate(Y, gradients)
+        self.num_evaluations += 1
+        if gradients:
+            for name, value in (("cost gradient", E.cost_gradient),
+                                ("equality Jacobian", E.equality_jacobian),
+                                ("inequality Jacobian", E.inequality_jacobian)):
+                if not np.all(np.isfinite(value)):
+                    bad = np.unique(np.argwhere(~np.isfinite(value))[:, 0])[:5]
+                    raise FloatingPointError(
+                        f"non-finite {name} at particles {bad.tolist()}: the problem's "
+                        "gradients must be finite at every particle")
+        if not np.all(np.isfinite(E.cost)):
+            bad = np.flatnonzero(~np.isfinite(E.cost))[:5]
+            raise FloatingPointError(f"non-finite cost at particles {bad.tolist()}")
+        return Y, E
+
+
+def _particle_gradients(E: Evaluation, dy_dx: np.ndarray):
+    """Chain rule through the diagonal box map: d/dx = d/dy * m'(x)."""
+    return (E.cost_gradient * dy_dx, E.equality_jacobian * dy_dx[:, None, :],
+            E.inequality_jacobian * dy_dx[:, None, :])
+
+
+def _spread(X: np.ndarray) -> float:
+    s = float(np.sqrt(np.mean(np.sum((X - X.mean(axis=0)) ** 2, axis=1))))
+    return s if s > 0 else 1.0
+
+
+def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettings,
+               formulation, kernel: Kernel, step_rule,
+               progress: Optional[Callable[[dict], None]] = None,
+               params=None) -> DriverOutput:
+    """Run the Q or p method from initial particles ``X0`` (problem space, inside the box).
+
+    ``params`` continues from given formulation parameters instead of ``formulation.init``.
+    """
+    if settings.method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {settings.method!r}")
+    start = time.perf_counter()
+    is_q = settings.method == "Q"
+    n, d = X0.shape
+    if settings.box == "inequalities":
+        problem = InequalityBox(problem)
+        box = Projection(problem.lower, problem.upper)
+    else:
+        box = make_box_handler(settings.box, problem.lower, problem.upper,
+                               settings.include_log_det)
+    space = _ParticleSpace(problem, box)
+    m_h, m_g = problem.num_equalities, problem.num_inequalities
+    if params is None:
+        params = formulation.init(n if is_q else 1, m_h, m_g)
+
+    alpha = settings.alpha
+    X = box.project(box.to_particles(np.asarray(X0, float)))
+    Y, E = space.evaluate(X, gradients=True)
+
+    def potential(E_, X_, params_):
+        """Per-particle objective U_i and the formulation's residual derivatives."""
+        L, dL_dh, dL_dg = formulation.evaluate(params_, E_.equalities, E_.inequalities)
+        log_det, _ = box.log_det(X_)
+        return alpha * E_.cost + L - log_det, dL_dh, dL_dg
+
+    def objective(X_trial):
+        Y_t, E_t = space.evaluate(X_trial, gradients=False)
+        U_t, _, _ = potential(E_t, X_trial, params)
+        return U_t, (Y_t, E_t)
+
+    step_state = step_rule.init(X)
+    largest_step = 0.0
+    history: List[dict] = []
+    num_steps = 0
+    outer = 0
+    inner_converged = False
+    last_record = StepRecord(float("nan"), 0, False, float("nan"))
+    if settings.record_particles:
+        history.append(_history_entry(0, 0, 0, Y, E, box, params, formulation, last_record,
+                                      start, True, settings))
+    while True:
+        inner_steps = 0
+        quiet_steps = 0
+        inner_converged = False
+        while inner_steps < settings.inner_max_steps and num_steps < settings.max_steps:
+            U, dL_dh, dL_dg = potential(E, X, params)
+            dy_dx = box.derivative(X)
+            df, Jh, Jg = _particle_gradients(E, dy_dx)
+            grad_L = (np.einsum("nm,nmd->nd", dL_dh, Jh) + np.einsum("nm,nmd->nd", dL_dg, Jg))
+            _, grad_log_det = box.log_det(X)
+            grad_U = alpha * df + grad_L - grad_log_det
+            if not np.all(np.isfinite(grad_U)):
+                bad = np.unique(np.argwhere(~np.isfinite(grad_U))[:, 0])[:5]
+                raise FloatingPointError(
+                    f"non-finite gradient of the {formulation.name} objective at particles "
+                    f"{bad.tolist()} (a barrier evaluated outside its domain?)")
+            k_eval = kernel(X)
+            if is_q:
+                phi = stein_direction(k_eval, -alpha * df) - grad_L
+            else:
+                phi = stein_direction(k_eval, -grad_U)
+            slope = float(np.sum(grad_U * phi))
+            phi_norm_sq = float(np.sum(phi * phi))
+            X_new, payload, step_state, info = step_rule.step(
+                step_state, X, phi, objective, U, slope, phi_norm_sq, box.project)
+            num_steps += 1
+            inner_steps += 1
+            displacement = float(np.sqrt(np.mean(np.sum((X_new - X) ** 2, axis=1))))
+            last_record = StepRecord(info.step_size, info.num_trials, info.accepted,
+                                     displacement)
+            if info.accepted:
+                X = X_new
+                # The accepted trial's values are known; only the gradients are new.
+                Y, E = space.evaluate(X, gradients=True)
+            if progress is not None and num_steps % 10 == 0:
+                progress({"steps": num_steps, "step_size": info.step_size,
+                          "feasible": float(np.mean(max_violation(E, Y, problem.lower,
+                                                                  problem.upper)
+                                                    <= settings.tolerance))})
+            if info.accepted:
+                largest_step = max(largest_step, info.step_size)
+            # A small displacement means convergence only if the step size has not collapsed
+            # (a stiff particle can force a tiny shared step while the others still move).
+            if (info.accepted and displacement <= settings.inner_tolerance * _spread(X)
+                    and info.step_size >= settings.collapsed_step_ratio * largest_step):
+                quiet_steps += 1
+            else:
+                quiet_steps = 0
+            if (inner_steps >= settings.inner_min_steps
+                    and quiet_steps >= settings.inner_patience):
+                inner_converged = True
+                break
+            if not info.accepted:
+                # No step size passes the test: end this inner loop, not converged.
+                break
+        outer += 1
+        violation = max_violation(E, Y, problem.lower, problem.upper)
+        all_feasible = bool(np.all(violation <= settings.tolerance))
+        history.append(_history_entry(outer, num_steps, inner_steps, Y, E, box, params,
+                                      formulation, last_record, start, inner_converged,
+                                      settings, violation))
+        if (all_feasible and inner_converged) or num_steps >= settings.max_steps \
+                or outer >= settings.max_outer_iterations:
+            break
+        params = formulation.update(params, E.equalities, E.inequalities, settings.pooling)
+        # Barrier parameters changed: the step state's memory is still a fine first guess.
+    if isinstance(problem, InequalityBox):
+        E = _strip_box_rows(E, problem)
+        problem = problem.inner
+    violation = max_violation(E, Y, problem.lower, problem.upper)
+    return DriverOutput(particles=Y, evaluation=E, violation=violation, params=params,
+                        history=history, num_steps=num_steps, num_outer_iterations=outer,
+                        inner_converged=inner_converged, num_evaluations=space.num_evaluations,
+                        wall_time=time.perf_counter() - start)
+
+
+def _strip_box_rows(E: Evaluation, wrapped: InequalityBox) -> Evaluation:
+    m = wrapped.inner.num_inequalities
+    return Evaluation(E.cost, E.equalities, E.inequalities[:, :m], E.cost_gradient,
+                      E.equality_jacobian,
+                      None if E.inequality_jacobian is None else E.inequality_jacobian[:, :m])
+
+
+def _history_entry(outer, steps, inner_steps, Y, E, box, params, formulation, record, start,
+                   inner_converged, settings, violation=None):
+    if violation is None:
+        violation = max_violation(E, Y, box.lower, box.upper)
+    entry = {
+        "outer_iteration": outer,
+        "gradient_steps": steps,
+        "inner_steps": inner_steps,
+        "inner_converged": bool(inner_converged),
+        "feasible_fraction": float(np.mean(violation <= settings.tolerance)),
+        "max_violation": float(np.max(violation, initial=0.0)),
+        "mean_cost": float(np.mean(E.cost)),
+        "step_size": float(record.step_size),
+        "wall_time": time.perf_counter() - start,
+        "parameters": formulation.summary(params),
+    }
+    if settings.record_particles:
+        entry["particles"] = np.array(Y, copy=True)
+    return entry

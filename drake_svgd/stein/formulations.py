@@ -1,0 +1,298 @@
+"""Soft-constraint formulations L_theta(h, g) and their parameter updates.
+
+Each formulation is a small pure object with
+
+* ``init(num_sets, m_h, m_g) -> params``: a NamedTuple of arrays whose leading axis is the
+  number of parameter sets: n for the Q method (one set per particle), 1 for the p method
+  (one set shared by all particles);
+* ``evaluate(params, h, g) -> (L, dL_dh, dL_dg)``: the penalty per particle (n,) and its
+  derivatives with respect to the residuals (n, m_h), (n, m_g), elementwise, so the driver
+  applies the chain rule with the Jacobians once;
+* ``update(params, h, g, pooling) -> params``: the outer-loop update; with one shared set the
+  per-particle candidate values are pooled over particles (``"min"``: the candidate of the
+  particle least in violation, as the paper; ``"max"``, ``"mean"``);
+* ``summary(params) -> dict``: a few numbers for the history.
+
+Residual convention: ``h == 0`` and ``g <= 0`` are satisfied (see ``stein.problem``).
+
+Note on pooling, measured and kept visible: with ``"min"`` pooling a shared inequality
+multiplier becomes ``max(min_i(gamma + 2 d g_i), 0)``, which is 0 as soon as any particle
+satisfies that row, so the p method's augmented Lagrangian then equals the quadratic penalty
+on that row. ``tests/test_formulations.py`` pins this.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+__all__ = [
+    "Formulation",
+    "AugmentedLagrangian",
+    "QuadraticPenalty",
+    "LogBarrier",
+    "RelaxedLogBarrier",
+    "FORMULATIONS",
+    "make_formulation",
+    "POOLINGS",
+]
+
+POOLINGS = ("min", "max", "mean")
+
+
+class Formulation(Protocol):
+    name: str
+
+    def init(self, num_sets: int, m_h: int, m_g: int): ...
+
+    def evaluate(self, params, h: np.ndarray, g: np.ndarray): ...
+
+    def update(self, params, h: np.ndarray, g: np.ndarray, pooling: str = "min"): ...
+
+    def summary(self, params) -> dict: ...
+
+
+def _pool(candidates: np.ndarray, violation: np.ndarray, num_sets: int, pooling: str):
+    """Reduce per-particle candidates (n, m) to ``num_sets`` rows.
+
+    With one set per particle nothing is pooled. Otherwise, per row, take the candidate of
+    the particle with the smallest (``min``) or largest (``max``) violation, or the mean.
+    """
+    if num_sets == candidates.shape[0] and num_sets != 1:
+        return candidates
+    if candidates.shape[1] == 0:
+        return candidates[:1]
+    if pooling == "mean":
+        return candidates.mean(axis=0, keepdims=True)
+    if pooling == "min":
+        idx = np.argmin(violation, axis=0)
+    elif pooling == "max":
+        idx = np.argmax(violation, axis=0)
+    else:
+        raise ValueError(f"`pooling` must be one of {POOLINGS}, got {pooling!r}")
+    return candidates[idx, np.arange(candidates.shape[1])][None, :]
+
+
+def _grow(value: np.ndarray, factor: float, cap: float) -> np.ndarray:
+    return np.minimum(value * factor, cap)
+
+
+def _check_positive(**kwargs):
+    for name, value in kwargs.items():
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"`{name}` must be positive and finite, got {value}")
+
+
+class AugmentedLagrangianParams(NamedTuple):
+    lam: np.ndarray     # (P, m_h) equality multipliers
+    gamma: np.ndarray   # (P, m_g) inequality multipliers, >= 0
+    c: np.ndarray       # (P, 1) equality penalty
+    d: np.ndarray       # (P, 1) inequality penalty
+
+
+class AugmentedLagrangian:
+    """Toussaint's augmented Lagrangian (paper Eq. augla).
+
+    L = lam.h + gamma.g + c sum h^2 + d sum [g > 0 or gamma > 0] g^2.
+    Outer update: lam += 2 c h, gamma = max(gamma + 2 d g, 0), then c, d *= growth (capped).
+    """
+
+    name = "augmented_lagrangian"
+
+    def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
+                 max_penalty: float = 1e6):
+        _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
+                        max_penalty=max_penalty)
+        self.initial_penalty = initial_penalty
+        self.penalty_growth = penalty_growth
+        self.max_penalty = max_penalty
+
+    def init(self, num_sets: int, m_h: int, m_g: int) -> AugmentedLagrangianParams:
+        return AugmentedLagrangianParams(
+            lam=np.zeros((num_sets, m_h)), gamma=np.zeros((num_sets, m_g)),
+            c=np.full((num_sets, 1), self.initial_penalty),
+            d=np.full((num_sets, 1), self.initial_penalty))
+
+    def evaluate(self, params: AugmentedLagrangianParams, h: np.ndarray, g: np.ndarray):
+        active = (g > 0) | (params.gamma > 0)
+        ga = np.where(active, g, 0.0)
+        L = (np.sum(params.lam * h, axis=1) + params.c[:, 0] * np.sum(h * h, axis=1)
+             + np.sum(params.gamma * g, axis=1) + params.d[:, 0] * np.sum(ga * ga, axis=1))
+        return L, params.lam + 2.0 * params.c * h, params.gamma + 2.0 * params.d * ga
+
+    def update(self, params: AugmentedLagrangianParams, h: np.ndarray, g: np.ndarray,
+               pooling: str = "min") -> AugmentedLagrangianParams:
+        P = params.c.shape[0]
+        lam = _pool(params.lam + 2.0 * params.c * h, np.abs(h), P, pooling)
+        gamma = np.maximum(_pool(params.gamma + 2.0 * params.d * g, g, P, pooling), 0.0)
+        return AugmentedLagrangianParams(
+            lam=lam, gamma=gamma, c=_grow(params.c, self.penalty_growth, self.max_penalty),
+            d=_grow(params.d, self.penalty_growth, self.max_penalty))
+
+    def summary(self, params: AugmentedLagrangianParams) -> dict:
+        return {"penalty": float(np.max(params.c)),
+                "max_abs_lambda": float(np.max(np.abs(params.lam), initial=0.0)),
+                "max_gamma": float(np.max(params.gamma, initial=0.0))}
+
+
+class PenaltyParams(NamedTuple):
+    c: np.ndarray  # (P, 1) equality penalty
+    d: np.ndarray  # (P, 1) inequality penalty
+
+
+class QuadraticPenalty:
+    """L = c sum h^2 + d sum max(g, 0)^2; c, d *= growth each outer iteration."""
+
+    name = "quadratic_penalty"
+
+    def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
+                 max_penalty: float = 1e8):
+        _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
+                        max_penalty=max_penalty)
+        self.initial_penalty = initial_penalty
+        self.penalty_growth = penalty_growth
+        self.max_penalty = max_penalty
+
+    def init(self, num_sets: int, m_h: int, m_g: int) -> PenaltyParams:
+        return PenaltyParams(c=np.full((num_sets, 1), self.initial_penalty),
+                             d=np.full((num_sets, 1), self.initial_penalty))
+
+    def evaluate(self, params: PenaltyParams, h: np.ndarray, g: np.ndarray):
+        gp = np.maximum(g, 0.0)
+        L = params.c[:, 0] * np.sum(h * h, axis=1) + params.d[:, 0] * np.sum(gp * gp, axis=1)
+        return L, 2.0 * params.c * h, 2.0 * params.d * gp
+
+    def update(self, params: PenaltyParams, h, g, pooling: str = "min") -> PenaltyParams:
+        return PenaltyParams(c=_grow(params.c, self.penalty_growth, self.max_penalty),
+                             d=_grow(params.d, self.penalty_growth, self.max_penalty))
+
+    def summary(self, params: PenaltyParams) -> dict:
+        return {"penalty": float(np.max(params.c))}
+
+
+class BarrierParams(NamedTuple):
+    mu: np.ndarray     # (P, 1) barrier weight
+    delta: np.ndarray  # (P, 1) relaxation width (unused by the plain log barrier)
+    c: np.ndarray      # (P, 1) quadratic penalty on equalities
+
+
+class LogBarrier:
+    """L = -mu sum log(-g) + c sum h^2; mu *= barrier_decay, c *= penalty_growth.
+
+    A barrier has no value outside the interior: ``evaluate`` returns ``inf`` there (a line
+    search then rejects the step). It needs a strictly feasible start: the driver raises, or
+    runs the feasibility phase when asked. Equalities cannot be barriers; they get a
+    quadratic penalty.
+    """
+
+    name = "log_barrier"
+    needs_interior_start = True
+
+    def __init__(self, initial_barrier: float = 1.0, barrier_decay: float = 0.3,
+                 min_barrier: float = 1e-6, initial_penalty: float = 1.0,
+                 penalty_growth: float = 4.0, max_penalty: float = 1e8):
+        _check_positive(initial_barrier=initial_barrier, barrier_decay=barrier_decay,
+                        min_barrier=min_barrier, initial_penalty=initial_penalty,
+                        penalty_growth=penalty_growth, max_penalty=max_penalty)
+        self.initial_barrier = initial_barrier
+        self.barrier_decay = barrier_decay
+        self.min_barrier = min_barrier
+        self.initial_penalty = initial_penalty
+        self.penalty_growth = penalty_growth
+        self.max_penalty = max_penalty
+
+    def init(self, num_sets: int, m_h: int, m_g: int) -> BarrierParams:
+        return BarrierParams(mu=np.full((num_sets, 1), self.initial_barrier),
+                             delta=np.zeros((num_sets, 1)),
+                             c=np.full((num_sets, 1), self.initial_penalty))
+
+    def _barrier(self, params, g):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inside = g < 0
+            value = np.where(inside, -np.log(np.where(inside, -g, 1.0)), np.inf)
+            slope = np.where(inside, -1.0 / np.where(inside, g, -1.0), np.inf)
+        return value, slope
+
+    def evaluate(self, params: BarrierParams, h: np.ndarray, g: np.ndarray):
+        value, slope = self._barrier(params, g)
+        L = params.mu[:, 0] * np.sum(value, axis=1) + params.c[:, 0] * np.sum(h * h, axis=1)
+        return L, 2.0 * params.c * h, params.mu * slope
+
+    def update(self, params: BarrierParams, h, g, pooling: str = "min") -> BarrierParams:
+        return params._replace(
+            mu=np.maximum(params.mu * self.barrier_decay, self.min_barrier),
+            c=_grow(params.c, self.penalty_growth, self.max_penalty))
+
+    def summary(self, params: BarrierParams) -> dict:
+        return {"barrier": float(np.max(params.mu)), "penalty": float(np.max(params.c))}
+
+
+class RelaxedLogBarrier(LogBarrier):
+    """Log barrier for g <= -delta, a quadratic extension beyond (Hauser & Saccon).
+
+    D(g) = -log(-g) for g <= -delta, else 1/2 (((g + 2 delta)/delta)^2 - 1) - log(delta);
+    value and slope are continuous at g = -delta, so an infeasible start is allowed.
+    Outer update: mu *= barrier_decay, delta *= delta_decay.
+    """
+
+    name = "relaxed_log_barrier"
+    needs_interior_start = False
+
+    def __init__(self, initial_barrier: float = 1.0, barrier_decay: float = 0.3,
+                 min_barrier: float = 1e-6, initial_delta: float = 0.1,
+                 delta_decay: float = 0.5, min_delta: float = 1e-8,
+                 initial_penalty: float = 1.0, penalty_growth: float = 4.0,
+                 max_penalty: float = 1e8):
+        super().__init__(initial_barrier, barrier_decay, min_barrier, initial_penalty,
+                         penalty_growth, max_penalty)
+        _check_positive(initial_delta=initial_delta, delta_decay=delta_decay,
+                        min_delta=min_delta)
+        self.initial_delta = initial_delta
+        self.delta_decay = delta_decay
+        self.min_delta = min_delta
+
+    def init(self, num_sets: int, m_h: int, m_g: int) -> BarrierParams:
+        return super().init(num_sets, m_h, m_g)._replace(
+            delta=np.full((num_sets, 1), self.initial_delta))
+
+    def _barrier(self, params, g):
+        delta = params.delta
+        far = g <= -delta
+        safe = np.where(far, g, -1.0)
+        t = (g + 2.0 * delta) / delta
+        value = np.where(far, -np.log(-safe), 0.5 * (t * t - 1.0) - np.log(delta))
+        slope = np.where(far, -1.0 / safe, t / delta)
+        return value, slope
+
+    def update(self, params: BarrierParams, h, g, pooling: str = "min") -> BarrierParams:
+        return super().update(params, h, g, pooling)._replace(
+            delta=np.maximum(params.delta * self.delta_decay, self.min_delta))
+
+    def summary(self, params: BarrierParams) -> dict:
+        return {**super().summary(params), "delta": float(np.max(params.delta))}
+
+
+FORMULATIONS = {
+    "augmented_lagrangian": AugmentedLagrangian,
+    "log_barrier": LogBarrier,
+    "relaxed_log_barrier": RelaxedLogBarrier,
+    "quadratic_penalty": QuadraticPenalty,
+}
+
+
+def make_formulation(name_or_object, **parameters) -> Formulation:
+    """A formulation from its name (see ``FORMULATIONS``) or a ready object."""
+    if not isinstance(name_or_object, str):
+        if parameters:
+            raise ValueError("`formulation_parameters` given with a formulation object; "
+                             "configure the object instead")
+        return name_or_object
+    try:
+        cls = FORMULATIONS[name_or_object]
+    except KeyError:
+        raise ValueError(f"unknown `formulation` {name_or_object!r}; expected one of "
+                         f"{tuple(FORMULATIONS)}") from None
+    try:
+        return cls(**parameters)
+    except TypeError as err:
+        raise ValueError(f"bad `formulation_parameters` for {name_or_object!r}: {err}") from None

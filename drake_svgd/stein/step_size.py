@@ -1,0 +1,177 @@
+"""Step rules: how far all particles move along the Stein direction in one step.
+
+A step rule is a pure object: ``init(X) -> state`` and
+``step(state, X, phi, objective, slope, phi_norm_sq) -> (X_new, trial, state, info)`` where
+
+* ``phi`` (n, d) is the update direction (Stein direction plus, in the Q method, -grad L);
+* ``objective(X_trial) -> (per_particle (n,), payload)`` evaluates the line-search objective
+  sum_j [-log p(z_j) + L(z_j)] per particle at projected trial particles and returns whatever
+  the driver wants to keep (values at the accepted point are reused, never recomputed);
+* ``slope`` = sum_j grad Phi_j . phi_j, the directional derivative of the objective at 0;
+* ``phi_norm_sq`` = sum_j |phi_j|^2.
+
+Acceptance rule of the backtracking line search (measured choice, see README): the
+objective Phi leaves out the repulsive term, so phi is often not a descent direction of Phi
+(``slope > 0`` once particles have spread), and an Armijo test then rejects every step
+until the step is vanishingly small. We accept a step when
+
+    Phi(eps) - Phi(0) - eps * slope <= 1/2 * eps * |phi|^2,
+
+i.e. when the observed curvature along phi is at most 1/eps (the descent lemma for an
+L-smooth objective with eps <= 1/L). For plain gradient descent (phi = -grad Phi) this is
+exactly Armijo with c = 1/2; for a Stein direction it bounds the step by the stiffness of
+the target, not by the sign of the repulsion, so it never stalls at tiny steps.
+``acceptance="armijo"`` keeps the plain sufficient-decrease test for comparison.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Tuple
+
+import numpy as np
+
+__all__ = ["BacktrackingLineSearch", "FixedStep", "Adam", "STEP_RULES", "make_step_rule",
+           "StepInfo"]
+
+
+class StepInfo(NamedTuple):
+    step_size: float
+    num_trials: int
+    accepted: bool
+    objective_change: float
+
+
+class LineSearchState(NamedTuple):
+    step_size: float
+
+
+class BacktrackingLineSearch:
+    """One shared step size for all particles, found by backtracking.
+
+    Each step starts from the last accepted size times ``growth`` (so the size can recover),
+    halves it (``shrink``) until the acceptance test passes, and gives up after
+    ``max_trials`` (the particles then stay put and the step counts as rejected).
+    """
+
+    name = "line_search"
+
+    def __init__(self, initial_step: float = 0.1, growth: float = 2.0, shrink: float = 0.5,
+                 max_trials: int = 40, min_step: float = 1e-14, max_step: float = 1e6,
+                 acceptance: str = "curvature", armijo_c: float = 1e-4):
+        if acceptance not in ("curvature", "armijo"):
+            raise ValueError(f"`acceptance` must be 'curvature' or 'armijo', got {acceptance!r}")
+        if not (0 < shrink < 1 and growth >= 1 and initial_step > 0 and max_trials >= 1):
+            raise ValueError("line search needs 0 < shrink < 1, growth >= 1, initial_step > 0, "
+                             f"max_trials >= 1; got shrink={shrink}, growth={growth}, "
+                             f"initial_step={initial_step}, max_trials={max_trials}")
+        self.initial_step = initial_step
+        self.growth = growth
+        self.shrink = shrink
+        self.max_trials = max_trials
+        self.min_step = min_step
+        self.max_step = max_step
+        self.acceptance = acceptance
+        self.armijo_c = armijo_c
+
+    def init(self, X: np.ndarray) -> LineSearchState:
+        return LineSearchState(self.initial_step / self.growth)
+
+    def _accept(self, change: float, eps: float, slope: float, phi_norm_sq: float) -> bool:
+        if not np.isfinite(change):
+            return False
+        if self.acceptance == "armijo":
+            return change <= self.armijo_c * eps * slope
+        return change - eps * slope <= 0.5 * eps * phi_norm_sq
+
+    def step(self, state: LineSearchState, X: np.ndarray, phi: np.ndarray,
+             objective: Callable[[np.ndarray], Tuple[np.ndarray, Any]], base: np.ndarray,
+             slope: float, phi_norm_sq: float, project: Callable[[np.ndarray], np.ndarray]):
+        eps = min(state.step_size * self.growth, self.max_step)
+        for trial in range(1, self.max_trials + 1):
+            X_trial = project(X + eps * phi)
+            values, payload = objective(X_trial)
+            # Per-particle differences first: summing before subtracting loses the small
+            # changes of a converged run in the rounding of a large total.
+            with np.errstate(invalid="ignore"):
+                change = float(np.sum(values - base))
+            if self._accept(change, eps, slope, phi_norm_sq):
+                return X_trial, payload, LineSearchState(eps), StepInfo(eps, trial, True, change)
+            eps *= self.shrink
+            if eps < self.min_step:
+                break
+        return X, None, LineSearchState(max(eps, self.min_step)), StepInfo(0.0, trial, False, 0.0)
+
+
+class FixedState(NamedTuple):
+    step_size: float
+
+
+class FixedStep:
+    """x <- x + eps phi with a constant eps (no objective evaluations for the step)."""
+
+    name = "fixed"
+
+    def __init__(self, step_size: float = 1e-2):
+        if not step_size > 0:
+            raise ValueError(f"`step_size` must be positive, got {step_size}")
+        self.step_size = step_size
+
+    def init(self, X: np.ndarray) -> FixedState:
+        return FixedState(self.step_size)
+
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+        X_new = project(X + state.step_size * phi)
+        return X_new, None, state, StepInfo(state.step_size, 0, True, float("nan"))
+
+
+class AdamState(NamedTuple):
+    step_size: float
+    m: np.ndarray
+    v: np.ndarray
+    t: int
+
+
+class Adam:
+    """Adam on the ascent direction phi, per particle and coordinate (Heiden et al. use it).
+
+    Suits stochastic objectives (e.g. ICP with a fresh point subset per step) where a line
+    search on a noisy objective is meaningless.
+    """
+
+    name = "adam"
+
+    def __init__(self, step_size: float = 1e-2, beta1: float = 0.9, beta2: float = 0.999,
+                 eps: float = 1e-8):
+        if not step_size > 0:
+            raise ValueError(f"`step_size` must be positive, got {step_size}")
+        self.step_size, self.beta1, self.beta2, self.eps = step_size, beta1, beta2, eps
+
+    def init(self, X: np.ndarray) -> AdamState:
+        return AdamState(self.step_size, np.zeros_like(X), np.zeros_like(X), 0)
+
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+        t = state.t + 1
+        m = self.beta1 * state.m + (1 - self.beta1) * phi
+        v = self.beta2 * state.v + (1 - self.beta2) * phi * phi
+        m_hat = m / (1 - self.beta1 ** t)
+        v_hat = v / (1 - self.beta2 ** t)
+        X_new = project(X + state.step_size * m_hat / (np.sqrt(v_hat) + self.eps))
+        return (X_new, None, AdamState(state.step_size, m, v, t),
+                StepInfo(state.step_size, 0, True, float("nan")))
+
+
+STEP_RULES = {"line_search": BacktrackingLineSearch, "fixed": FixedStep, "adam": Adam}
+
+
+def make_step_rule(name_or_object, **parameters):
+    """A step rule from its name (see ``STEP_RULES``) or a ready object."""
+    if not isinstance(name_or_object, str):
+        return name_or_object
+    try:
+        cls = STEP_RULES[name_or_object]
+    except KeyError:
+        raise ValueError(f"unknown `step_rule` {name_or_object!r}; expected one of "
+                         f"{tuple(STEP_RULES)}") from None
+    try:
+        return cls(**parameters)
+    except TypeError as err:
+        raise ValueError(f"bad `step_parameters` for {name_or_object!r}: {err}") from None
