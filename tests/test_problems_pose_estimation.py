@@ -1,0 +1,328 @@
+"""Tests for drake_svgd.problems.pose_estimation: real Drake rendering, real open3d, real prog."""
+import numpy as np
+import pytest
+
+from drake_svgd.problems.pose_estimation import (
+    CAN_HEIGHT,
+    CAN_RADIUS,
+    TABLE_HEIGHT,
+    TABLE_RADIUS,
+    euler_to_axis_angle,
+    icp_cost_batch,
+    make_pose_problem,
+    render_scene_cloud,
+    sample_model_cloud,
+    tilt_angle,
+    upright_residual_batch,
+    yaw_angle,
+)
+from drake_svgd.stein.se3_kernel import rotation_from_axis_angle
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene_cloud(seed=0, noise_std=0.001)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return sample_model_cloud(1500, np.random.default_rng(1))
+
+
+def _true_x(metadata):
+    return np.concatenate([metadata.p_WO, np.zeros(3)])
+
+
+def test_render_has_table_and_can_points_near_the_true_surfaces(scene):
+    S, md = scene
+    assert 10_000 < S.shape[0] < 100_000
+    assert 0.001 < md.render_seconds < 1.0
+    h = TABLE_HEIGHT
+    table = S[np.abs(S[:, 2] - h) < 0.004]
+    can = S[S[:, 2] > h + 0.006]
+    assert table.shape[0] > 5000 and can.shape[0] > 200
+    # Crop: nothing below the top (beyond noise) and nothing outside the table's radius.
+    assert S[:, 2].min() > h - 0.0045 and np.hypot(S[:, 0], S[:, 1]).max() <= TABLE_RADIUS
+    # Can points lie on the true can: on the side at radius CAN_RADIUS around the true axis,
+    # or on the top disc at height CAN_HEIGHT. Margin: 1 mm depth noise (3 sigma) plus the
+    # 4 mm voxel filter, which averages points within a voxel (<= 2 mm off the surface).
+    rho = np.hypot(can[:, 0] - md.p_WO[0], can[:, 1] - md.p_WO[1])
+    dz = can[:, 2] - (h + CAN_HEIGHT)
+    off_side = np.abs(rho - CAN_RADIUS)
+    off_top = np.where(rho <= CAN_RADIUS, np.abs(dz), np.hypot(rho - CAN_RADIUS, dz))
+    off = np.minimum(off_side, off_top)
+    assert np.median(off) < 0.0015
+    assert np.quantile(off, 0.99) < 0.005
+    # Partial view: only the side facing the camera is seen.
+    facing = (can[:, :2] - md.p_WO[:2]) @ (md.p_WC[:2] - md.p_WO[:2])
+    side = (off_side < 0.003) & (dz < -0.005)   # the top disc is seen whole, from above
+    assert np.mean(facing[side] > 0.0) > 0.97
+
+
+def test_render_has_an_occlusion_shadow_behind_the_can(scene):
+    S, md = scene
+    table = S[np.abs(S[:, 2] - TABLE_HEIGHT) < 0.004]
+    away = md.p_WO[:2] - md.p_WC[:2]
+    away /= np.linalg.norm(away)
+    across = np.array([-away[1], away[0]])
+    # Shadow length on the table: the ray over the can's top edge meets the top at
+    # L = CAN_HEIGHT * d / (camera height above the top - CAN_HEIGHT) behind the near edge.
+    d = np.linalg.norm(md.p_WO[:2] - md.p_WC[:2])
+    L = CAN_HEIGHT * d / (md.p_WC[2] - TABLE_HEIGHT - CAN_HEIGHT)
+    assert L > 0.12
+    behind = md.p_WO[:2] + (CAN_RADIUS + 0.06) * away      # inside the predicted shadow
+    beside = behind + 0.10 * across                          # same distance, off the shadow
+    assert np.hypot(*behind) < TABLE_RADIUS - 0.02 and np.hypot(*beside) < TABLE_RADIUS - 0.02
+
+    def count(c, radius=0.015):
+        return int(np.sum(np.hypot(table[:, 0] - c[0], table[:, 1] - c[1]) < radius))
+
+    assert count(behind) == 0
+    assert count(beside) > 25        # ~44 voxels of 4 mm in a 15 mm disc
+
+
+def test_render_noise_is_seeded():
+    kwargs = dict(noise_std=0.002, width=160, height=120, voxel_size=None)
+    a, _ = render_scene_cloud(3, **kwargs)
+    b, _ = render_scene_cloud(3, **kwargs)
+    c, _ = render_scene_cloud(4, **kwargs)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape != c.shape or np.abs(a - c).max() > 1e-4
+
+
+def test_render_optionally_estimates_normals_with_open3d():
+    S, md = render_scene_cloud(0, width=160, height=120, estimate_normals=True)
+    n = md.normals
+    assert n.shape == S.shape
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    # The table top's normals point up (oriented towards the camera, which is above).
+    top = np.abs(S[:, 2] - TABLE_HEIGHT) < 0.003
+    top &= np.hypot(S[:, 0] - md.p_WO[0], S[:, 1] - md.p_WO[1]) > CAN_RADIUS + 0.03
+    assert np.median(n[top, 2]) > 0.99
+
+
+def test_model_cloud_lies_on_a_mismatched_cylinder(model):
+    rho = np.hypot(model[:, 0], model[:, 1])
+    side = rho > 1.03 * CAN_RADIUS - 1e-12
+    np.testing.assert_allclose(rho[side], 1.03 * CAN_RADIUS, rtol=1e-12)
+    top = ~side
+    np.testing.assert_allclose(model[top, 2], 0.95 * CAN_HEIGHT, rtol=1e-12)
+    assert model[:, 2].min() >= 0.0 and 0.1 < top.mean() < 0.3   # top area fraction ~0.18
+
+
+def _poses_near(md, rng, n, tilt_scale=0.05):
+    return np.hstack([md.p_WO + rng.normal(scale=0.01, size=(n, 3)),
+                      rng.normal(scale=tilt_scale, size=(n, 3))])
+
+
+@pytest.mark.parametrize("outlier_cost", ["zero", "d_max"])
+def test_cost_value_equals_brute_force(scene, model, outlier_cost):
+    S, md = scene
+    rng = np.random.default_rng(2)
+    problem = make_pose_problem(S, model, subset_size=25, d_max=0.02, rng=rng,
+                                outlier_cost=outlier_cost)
+    Z = np.vstack([_poses_near(md, rng, 3), [[0.0, 0.0, TABLE_HEIGHT + 0.3, 0.5, 0.1, 0.2]]])
+    values, _ = problem.cost_batch(Z)
+    o = problem.model_subset
+    for k, z in enumerate(Z):
+        q = o @ rotation_from_axis_angle(z[3:]).T + z[:3]
+        d = np.sqrt(((q[:, None, :] - S[None, :, :]) ** 2).sum(-1)).min(axis=1)
+        trunc = 0.02 if outlier_cost == "d_max" else 0.0
+        expected = np.where(d < 0.02, d, trunc).sum() / (1 + 25)
+        assert values[k] == pytest.approx(expected, rel=1e-12, abs=1e-15)
+    # The pose in the air is out of reach of every scene point: the two rules differ there.
+    assert values[3] == (0.0 if outlier_cost == "zero" else pytest.approx(25 * 0.02 / 26))
+
+
+@pytest.mark.parametrize("rot", [[1e-9, -2e-9, 0.0], [0.03, -0.02, 0.4], [0.4, 1.5, -1.0]])
+def test_cost_gradient_matches_finite_differences_with_fixed_correspondences(scene, model, rot):
+    S, md = scene
+    rng = np.random.default_rng(3)
+    d_max = 0.03
+    problem = make_pose_problem(S, model, subset_size=60, d_max=d_max, rng=rng)
+    z = np.concatenate([md.p_WO + [0.004, -0.003, 0.002], rot])
+    _, grad = problem.cost_batch(z[None, :])
+    o = problem.model_subset
+    q = o @ rotation_from_axis_angle(z[3:]).T + z[:3]
+    d, idx = problem.kdtree.query(q)
+    inlier = d < d_max
+    assert inlier.sum() > 10
+    # Exclude the truncation boundary: no point may cross d_max within the FD step.
+    assert np.min(np.abs(d - d_max)) > 1e-5
+    s = S[idx]
+
+    def fixed_cost(x):
+        qq = o @ rotation_from_axis_angle(x[3:]).T + x[:3]
+        return np.linalg.norm(qq - s, axis=1)[inlier].sum() / (1 + o.shape[0])
+
+    eps = 1e-7
+    fd = np.array([(fixed_cost(z + eps * e) - fixed_cost(z - eps * e)) / (2 * eps)
+                   for e in np.eye(6)])
+    np.testing.assert_allclose(grad[0], fd, rtol=1e-6, atol=1e-8)
+    assert np.abs(grad[0]).max() > 1e-3
+
+
+def test_cost_prefers_the_true_pose_and_resampling_changes_the_subset(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, subset_size=200, d_max=0.05,
+                                rng=np.random.default_rng(4))
+    x_true = _true_x(md)
+    shifted = x_true + [0.02, 0.0, 0.0, 0.0, 0.0, 0.0]
+    tilted = x_true + [0.0, 0.0, 0.0, 0.2, 0.0, 0.0]
+    v, _ = problem.cost_batch(np.vstack([x_true, shifted, tilted]))
+    # The back of the model is unseen (partial view), so even the truth pays ~d for it.
+    assert v[0] < 0.9 * v[1] and v[0] < 0.9 * v[2]
+    before = problem.model_subset.copy()
+    problem.resample_subset(np.random.default_rng(5))
+    after = problem.model_subset.copy()
+    assert after.shape == before.shape and not np.array_equal(before, after)
+    problem.resample(np.random.default_rng(5))
+    np.testing.assert_array_equal(problem.model_subset, after)   # seeded: same draw
+
+
+def _autodiff_upright(r):
+    """Independent h(r) through Drake's AngleAxis -> RotationMatrix in AutoDiffXd."""
+    from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, \
+        InitializeAutoDiff
+    from pydrake.common.eigen_geometry import AngleAxis_
+    from pydrake.math import RotationMatrix_
+
+    x = InitializeAutoDiff(r).reshape(-1)
+    angle = np.sqrt(x @ x)
+    R = RotationMatrix_[AutoDiffXd](AngleAxis_[AutoDiffXd](angle, x / angle)).matrix()
+    a = R[:, 2]
+    s = np.sqrt(a[0] * a[0] + a[1] * a[1])
+    theta = np.arctan2(s, a[2])
+    h = np.array([-theta / s * a[1], theta / s * a[0]])
+    return ExtractValue(h).reshape(-1), ExtractGradient(h)
+
+
+@pytest.mark.parametrize("r", [[0.3, -0.2, 0.5], [1.2, 0.4, -2.0], [-2.5, 0.3, 0.2],
+                               [0.02, 0.01, 2.9]])
+def test_upright_residual_matches_drake_autodiff(r):
+    h, J = upright_residual_batch(np.array([r]))
+    h_ad, J_ad = _autodiff_upright(np.array(r))
+    np.testing.assert_allclose(h[0], h_ad, atol=1e-12)
+    np.testing.assert_allclose(J[0], J_ad, atol=1e-10)
+
+
+@pytest.mark.parametrize("r", [[0.0, 0.0, 0.0], [1e-8, -3e-8, 0.0], [1e-6, 2e-6, 0.7],
+                               [0.01, 0.0, -3.0]])
+def test_upright_residual_jacobian_near_upright_by_finite_differences(r):
+    r = np.array(r)
+    _, J = upright_residual_batch(r[None, :])
+    eps = 1e-6
+    fd = np.column_stack([(upright_residual_batch((r + eps * e)[None, :])[0][0]
+                           - upright_residual_batch((r - eps * e)[None, :])[0][0]) / (2 * eps)
+                          for e in np.eye(3)])
+    np.testing.assert_allclose(J[0], fd, atol=1e-8)
+
+
+def test_upright_poses_satisfy_the_program_and_tilted_or_flipped_do_not(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, rng=np.random.default_rng(6))
+    prog, b = problem.prog, problem.bindings
+    for yaw in [0.0, 0.4, -2.0, 3.1]:
+        x = np.concatenate([md.p_WO, [0.0, 0.0, yaw]])
+        h = prog.EvalBinding(b["upright"], x)
+        assert np.abs(h).max() <= 1e-12
+        assert tilt_angle(x)[0] <= 1e-12
+    tilted = np.concatenate([md.p_WO, [0.01, 0.0, 0.3]])
+    assert np.abs(prog.EvalBinding(b["upright"], tilted)).max() > 9e-3
+    # Nearly upside down: the axis is nearly vertical, but the residual is ~pi, not ~0.
+    flipped = np.array([[np.pi - 0.01, 0.0, 0.0]])
+    assert np.linalg.norm(upright_residual_batch(flipped)[0]) > 3.0
+    with pytest.raises(ValueError, match="upside-down"):
+        upright_residual_batch(np.array([[np.pi, 0.0, 0.0]]))
+
+
+def test_program_structure_and_drake_evaluation(scene, model):
+    from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
+    from pydrake.solvers import BoundingBoxConstraint, QuadraticConstraint
+
+    S, md = scene
+    problem = make_pose_problem(S, model, subset_size=50, rng=np.random.default_rng(7),
+                                X_WO_true=md.X_WO)
+    prog, b = problem.prog, problem.bindings
+    assert set(b) == {"icp_cost", "above_table", "on_table", "upright", "rotation_box"}
+    assert prog.num_vars() == 6 and len(prog.GetAllCosts()) == 1
+    assert isinstance(b["on_table"].evaluator(), QuadraticConstraint)
+    assert isinstance(b["above_table"].evaluator(), BoundingBoxConstraint)
+    x = np.array([0.3, 0.2, TABLE_HEIGHT + 0.01, 0.1, -0.2, 0.3])
+    assert prog.EvalBinding(b["on_table"], x)[0] == pytest.approx(0.13, rel=1e-12)
+    assert b["on_table"].evaluator().upper_bound()[0] == pytest.approx(TABLE_RADIUS**2)
+    assert b["above_table"].evaluator().lower_bound()[0] == TABLE_HEIGHT
+    np.testing.assert_allclose(b["rotation_box"].evaluator().upper_bound(), np.pi)
+    # Drake's own (per-point, AutoDiff) evaluation of the cost agrees with the batch one.
+    z = _true_x(md) + [0.003, 0.0, 0.001, 0.02, 0.0, 0.1]
+    value, grad = problem.cost_batch(z[None, :])
+    assert prog.EvalBinding(b["icp_cost"], z)[0] == pytest.approx(value[0], rel=1e-12)
+    ad = b["icp_cost"].evaluator().Eval(InitializeAutoDiff(z))
+    np.testing.assert_allclose(ExtractGradient(ad)[0], grad[0], rtol=1e-12)
+    free = make_pose_problem(S, model, rng=np.random.default_rng(7), constrained=False)
+    assert set(free.bindings) == {"icp_cost"} and not free.prog.GetAllConstraints()
+
+
+def test_initial_particles(scene, model):
+    from pydrake.math import RollPitchYaw, RotationMatrix
+
+    S, md = scene
+    problem = make_pose_problem(S, model, rng=np.random.default_rng(8))
+    rng = np.random.default_rng(9)
+    broad = problem.initial_particles(2000, rng, kind="broad")
+    assert broad.shape == (2000, 6)
+    norms = np.linalg.norm(broad[:, 3:], axis=1)
+    assert norms.max() <= np.pi and np.quantile(norms, 0.5) > 0.75 * np.pi  # ball: r^3 uniform
+    assert np.all(broad[:, :3] >= problem.position_low)
+    assert np.all(broad[:, :3] <= problem.position_high)
+    icp = problem.initial_particles(500, rng, kind="stein_icp")
+    assert tilt_angle(icp).max() < np.hypot(0.043825, 0.043825) + 1e-9
+    yaw = yaw_angle(icp)
+    assert np.abs(yaw).max() <= 0.1753 + 1e-12 and np.abs(yaw).max() > 0.15
+    # Euler -> axis-angle agrees with Drake's RollPitchYaw convention.
+    rpy = (0.03, -0.04, 0.15)
+    R_drake = RotationMatrix(RollPitchYaw(*rpy)).matrix()
+    r = euler_to_axis_angle(*(np.array([v]) for v in rpy))
+    np.testing.assert_allclose(rotation_from_axis_angle(r)[0], R_drake, atol=1e-14)
+
+
+def test_pose_errors_tilt_and_yaw(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, rng=np.random.default_rng(10), X_WO_true=md.X_WO)
+    x_true = _true_x(md)
+    X = np.vstack([x_true, x_true + [0.01, 0, 0, 0, 0, 0.3], x_true + [0, 0, 0, 0.2, 0, 0]])
+    err = problem.pose_errors(X)
+    np.testing.assert_allclose(err.position_norm, [0.0, 0.01, 0.0], atol=1e-15)
+    np.testing.assert_allclose(err.axis_angle, [0.0, 0.0, 0.2], atol=1e-7)
+    np.testing.assert_allclose(err.rotation_angle, [0.0, 0.3, 0.2], atol=1e-12)
+    np.testing.assert_allclose(problem.tilt(X), [0.0, 0.0, 0.2], atol=1e-12)
+    np.testing.assert_allclose(problem.yaw(X), [0.0, 0.3, 0.0], atol=1e-12)
+    no_truth = make_pose_problem(S, model, rng=np.random.default_rng(10))
+    with pytest.raises(ValueError, match="needs the true pose"):
+        no_truth.pose_errors(X)
+
+
+def test_bad_input_raises(scene, model):
+    S, _ = scene
+    rng = np.random.default_rng(11)
+    with pytest.raises(TypeError, match="`rng` must be a numpy.random.Generator"):
+        make_pose_problem(S, model, rng=None)
+    with pytest.raises(ValueError, match=r"`subset_size` must be an int in \[1, 1500\]"):
+        make_pose_problem(S, model, subset_size=5000, rng=rng)
+    with pytest.raises(ValueError, match="`d_max` must be positive"):
+        make_pose_problem(S, model, d_max=0.0, rng=rng)
+    with pytest.raises(ValueError, match=r"`scene_cloud` must have shape \(N, 3\)"):
+        make_pose_problem(S[:, :2], model, rng=rng)
+    with pytest.raises(ValueError, match="`outlier_cost` must be one of"):
+        make_pose_problem(S, model, rng=rng, outlier_cost="huber")
+    problem = make_pose_problem(S, model, rng=rng)
+    with pytest.raises(ValueError, match="`kind` must be one of"):
+        problem.initial_particles(3, rng, kind="uniform")
+    with pytest.raises(ValueError, match=r"`Z` must have shape \(n, 6\)"):
+        problem.cost_batch(np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="`noise_std` must be finite and >= 0"):
+        render_scene_cloud(0, noise_std=-1.0)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        sample_model_cloud(0, rng)
+    with pytest.raises(ValueError, match="`outlier_cost`"):
+        icp_cost_batch(np.zeros((1, 6)), problem.kdtree, S, model[:3], 0.05, "none")
