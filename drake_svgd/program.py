@@ -267,10 +267,18 @@ class ProgramAdapter:
 
         Raises
         ------
+        ValueError
+            ``X`` has the wrong shape or non-finite entries.
         FloatingPointError
             A binding produced NaN/inf; the message names it and the particle.
         """
         X = self._check_X(X)
+        bad = ~np.isfinite(X)
+        if bad.any():
+            p, j = np.argwhere(bad)[0]
+            raise ValueError(f"X[{p}, {j}] (particle {p}, variable "
+                             f"{self.decision_variables[j].get_name()}) is {X[p, j]}; "
+                             f"expected finite particles")
         return self._evaluate(X, gradients, check=True)
 
     def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:

@@ -211,11 +211,26 @@ def test_expression_kernel_broadcasts_constant_entries():
     np.testing.assert_array_equal(J[:, 0, names.index("x(3)")], 3.0)
 
 
-def test_expression_with_unsupported_sympy_falls_back_to_generic():
+EXPRS = {
+    "abs": (lambda x: sym.abs(x[0] * x[1]) + x[1] ** 2, "expression"),
+    "min_max": (lambda x: sym.min(x[0], x[1]) * sym.max(x[0], 0.3 * x[1]), "expression"),
+    "atan2_tanh": (lambda x: sym.atan2(x[0], x[1] + 2.0) + sym.tanh(x[0] * x[1]), "expression"),
+    "if_then_else": (lambda x: sym.if_then_else(x[0] > 0, x[0] * x[1], sym.sin(x[1])),
+                     "expression"),
+    "log_sqrt_pow": (lambda x: sym.log(x[0] ** 2 + 1.0) * sym.sqrt(x[1] + 2.0)
+                     + sym.pow(x[0] + 3.0, 1.5), "expression"),
+    # floor has no useful SymPy derivative: must fall back to the generic AutoDiff path.
+    "floor": (lambda x: sym.floor(3.0 * x[0]) * x[1] + x[1] ** 2, "generic"),
+}
+
+
+@pytest.mark.parametrize("key", list(EXPRS))
+def test_expression_cost_functions_match_drake(key):
+    build, kind = EXPRS[key]
     prog, x = _prog(2)
-    prog.AddCost(sym.if_then_else(x[0] > 0, x[0] * x[1], sym.sin(x[1])))
+    prog.AddCost(build(x))
     adapter = ProgramAdapter(prog)
-    assert list(adapter.kernel_kinds.values())[0] in ("expression", "generic")
+    assert list(adapter.kernel_kinds.values()) == [kind]
     assert_binding_matches(prog, adapter, particles(2, seed=3), 0, True)
 
 

@@ -269,16 +269,16 @@ def test_check_satisfied_mirrors_drake():
     a2 = ProgramAdapter(prog2)
     X = particles(3, n=40, seed=4)
     X[:20, 1] = X[:20, 0]  # on the equality plane
-    X[5, 1] = X[5, 0] + 1e-7  # within tol
-    X[6, 1] = X[6, 0] + 1e-5  # outside tol
+    X[5] = [0.3, 0.3 + 1e-7, 0.1]  # equality violated by 1e-7: within tol
+    X[6] = [0.3, 0.3 + 1e-5, 0.1]  # violated by 1e-5: outside tol
     for ad, p in ((a2, prog2), (adapter, prog)):
         Xp = X if p is prog2 else particles(5, n=40, seed=4)
         ours = ad.check_satisfied(Xp, tol=1e-6)
         theirs = [p.CheckSatisfied(p.GetAllConstraints(), xi, 1e-6) for xi in Xp]
         assert ours.tolist() == theirs
     ours = a2.check_satisfied(X)
-    assert 0 < ours.sum() < len(X) and ours[5] == (abs(X[5, 0]) <= 0.9 and ours[5])
-    assert not ours[6]
+    assert 0 < ours.sum() < len(X)
+    assert ours[5] and not ours[6]
 
 
 def test_per_binding_violation():
@@ -312,6 +312,16 @@ def test_bad_X_shape_raises():
         adapter.evaluate(np.zeros(5))
     with pytest.raises(ValueError, match=r"received \(3, 4\)"):
         adapter.evaluate(np.zeros((3, 4)))
+
+
+def test_non_finite_X_raises_naming_particle():
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(5)
+    X[3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"X\[3, 2\] \(particle 3, variable x\(2\)\) is nan"):
+        adapter.evaluate(X)
+    assert not adapter.check_satisfied(X)[3]  # Drake semantics: NaN is simply unsatisfied
 
 
 def test_callers_X_is_not_modified():
