@@ -1,0 +1,723 @@
+"""Arm inverse kinematics over an SE(3) Gaussian with placement constraints (paper Sec. V-B).
+
+The target density is ``p(q) ∝ exp(-α f(q))`` with
+
+    f(q) = ‖log(X_WE(q)⁻¹ X_WT)‖²_W,
+
+the squared weighted norm of the *exact* SE(3) logarithm (twist ordered ``[ω; ρ]`` like
+Drake's spatial vectors, ``ρ = V(ω)⁻¹ p``), so ``exp(-α f)`` is a Gaussian on SE(3) centred
+on the target ``X_WT``. It is restricted to placement poses:
+
+* tilt: the approach axis ``+z_E`` points along the target's approach axis. The residual is
+  the stereographic projection of ``c = R_TW z_E`` (the approach axis seen from the target),
+  ``h_tilt = 2 (c_x, c_y) / (1 + c_z)``, ``‖h_tilt‖ = 2 tan(θ/2)`` for tilt angle θ. It is
+  smooth, has full-rank Jacobian on its zero set, and vanishes only at θ = 0: the flipped
+  branch (axis opposite to the target's), where ``(c_x, c_y)`` alone would also vanish and
+  a rotation log is discontinuous, is *not* a solution.
+* height: ``p_WE_z − (table_height + height_offset) = 0``.
+* joint limits (bounding box from the plant) and a clearance inequality, one row per arm
+  link: ``margin − min signed distance(link, table) ≤ 0`` from SceneGraph.
+
+``constraint_form="squared"`` replaces the two vector residuals by the paper's squared norms
+``‖h_tilt‖²`` and ``dz²`` (zero gradient on the manifold; kept for comparison only).
+
+All Jacobians use the double plant (``CalcJacobianSpatialVelocity``) and the analytic
+derivative of the SE(3) log, ``∂ξ/∂q = −J_l(ξ)⁻¹ J_E^E(q)`` (left-perturbation:
+``X_ET(q + dq) = exp(−[J_E^E dq]) X_ET``), which :func:`fk_timing` shows is several times
+cheaper than an AutoDiffXd plant.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.geometry import SceneGraph
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, MultibodyPlant
+from pydrake.multibody.tree import JacobianWrtVariable
+from pydrake.solvers import MathematicalProgram
+from pydrake.systems.framework import DiagramBuilder
+
+__all__ = [
+    "ArmIkProblem",
+    "make_arm_ik_problem",
+    "build_arm_scene",
+    "fk_timing",
+    "se3_log",
+    "se3_left_jacobian",
+    "MODELS_DIR",
+    "IIWA_URDF",
+    "TABLE_SDF",
+    "ARM_LINKS",
+    "EE_FRAME",
+    "DEFAULT_TABLE_HEIGHT",
+    "DEFAULT_HEIGHT_OFFSET",
+    "TABLE_CENTER_X",
+    "TABLE_SIZE",
+]
+
+MODELS_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "models"))
+IIWA_URDF = os.path.join(MODELS_DIR, "iiwa14", "iiwa14_primitive.urdf")
+TABLE_SDF = os.path.join(MODELS_DIR, "table.sdf")
+
+ARM_LINKS = tuple(f"iiwa_link_{i}" for i in range(1, 8))
+EE_FRAME = "iiwa_link_ee"
+#: Table top height above the robot's mounting plane (world z = 0) [m].
+DEFAULT_TABLE_HEIGHT = 0.20
+#: End-effector height above the table top at placement [m].
+DEFAULT_HEIGHT_OFFSET = 0.15
+#: x of the table's centre (the box spans x ∈ [0.35, 1.05], y ∈ [-0.6, 0.6]) [m].
+TABLE_CENTER_X = 0.70
+#: Box size (x, y, z) as written in models/table.sdf [m].
+TABLE_SIZE = (0.7, 1.2, 0.8)
+_DEFAULT_TARGET_XY = (0.60, 0.0)
+
+
+# ----------------------------------------------------------------------------------------
+# SE(3) log and its left Jacobian (vectorised over a leading batch axis)
+# ----------------------------------------------------------------------------------------
+def _hat(w: np.ndarray) -> np.ndarray:
+    """(n, 3) -> (n, 3, 3) skew matrices."""
+    n = w.shape[0]
+    W = np.zeros((n, 3, 3))
+    W[:, 0, 1], W[:, 0, 2] = -w[:, 2], w[:, 1]
+    W[:, 1, 0], W[:, 1, 2] = w[:, 2], -w[:, 0]
+    W[:, 2, 0], W[:, 2, 1] = -w[:, 1], w[:, 0]
+    return W
+
+
+def _clip0(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of (n, 3, 3) rotations, robust at 0 and π (via a Shepperd quaternion)."""
+    R = np.asarray(R, dtype=float)
+    t = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    cand = np.stack([t, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
+    k = np.argmax(cand, axis=1)
+    q = np.empty((R.shape[0], 4))  # w, x, y, z
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for case in range(4):
+            m = k == case
+            if not np.any(m):
+                continue
+            r = R[m]
+            if case == 0:
+                s = 2.0 * np.sqrt(1.0 + cand[m, 0])
+                q[m] = np.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s,
+                                 (r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 1, 0] - r[:, 0, 1]) / s], 1)
+            elif case == 1:
+                s = 2.0 * np.sqrt(_clip0(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]))
+                q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s,
+                                 (r[:, 0, 1] + r[:, 1, 0]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s], 1)
+            elif case == 2:
+                s = 2.0 * np.sqrt(_clip0(1.0 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2]))
+                q[m] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s,
+                                 0.25 * s, (r[:, 1, 2] + r[:, 2, 1]) / s], 1)
+            else:
+                s = 2.0 * np.sqrt(_clip0(1.0 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2]))
+                q[m] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
+                                 (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], 1)
+    q[q[:, 0] < 0] *= -1.0
+    w, v = q[:, 0], q[:, 1:]
+    nv = np.linalg.norm(v, axis=1)
+    small = nv < 1e-8
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(small, 2.0 / w * (1.0 - nv**2 / (3.0 * w**2)),
+                         2.0 * np.arctan2(nv, w) / np.where(small, 1.0, nv))
+    return ratio[:, None] * v
+
+
+def se3_log(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Exact SE(3) log of poses (R, p), batched: returns twists ``ξ = [ω; ρ]`` (n, 6).
+
+    ``ω = log(R)`` and ``ρ = V(ω)⁻¹ p`` with the SO(3) left Jacobian ``V``, so that
+    ``exp([ξ]) = X``. Accepts (3, 3)/(3,) for a single pose.
+    """
+    R = np.asarray(R, dtype=float)
+    p = np.asarray(p, dtype=float)
+    single = R.ndim == 2
+    R, p = R.reshape(-1, 3, 3), p.reshape(-1, 3)
+    w = _so3_log(R)
+    th = np.linalg.norm(w, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        half = 0.5 * th
+        c = np.where(th < 1e-2, 1.0 / 12.0 + th**2 / 720.0,
+                     (1.0 - half * np.cos(half) / np.sin(np.where(th < 1e-2, 1.0, half)))
+                     / np.where(th < 1e-2, 1.0, th**2))
+    W = _hat(w)
+    Vinv = np.eye(3)[None] - 0.5 * W + c[:, None, None] * (W @ W)
+    rho = np.einsum("nij,nj->ni", Vinv, p)
+    xi = np.concatenate([w, rho], axis=1)
+    return xi[0] if single else xi
+
+
+def _se3_jl_coefficients(th: np.ndarray) -> np.ndarray:
+    """Coefficients a1..a4 of ``J_l = I + Σ a_k ad^k`` (ad's minimal polynomial is
+    x(x² + θ²)²), closed form for θ ≥ 0.6 and a reduced power series below."""
+    n = th.shape[0]
+    a = np.zeros((n, 4))
+    big = th >= 0.6
+    if np.any(big):
+        t = th[big]
+        s, c = np.sin(t), np.cos(t)
+        a[big, 0] = (4.0 - t * s - 4.0 * c) / (2.0 * t**2)
+        a[big, 1] = (4.0 * t - 5.0 * s + t * c) / (2.0 * t**3)
+        a[big, 2] = (2.0 - t * s - 2.0 * c) / (2.0 * t**4)
+        a[big, 3] = (2.0 * t - 3.0 * s + t * c) / (2.0 * t**5)
+    sm = ~big
+    if np.any(sm):
+        t2 = th[sm] ** 2
+        t4 = t2**2
+        coef = np.zeros((t2.shape[0], 4))
+        coef[:, 0] = 1.0  # ad^1 in basis {ad, ad², ad³, ad⁴}
+        acc = np.zeros_like(coef)
+        fact = 1.0
+        for m in range(1, 30):
+            fact *= m + 1  # (m + 1)!
+            acc += coef / fact
+            c1, c2, c3, c4 = coef.T
+            coef = np.stack([-t4 * c4, c1, c2 - 2.0 * t2 * c4, c3], axis=1)
+        a[sm] = acc
+    return a
+
+
+def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SE(3) at twists ``ξ = [ω; ρ]`` (n, 6) -> (n, 6, 6).
+
+    Satisfies ``exp([ξ + δ]) ≈ exp([J_l(ξ) δ]) exp([ξ])``, hence
+    ``log(exp([ε]) X) ≈ log(X) + J_l(log X)⁻¹ ε``.
+    """
+    xi = np.asarray(xi, dtype=float)
+    single = xi.ndim == 1
+    xi = xi.reshape(-1, 6)
+    n = xi.shape[0]
+    ad = np.zeros((n, 6, 6))
+    Wh = _hat(xi[:, :3])
+    ad[:, :3, :3] = Wh
+    ad[:, 3:, 3:] = Wh
+    ad[:, 3:, :3] = _hat(xi[:, 3:])
+    a = _se3_jl_coefficients(np.linalg.norm(xi[:, :3], axis=1))
+    J = np.broadcast_to(np.eye(6), (n, 6, 6)).copy()
+    P = ad
+    for k in range(4):
+        J += a[:, k, None, None] * P
+        if k < 3:
+            P = P @ ad
+    return J[0] if single else J
+
+
+# ----------------------------------------------------------------------------------------
+# Scene
+# ----------------------------------------------------------------------------------------
+def build_arm_scene(builder: DiagramBuilder, table_height: float = DEFAULT_TABLE_HEIGHT,
+                    arm_self_collisions: bool = True) -> Tuple[MultibodyPlant, SceneGraph]:
+    """Add the iiwa14 (world-welded base) and the table (top at ``table_height``) to ``builder``.
+
+    Plain file paths are used (no ``package://``), so nothing is fetched. Collisions between
+    the base ``iiwa_link_0`` and the table are filtered explicitly (both are welded to the
+    world, which Drake filters as well); adjacent arm links are filtered by the plant.
+    ``arm_self_collisions=False`` also filters every arm-arm pair (the IK problem only
+    constrains arm-table clearance, and this makes the pairwise distance query ~4x cheaper).
+    """
+    from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
+
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
+    parser = Parser(plant)
+    parser.AddModels(IIWA_URDF)
+    parser.AddModels(TABLE_SDF)
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("table_top"),
+                     RigidTransform([TABLE_CENTER_X, 0.0, float(table_height)]))
+    plant.Finalize()
+    base = plant.GetBodyByName("iiwa_link_0")
+    table = plant.GetBodyByName("table_top")
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeBetween(
+            GeometrySet(plant.GetCollisionGeometriesForBody(base)),
+            GeometrySet(plant.GetCollisionGeometriesForBody(table))))
+    if not arm_self_collisions:
+        arm = [g for nm in ("iiwa_link_0",) + ARM_LINKS
+               for g in plant.GetCollisionGeometriesForBody(plant.GetBodyByName(nm))]
+        scene_graph.collision_filter_manager().Apply(
+            CollisionFilterDeclaration().ExcludeWithin(GeometrySet(arm)))
+    return plant, scene_graph
+
+
+# ----------------------------------------------------------------------------------------
+# Kinematics with a one-entry cache (cost, tilt and height are evaluated at the same Z)
+# ----------------------------------------------------------------------------------------
+class _ArmKinematics:
+    """Per-particle loop over the double plant: X_WE and the spatial Jacobian in world."""
+
+    def __init__(self, plant: MultibodyPlant, plant_context, ee_frame):
+        self.plant = plant
+        self.context = plant_context
+        self.ee = ee_frame
+        self.world = plant.world_frame()
+        self._zero = np.zeros(3)
+        self._last_Q: Optional[np.ndarray] = None
+        self._last: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+
+    def __call__(self, Q: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Returns R_WE (n, 3, 3), p_WE (n, 3), J_W (n, 6, 7) with rows [ω_WE_W; v_WE_W]."""
+        if self._last_Q is not None and self._last_Q.shape == Q.shape and np.array_equal(
+                self._last_Q, Q):
+            return self._last
+        n = Q.shape[0]
+        R = np.empty((n, 3, 3))
+        p = np.empty((n, 3))
+        J = np.empty((n, 6, Q.shape[1]))
+        plant, ctx, ee, world, zero = self.plant, self.context, self.ee, self.world, self._zero
+        kV = JacobianWrtVariable.kV
+        for i in range(n):
+            plant.SetPositions(ctx, Q[i])
+            X = ee.CalcPoseInWorld(ctx)
+            R[i] = X.rotation().matrix()
+            p[i] = X.translation()
+            J[i] = plant.CalcJacobianSpatialVelocity(ctx, kV, ee, zero, world, world)
+        self._last_Q = Q.copy()
+        self._last = (R, p, J)
+        return self._last
+
+
+def _as_batch(Z: np.ndarray, k: int) -> np.ndarray:
+    Z = np.asarray(Z, dtype=float)
+    if Z.ndim == 1:
+        Z = Z[None, :]
+    if Z.ndim != 2 or Z.shape[1] != k:
+        raise ValueError(f"expected particles of shape (n, {k}), got {np.shape(Z)}")
+    return Z
+
+
+def _pointwise(batch: Callable, m: int, is_cost: bool) -> Callable:
+    """A Drake per-point evaluator (float or AutoDiffXd arrays) from a batch function."""
+
+    def f(z):
+        z = np.asarray(z)
+        if z.dtype == object:
+            zv = ExtractValue(z).reshape(-1)
+            dz = ExtractGradient(z).reshape(zv.shape[0], -1)
+            v, Jv = batch(zv[None, :])
+            v = np.asarray(v, float).reshape(m)
+            Jv = np.asarray(Jv, float).reshape(m, zv.shape[0])
+            out = InitializeAutoDiff(v.reshape(m, 1), Jv @ dz)[:, 0]
+            return out[0] if is_cost else out
+        v, _ = batch(np.asarray(z, float).reshape(1, -1))
+        v = np.asarray(v, float).reshape(m)
+        return float(v[0]) if is_cost else v
+
+    return f
+
+
+# ----------------------------------------------------------------------------------------
+# The problem
+# ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ArmIkProblem:
+    """The arm IK program and everything needed to evaluate, check and draw its particles.
+
+    Attributes
+    ----------
+    prog, q : the MathematicalProgram and its 7 joint-angle variables.
+    plant, plant_context, diagram, diagram_context, scene_graph : the Drake scene (double).
+    X_WT : target pose; ``place_height`` = table_height + height_offset.
+    cost_batch, tilt_batch, height_batch, clearance_batch : ``Z (n, 7) -> (values, jac)``.
+        ``tilt_batch``/``height_batch`` follow ``constraint_form``; the residual versions
+        are always available as ``tilt_residual_batch``/``height_residual_batch``.
+    bindings : name -> Binding for "cost", "tilt", "height", "joint_limits", "clearance".
+    """
+
+    prog: MathematicalProgram
+    q: np.ndarray
+    plant: MultibodyPlant
+    plant_context: Any
+    diagram: Any
+    diagram_context: Any
+    scene_graph: SceneGraph
+    X_WT: RigidTransform
+    table_height: float
+    height_offset: float
+    clearance_margin: float
+    weights: np.ndarray
+    constraint_form: str
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    cost_batch: Callable
+    tilt_batch: Callable
+    height_batch: Callable
+    clearance_batch: Callable
+    tilt_residual_batch: Callable
+    height_residual_batch: Callable
+    bindings: Dict[str, Any]
+    _kin: _ArmKinematics = field(repr=False)
+
+    @property
+    def place_height(self) -> float:
+        return self.table_height + self.height_offset
+
+    @property
+    def num_q(self) -> int:
+        return int(self.q.shape[0])
+
+    def ee_pose(self, q: Sequence[float]) -> RigidTransform:
+        """X_WE at one configuration."""
+        q = _as_batch(q, self.num_q)[0]
+        self.plant.SetPositions(self.plant_context, q)
+        return self.plant.GetFrameByName(EE_FRAME).CalcPoseInWorld(self.plant_context)
+
+    def random_q(self, n: int, seed: Optional[int] = None) -> np.ndarray:
+        """``n`` uniform samples from the joint box (for initial particles)."""
+        rng = np.random.default_rng(seed)
+        return rng.uniform(self.q_lower, self.q_upper, size=(int(n), self.num_q))
+
+    def pose_errors(self, Q: np.ndarray) -> np.ndarray:
+        """(n, 2): rotation angle [rad] and position distance [m] of X_WE from X_WT.
+
+        The two axes of the paper's Fig. (particles' distance to the mode).
+        """
+        Q = _as_batch(Q, self.num_q)
+        R, p, _ = self._kin(Q)
+        R_TE = np.einsum("ji,njk->nik", self.X_WT.rotation().matrix(), R)
+        ang = np.linalg.norm(_so3_log(R_TE), axis=1)
+        dist = np.linalg.norm(p - self.X_WT.translation()[None], axis=1)
+        return np.stack([ang, dist], axis=1)
+
+    def check_particles(self, Q: np.ndarray, tol: float = 1e-6) -> Dict[str, np.ndarray]:
+        """Per-particle feasibility: Drake's CheckSatisfied on all constraints, joint box,
+        max equality residual (residual form, whatever ``constraint_form``), min clearance."""
+        Q = _as_batch(Q, self.num_q)
+        if not (tol >= 0):
+            raise ValueError(f"tol must be >= 0, got {tol}")
+        cons = self.prog.GetAllConstraints()
+        sat = np.array([bool(self.prog.CheckSatisfied(cons, q, tol)) for q in Q])
+        within = np.all((Q >= self.q_lower - tol) & (Q <= self.q_upper + tol), axis=1)
+        ht, _ = self.tilt_residual_batch(Q)
+        hz, _ = self.height_residual_batch(Q)
+        eq = np.max(np.abs(np.concatenate([ht, hz], axis=1)), axis=1)
+        g, _ = self.clearance_batch(Q)
+        min_clear = self.clearance_margin - np.max(g, axis=1)
+        return {"satisfied": sat, "within_limits": within, "equality_residual": eq,
+                "min_clearance": min_clear, "clear": min_clear >= self.clearance_margin - tol}
+
+    def link_origins(self, q: Sequence[float]) -> np.ndarray:
+        """(9, 3) world positions of iiwa_link_0 … iiwa_link_7 and the EE frame origins."""
+        q = _as_batch(q, self.num_q)[0]
+        self.plant.SetPositions(self.plant_context, q)
+        names = ("iiwa_link_0",) + ARM_LINKS + (EE_FRAME,)
+        return np.array([self.plant.GetFrameByName(nm).CalcPoseInWorld(
+            self.plant_context).translation() for nm in names])
+
+    def draw_arm(self, ax, q: Sequence[float], color: str = "C0", alpha: float = 1.0,
+                 draw_table: bool = True, draw_target: bool = True):
+        """Stick drawing of the arm (joint origins), EE approach axis and table on a 3D axis."""
+        P = self.link_origins(q)
+        ax.plot(P[:, 0], P[:, 1], P[:, 2], "-o", color=color, alpha=alpha, lw=3, ms=3)
+        X = self.ee_pose(q)
+        a = X.translation() + 0.08 * X.rotation().matrix()[:, 2]
+        ax.plot(*np.stack([X.translation(), a], 1), color="k", alpha=alpha, lw=1)
+        if draw_table:
+            cx, (sx, sy, _) = TABLE_CENTER_X, TABLE_SIZE
+            xs = cx + 0.5 * sx * np.array([-1, 1, 1, -1, -1])
+            ys = 0.5 * sy * np.array([-1, -1, 1, 1, -1])
+            ax.plot(xs, ys, np.full(5, self.table_height), color="saddlebrown", lw=1)
+        if draw_target:
+            pT = self.X_WT.translation()
+            ax.scatter([pT[0]], [pT[1]], [pT[2]], color="r", marker="x")
+        return ax
+
+    def export_meshcat_html(self, qs: np.ndarray, path: str, dt: float = 0.5) -> str:
+        """Write a self-contained meshcat HTML animation of configurations ``qs`` (n, 7).
+
+        Starts a local Meshcat server (localhost) on a fresh copy of the scene; returns path.
+        """
+        from pydrake.geometry import MeshcatVisualizer, StartMeshcat
+
+        Q = _as_batch(qs, self.num_q)
+        meshcat = StartMeshcat()
+        builder = DiagramBuilder()
+        plant, scene_graph = build_arm_scene(builder, self.table_height)
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+        diagram = builder.Build()
+        ctx = diagram.CreateDefaultContext()
+        pctx = plant.GetMyContextFromRoot(ctx)
+        meshcat.StartRecording(set_visualizations_while_recording=False)
+        for i, q in enumerate(Q):
+            ctx.SetTime(i * dt)
+            plant.SetPositions(pctx, q)
+            diagram.ForcedPublish(ctx)
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+        html = meshcat.StaticHtml()
+        with open(path, "w") as fh:
+            fh.write(html)
+        return path
+
+
+def _weights_matrix(weights) -> np.ndarray:
+    W = np.asarray(weights, dtype=float)
+    if W.shape == (6,):
+        if not np.all(np.isfinite(W)) or np.any(W <= 0):
+            raise ValueError(f"weights must be 6 positive finite numbers, got {W}")
+        return np.diag(W)
+    if W.shape == (6, 6):
+        if not np.allclose(W, W.T) or np.any(np.linalg.eigvalsh(0.5 * (W + W.T)) <= 0):
+            raise ValueError("a 6x6 weight matrix must be symmetric positive definite")
+        return 0.5 * (W + W.T)
+    raise ValueError(f"weights must have shape (6,) or (6, 6) ([ω; ρ] order), got {W.shape}")
+
+
+def make_arm_ik_problem(
+    target: Optional[RigidTransform] = None,
+    table_height: float = DEFAULT_TABLE_HEIGHT,
+    height_offset: float = DEFAULT_HEIGHT_OFFSET,
+    clearance_margin: float = 0.02,
+    weights: Union[Sequence[float], np.ndarray] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
+    constraint_form: str = "residual",
+    vectorized: bool = True,
+) -> ArmIkProblem:
+    """Build the SE(3)-Gaussian arm IK program with placement constraints (paper Sec. V-B).
+
+    Parameters
+    ----------
+    target : X_WT, default ``(0.6, 0, table_height + height_offset)`` with the approach axis
+        pointing down (``RotX(π)``) — reachable and feasible for the placement constraints.
+    table_height : world z of the table top [m] (robot mounted at z = 0).
+    height_offset : EE height above the table top required by the placement constraint [m].
+    clearance_margin : minimum signed distance of every arm link (1..7) to the table [m].
+    weights : W of ``‖ξ‖²_W``, 6 diagonal entries or a 6x6 SPD matrix, order ``[ω; ρ]``.
+    constraint_form : "residual" (vector residuals, full rank) or "squared" (paper's form).
+    vectorized : attach batch evaluators via ``drake_svgd.evaluators`` (True) or plain Drake
+        per-point costs/constraints built from the same batch functions (False).
+    """
+    for name, val in (("table_height", table_height), ("height_offset", height_offset),
+                      ("clearance_margin", clearance_margin)):
+        if not isinstance(val, (int, float, np.floating, np.integer)) or not math.isfinite(val):
+            raise ValueError(f"{name} must be a finite number, got {val!r}")
+    if clearance_margin < 0:
+        raise ValueError(f"clearance_margin must be >= 0, got {clearance_margin}")
+    if constraint_form not in ("residual", "squared"):
+        raise ValueError(f"constraint_form must be 'residual' or 'squared', got {constraint_form!r}")
+    if target is not None and not isinstance(target, RigidTransform):
+        raise TypeError(f"target must be a pydrake RigidTransform or None, got {type(target)}")
+    W = _weights_matrix(weights)
+    table_height, height_offset = float(table_height), float(height_offset)
+    clearance_margin = float(clearance_margin)
+    z_place = table_height + height_offset
+    X_WT = target if target is not None else RigidTransform(
+        RotationMatrix.MakeXRotation(np.pi), [*_DEFAULT_TARGET_XY, z_place])
+
+    builder = DiagramBuilder()
+    plant, scene_graph = build_arm_scene(builder, table_height)
+    diagram = builder.Build()
+    diagram_context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyContextFromRoot(diagram_context)
+    nq = plant.num_positions()
+    ee = plant.GetFrameByName(EE_FRAME)
+    kin = _ArmKinematics(plant, plant_context, ee)
+
+    R_WT = X_WT.rotation().matrix().copy()
+    p_WT = X_WT.translation().copy()
+
+    # ---- cost ---------------------------------------------------------------------------
+    def cost_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """f = ξᵀWξ with ξ = log(X_WE⁻¹ X_WT); ∂ξ/∂q = −J_l(ξ)⁻¹ J_E^E."""
+        Z = _as_batch(Z, nq)
+        R, p, J = kin(Z)
+        R_EW = np.transpose(R, (0, 2, 1))
+        R_ET = R_EW @ R_WT
+        p_ET = np.einsum("nij,nj->ni", R_EW, p_WT[None] - p)
+        xi = se3_log(R_ET, p_ET)
+        J_E = np.concatenate([R_EW @ J[:, :3], R_EW @ J[:, 3:]], axis=1)
+        dxi = -np.linalg.solve(se3_left_jacobian(xi), J_E)
+        Wxi = xi @ W
+        return np.einsum("ni,ni->n", Wxi, xi), 2.0 * np.einsum("ni,nij->nj", Wxi, dxi)
+
+    # ---- placement residuals --------------------------------------------------------------
+    def tilt_residual_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """h = 2 (c_x, c_y)/(1 + c_z), c = R_TW z_E: zero only when z_E = z_T."""
+        Z = _as_batch(Z, nq)
+        R, _, J = kin(Z)
+        zE = R[:, :, 2]
+        c = zE @ R_WT  # rows: R_TW z_E
+        dc = -np.einsum("ji,njk,nkl->nil", R_WT, _hat(zE), J[:, :3])  # R_TW (ω × z_E)
+        s = np.maximum(1.0 + c[:, 2], 1e-12)
+        h = 2.0 * c[:, :2] / s[:, None]
+        # Far hemisphere: same function on the unit sphere, written as magnitude 2 tan(θ/2)
+        # times direction so that the exact flip (c = −z, where c_xy/(1 + c_z) is 0/0)
+        # reads as a huge residual rather than ~0.
+        far = c[:, 2] <= 0.0
+        if np.any(far):
+            rho = np.hypot(c[far, 0], c[far, 1])
+            u = np.where(rho[:, None] > 1e-300, c[far, :2] / np.maximum(rho, 1e-300)[:, None],
+                         np.array([1.0, 0.0]))
+            h[far] = (2.0 * np.sqrt((1.0 - c[far, 2]) / s[far]))[:, None] * u
+        dh = np.zeros((Z.shape[0], 2, 3))
+        dh[:, 0, 0] = dh[:, 1, 1] = 2.0 / s
+        dh[:, :, 2] = -2.0 * c[:, :2] / (s**2)[:, None]
+        return h, dh @ dc
+
+    def height_residual_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """h = p_WE_z − (table_height + height_offset)."""
+        Z = _as_batch(Z, nq)
+        _, p, J = kin(Z)
+        return (p[:, 2] - z_place)[:, None], J[:, 5:6, :].copy()
+
+    def _squared(res: Callable) -> Callable:
+        def sq(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+            h, dh = res(Z)
+            return np.sum(h**2, axis=1, keepdims=True), 2.0 * np.einsum("ni,nij->nj", h, dh)[:, None]
+        sq.__doc__ = f"‖·‖² of {res.__name__} (paper's form; zero gradient on the manifold)."
+        return sq
+
+    if constraint_form == "residual":
+        tilt_batch, height_batch, m_tilt = tilt_residual_batch, height_residual_batch, 2
+    else:
+        tilt_batch, height_batch, m_tilt = (_squared(tilt_residual_batch),
+                                            _squared(height_residual_batch), 1)
+
+    # ---- clearance -------------------------------------------------------------------------
+    # Exact per-pair signed distances arm-sphere vs table (ComputeSignedDistancePairClosestPoints
+    # has no influence distance at all, so nothing can be clipped or infinite; sphere-box is
+    # analytic in SceneGraph). Per link the minimum over its spheres. Gradient:
+    # ∂d/∂q = n̂_arm · J_v_WC(q) at the arm witness C, with J_v_WC shifted from the EE spatial
+    # Jacobian (serial revolute chain: column j of link i is a_j × (p_WC − o_j) for j ≤ i,
+    # 0 otherwise). Per pair, which side (A or B) is the arm is fixed at build time — reading
+    # GeometryIds from a result costs ~5 µs each in pybind.
+    table_body = plant.GetBodyByName("table_top")
+    table_ids = list(plant.GetCollisionGeometriesForBody(table_body))
+    inspector = scene_graph.model_inspector()
+    X_WB_table = table_body.EvalPoseInWorld(plant_context)  # welded: constant
+    n_links = len(ARM_LINKS)
+    pairs = []  # (link index, arm id, table id, arm_is_A, R_WG_table, p_WG_table)
+    qo0 = plant.get_geometry_query_input_port().Eval(plant_context)
+    for li, nm in enumerate(ARM_LINKS):
+        joint = plant.GetJointByName(f"iiwa_joint_{li + 1}")
+        if joint.position_start() != li or joint.child_body().name() != nm:
+            raise RuntimeError(f"unexpected kinematic chain at {nm}; the clearance Jacobian "
+                               "assumes joint i moves iiwa_link_i and all later links")
+        for gid in plant.GetCollisionGeometriesForBody(plant.GetBodyByName(nm)):
+            for tid in table_ids:
+                X = X_WB_table @ inspector.GetPoseInFrame(tid)
+                arm_is_A = qo0.ComputeSignedDistancePairClosestPoints(gid, tid).id_A == gid
+                pairs.append((li, gid, tid, arm_is_A, X.rotation().matrix().copy(),
+                              X.translation().copy()))
+    query_port = plant.get_geometry_query_input_port()
+    col_mask = np.tril(np.ones((n_links, nq), dtype=bool))  # link i moved by joints 0..i
+
+    def clearance_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """g_i = margin − min signed distance(link i, table), one row per link 1..7."""
+        Z = _as_batch(Z, nq)
+        n = Z.shape[0]
+        _, p_WE, J = kin(Z)
+        d = np.full((n, n_links), np.inf)
+        nC = np.zeros((n, n_links, 3))  # normal pointing from the table to the arm
+        pC = np.zeros((n, n_links, 3))  # arm witness point in world
+        for i in range(n):
+            plant.SetPositions(plant_context, Z[i])
+            qo = query_port.Eval(plant_context)
+            di = d[i]
+            best = [None] * n_links
+            for pr in pairs:
+                sd = qo.ComputeSignedDistancePairClosestPoints(pr[1], pr[2])
+                dist = sd.distance
+                li = pr[0]
+                if dist < di[li]:
+                    di[li] = dist
+                    best[li] = (sd, pr)
+            for li, (sd, pr) in enumerate(best):
+                nh = sd.nhat_BA_W
+                if pr[3]:  # arm is A: C_A = C_B + d n̂_BA
+                    pC[i, li] = pr[4] @ sd.p_BCb + pr[5] + sd.distance * nh
+                    nC[i, li] = nh
+                else:  # arm is B: C_B = C_A − d n̂_BA
+                    pC[i, li] = pr[4] @ sd.p_ACa + pr[5] - sd.distance * nh
+                    nC[i, li] = -nh
+        # J_v_WC[:, :, j] = J_vE[:, j] + a_j × (p_WC − p_WE), masked to the joints moving link.
+        r = pC - p_WE[:, None, :]  # (n, L, 3)
+        a = np.transpose(J[:, :3, :], (0, 2, 1))  # (n, nq, 3) joint axes in world
+        shift = np.cross(a[:, None, :, :], r[:, :, None, :])  # (n, L, nq, 3)
+        Jv = np.transpose(J[:, 3:, :], (0, 2, 1))[:, None] + shift
+        dd = np.einsum("nlk,nljk->nlj", nC, Jv) * col_mask[None]
+        return clearance_margin - d, -dd
+
+    # ---- program ---------------------------------------------------------------------------
+    prog = MathematicalProgram()
+    q = prog.NewContinuousVariables(nq, "q")
+    lower = plant.GetPositionLowerLimits().copy()
+    upper = plant.GetPositionUpperLimits().copy()
+    bindings: Dict[str, Any] = {}
+    bindings["joint_limits"] = prog.AddBoundingBoxConstraint(lower, upper, q)
+    bindings["joint_limits"].evaluator().set_description("joint_limits")
+    z2, inf7 = np.zeros, np.full(n_links, np.inf)
+    specs = [("tilt", tilt_batch, z2(m_tilt), z2(m_tilt)),
+             ("height", height_batch, z2(1), z2(1)),
+             ("clearance", clearance_batch, -inf7, z2(n_links))]
+    if vectorized:
+        from drake_svgd.evaluators import AddVectorizedConstraint, AddVectorizedCost
+
+        bindings["cost"] = AddVectorizedCost(prog, cost_batch, q, description="se3_log_cost")
+        for name, fn, lb, ub in specs:
+            bindings[name] = AddVectorizedConstraint(prog, fn, lb, ub, q, description=name)
+    else:
+        bindings["cost"] = prog.AddCost(_pointwise(cost_batch, 1, True), q,
+                                        description="se3_log_cost")
+        for name, fn, lb, ub in specs:
+            bindings[name] = prog.AddConstraint(_pointwise(fn, lb.shape[0], False), lb, ub, q,
+                                                description=name)
+
+    return ArmIkProblem(
+        prog=prog, q=q, plant=plant, plant_context=plant_context, diagram=diagram,
+        diagram_context=diagram_context, scene_graph=scene_graph, X_WT=X_WT,
+        table_height=table_height, height_offset=height_offset,
+        clearance_margin=clearance_margin, weights=W, constraint_form=constraint_form,
+        q_lower=lower, q_upper=upper, cost_batch=cost_batch, tilt_batch=tilt_batch,
+        height_batch=height_batch, clearance_batch=clearance_batch,
+        tilt_residual_batch=tilt_residual_batch, height_residual_batch=height_residual_batch,
+        bindings=bindings, _kin=kin)
+
+
+# ----------------------------------------------------------------------------------------
+# Timing: double plant + analytic Jacobian vs AutoDiffXd plant
+# ----------------------------------------------------------------------------------------
+def fk_timing(n: int = 200, seed: int = 0) -> Dict[str, float]:
+    """µs per particle for X_WE + its 6x7 Jacobian: double plant vs AutoDiffXd plant.
+
+    Why: decides which path the batch evaluators use (the double one).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    builder = DiagramBuilder()
+    plant, _ = build_arm_scene(builder)
+    builder.Build()
+    ctx = plant.CreateDefaultContext()
+    ee, world = plant.GetFrameByName(EE_FRAME), plant.world_frame()
+    Q = np.random.default_rng(seed).uniform(plant.GetPositionLowerLimits(),
+                                            plant.GetPositionUpperLimits(), (n, 7))
+    zero = np.zeros(3)
+    t0 = time.perf_counter()
+    for qi in Q:
+        plant.SetPositions(ctx, qi)
+        X = ee.CalcPoseInWorld(ctx)
+        X.rotation().matrix(), X.translation()
+        plant.CalcJacobianSpatialVelocity(ctx, JacobianWrtVariable.kV, ee, zero, world, world)
+    t_double = (time.perf_counter() - t0) / n * 1e6
+
+    ad_plant = plant.ToAutoDiffXd()
+    ad_ctx = ad_plant.CreateDefaultContext()
+    ad_ee, ad_world = ad_plant.GetFrameByName(EE_FRAME), ad_plant.world_frame()
+    t0 = time.perf_counter()
+    for qi in Q:
+        ad_plant.SetPositions(ad_ctx, InitializeAutoDiff(qi))
+        X = ad_plant.CalcRelativeTransform(ad_ctx, ad_world, ad_ee)
+        ExtractGradient(X.rotation().matrix().reshape(-1))
+        ExtractGradient(X.translation())
+    t_ad = (time.perf_counter() - t0) / n * 1e6
+    return {"double_us_per_particle": t_double, "autodiff_us_per_particle": t_ad}
