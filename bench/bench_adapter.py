@@ -54,6 +54,17 @@ def _best(fn: Callable[[], object], repeats: int) -> float:
     return best
 
 
+def _best_interleaved(fns: List[Callable[[], object]], repeats: int) -> List[float]:
+    """Best time of each function, running them alternately so load drift hits all alike."""
+    best = [np.inf] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t)
+    return best
+
+
 def _new():
     prog = MathematicalProgram()
     return prog, prog.NewContinuousVariables(D, "x")
@@ -181,8 +192,12 @@ def bench_one(name: str, prog: MathematicalProgram, n: int, ref_n: int, repeats:
                 ExtractValue(y)
                 ExtractGradient(y)
 
-        row["bare_eval_us"] = _best(bare_eval, repeats) / n * 1e6
-        row["bare_eval_extract_us"] = _best(bare_eval_extract, repeats) / n * 1e6
+        t_a, t_b, t_c = _best_interleaved(
+            [lambda: adapter.evaluate(X), bare_eval, bare_eval_extract], repeats)
+        row["adapter_us"] = t_a / n * 1e6
+        row["speedup"] = row["evalbinding_us"] / row["adapter_us"]
+        row["bare_eval_us"] = t_b / n * 1e6
+        row["bare_eval_extract_us"] = t_c / n * 1e6
         row["ratio_vs_bare_eval"] = row["adapter_us"] / row["bare_eval_us"]
         row["ratio_vs_bare_eval_extract"] = row["adapter_us"] / row["bare_eval_extract_us"]
     return row
