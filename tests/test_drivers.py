@@ -1,0 +1,267 @@
+"""Tests for drake_svgd.stein.drivers.run_driver on plain-numpy CallbackProblem targets."""
+import numpy as np
+import pytest
+
+from drake_svgd.stein.drivers import METHODS, InequalityBox, SteinSettings, run_driver
+from drake_svgd.stein.formulations import (
+    AugmentedLagrangian,
+    LogBarrier,
+    QuadraticPenalty,
+    make_formulation,
+)
+from drake_svgd.stein.kernels import IndependentKernel, RBFKernel
+from drake_svgd.stein.problem import CallbackProblem
+from drake_svgd.stein.step_size import (
+    BacktrackingLineSearch,
+    FixedStep,
+    PerParticleLineSearch,
+)
+
+HISTORY_KEYS = {"outer_iteration", "gradient_steps", "inner_steps", "inner_converged",
+                "feasible_fraction", "max_violation", "mean_cost", "step_size", "wall_time",
+                "parameters"}
+
+
+def _quadratic_cost(centre):
+    centre = np.asarray(centre, float)
+
+    def cost(X):
+        return 0.5 * np.sum((X - centre) ** 2, axis=1), X - centre
+
+    return cost
+
+
+def _equality_x0_is_2(X):
+    # h(x) = x0 - 2, Jacobian (1, 0).
+    return (X[:, 0] - 2.0)[:, None], np.tile([[[1.0, 0.0]]], (X.shape[0], 1, 1))
+
+
+def _unit_disk(X):
+    # g(x) = |x|^2 - 1 <= 0, Jacobian 2 x.
+    return (np.sum(X * X, axis=1) - 1.0)[:, None], 2.0 * X[:, None, :]
+
+
+def _run(problem, X0, formulation=None, kernel=None, step_rule=None, **settings):
+    return run_driver(problem, X0, settings=SteinSettings(**settings),
+                      formulation=formulation or AugmentedLagrangian(),
+                      kernel=kernel or RBFKernel(),
+                      step_rule=step_rule or BacktrackingLineSearch())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_constraint_term_enters_the_first_step_hand_value(method):
+    # One particle at (1, 0.5): K = 1 and no repulsion, so both methods move along
+    # phi = -grad f - grad L = -(x - 0) - 2 c (x0 - 2) e0. With c = 10, eps = 0.01:
+    # x0' = 1 + 0.01 (-1 + 20) = 1.19 (toward x0 = 2); x1' = 0.5 - 0.005 = 0.495.
+    # Without the constraint: x0' = 1 - 0.01 = 0.99 (away from it).
+    cost = _quadratic_cost([0.0, 0.0])
+    X0 = np.array([[1.0, 0.5]])
+    with_h = CallbackProblem(2, cost, equalities=_equality_x0_is_2)
+    without_h = CallbackProblem(2, cost)
+    kwargs = dict(formulation=QuadraticPenalty(initial_penalty=10.0),
+                  step_rule=FixedStep(0.01), method=method, max_steps=1)
+    np.testing.assert_allclose(_run(with_h, X0, **kwargs).particles, [[1.19, 0.495]],
+                               rtol=1e-14)
+    np.testing.assert_allclose(_run(without_h, X0, **kwargs).particles, [[0.99, 0.495]],
+                               rtol=1e-14)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_huge_penalty_moves_infeasible_particles_toward_the_feasible_set(method):
+    # Several particles near x0 = 1, target centred at 0, constraint x0 = 2. With c = 1e3 the
+    # first (line-searched) step raises every x0; without the constraint every x0 falls.
+    rng = np.random.default_rng(0)
+    X0 = np.column_stack([1.0 + 0.05 * rng.normal(size=6), rng.normal(size=6)])
+    cost = _quadratic_cost([0.0, 0.0])
+    kwargs = dict(formulation=QuadraticPenalty(initial_penalty=1e3), method=method,
+                  max_steps=1)
+    out = _run(CallbackProblem(2, cost, equalities=_equality_x0_is_2), X0, **kwargs)
+    assert np.all(out.particles[:, 0] > X0[:, 0])
+    assert np.all(np.abs(out.particles[:, 0] - 2.0) < np.abs(X0[:, 0] - 2.0))
+    out = _run(CallbackProblem(2, cost), X0, **kwargs)
+    assert np.all(out.particles[:, 0] < X0[:, 0])
+
+
+def _box_problem():
+    # Target centred at (3, 3), box [-1, 1]^2: the box is what holds the particles.
+    return CallbackProblem(2, _quadratic_cost([3.0, 3.0]), lower=-1.0, upper=1.0)
+
+
+def test_q_method_projection_keeps_particles_in_the_box():
+    rng = np.random.default_rng(1)
+    X0 = rng.uniform(-0.9, 0.9, size=(10, 2))
+    out = _run(_box_problem(), X0, formulation=QuadraticPenalty(), method="Q", max_steps=60)
+    assert np.all(out.particles >= -1.0) and np.all(out.particles <= 1.0)
+    assert np.any(out.particles == 1.0)  # the projection was active
+    assert np.all(out.violation == 0.0)
+
+
+@pytest.mark.parametrize("box", ["tanh", "sigmoid"])
+def test_p_method_with_a_map_keeps_particles_strictly_inside(box):
+    rng = np.random.default_rng(2)
+    X0 = rng.uniform(-0.9, 0.9, size=(10, 2))
+    out = _run(_box_problem(), X0, formulation=QuadraticPenalty(), method="p", box=box,
+               max_steps=60)
+    assert np.all(out.particles > -1.0) and np.all(out.particles < 1.0)
+    # The pull toward (3, 3) moved them toward the upper corner.
+    assert out.particles.mean() > X0.mean()
+
+
+def test_inequality_box_adds_one_row_per_finite_side():
+    # lower = (0, -inf, -1), upper = (inf, 2, 1): rows 0 - x0, -1 - x2, x1 - 2, x2 - 1.
+    problem = CallbackProblem(3, _quadratic_cost([0.0, 0.0, 0.0]),
+                              inequalities=lambda X: (X[:, :1] - 5.0,
+                                                      np.tile([[[1.0, 0, 0]]], (len(X), 1, 1))),
+                              lower=[0.0, -np.inf, -1.0], upper=[np.inf, 2.0, 1.0])
+    wrapped = InequalityBox(problem)
+    assert wrapped.num_inequalities == 1 + 4
+    assert np.all(np.isinf(wrapped.lower)) and np.all(np.isinf(wrapped.upper))
+    X = np.array([[0.5, 3.0, -2.0]])
+    E = wrapped.evaluate(X)
+    np.testing.assert_allclose(E.inequalities, [[0.5 - 5.0, -0.5, -1.0 + 2.0, 1.0, -3.0]])
+    np.testing.assert_array_equal(E.inequality_jacobian[0],
+                                  [[1, 0, 0], [-1, 0, 0], [0, 0, -1], [0, 1, 0], [0, 0, 1]])
+
+
+def test_p_method_box_inequalities_formulation_sees_the_extra_rows():
+    problem = CallbackProblem(2, _quadratic_cost([3.0, 3.0]), inequalities=_unit_disk,
+                              lower=-1.0, upper=1.0)
+    X0 = np.random.default_rng(3).uniform(-0.5, 0.5, size=(5, 2))
+    out = _run(problem, X0, method="p", box="inequalities", max_steps=20)
+    # 1 problem row + 4 box rows in the multipliers; the result shows the problem's rows only.
+    assert out.params.gamma.shape == (1, 5)
+    assert out.evaluation.inequalities.shape == (5, 1)
+    assert out.evaluation.inequality_jacobian.shape == (5, 1, 2)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_same_initial_particles_give_identical_runs(method):
+    rng = np.random.default_rng(4)
+    X0 = rng.normal(size=(12, 2))
+    X0_before = X0.copy()
+    problem = CallbackProblem(2, _quadratic_cost([0.5, 0.0]), inequalities=_unit_disk)
+    first = _run(problem, X0, method=method, max_steps=40)
+    second = _run(problem, X0.copy(), method=method, max_steps=40)
+    assert np.array_equal(first.particles, second.particles)
+    assert first.num_steps == second.num_steps
+    assert np.array_equal(X0, X0_before)  # the caller's array is not changed
+
+
+@pytest.mark.parametrize("step_rule", [BacktrackingLineSearch(), PerParticleLineSearch()])
+def test_independent_q_method_converges_to_the_constrained_optimum(step_rule):
+    # min |x - (2, 0)|^2 / 2 s.t. |x|^2 <= 1: optimum x* = (1, 0). KKT: x* - (2, 0) + gamma 2 x*
+    # = 0 -> (-1, 0) + 2 gamma (1, 0) = 0 -> gamma = 1/2. With IndependentKernel the Q method
+    # is n independent AL descents, so every particle goes there and every gamma to 1/2.
+    rng = np.random.default_rng(5)
+    X0 = rng.uniform(-0.7, 0.7, size=(6, 2))
+    problem = CallbackProblem(2, _quadratic_cost([2.0, 0.0]), inequalities=_unit_disk)
+    out = _run(problem, X0, kernel=IndependentKernel(), step_rule=step_rule, method="Q",
+               tolerance=1e-8, max_steps=3000, inner_tolerance=1e-6)
+    np.testing.assert_allclose(out.particles, np.tile([1.0, 0.0], (6, 1)), atol=1e-4)
+    np.testing.assert_allclose(out.params.gamma, 0.5, atol=1e-3)
+    assert np.all(out.violation <= 1e-8)
+
+
+def test_history_has_one_entry_per_outer_iteration():
+    problem = CallbackProblem(2, _quadratic_cost([2.0, 0.0]), inequalities=_unit_disk)
+    X0 = np.random.default_rng(6).uniform(-0.5, 0.5, size=(5, 2))
+    out = _run(problem, X0, method="Q", max_steps=200)
+    assert len(out.history) == out.num_outer_iterations >= 2
+    for k, entry in enumerate(out.history, start=1):
+        assert set(entry) == HISTORY_KEYS
+        assert entry["outer_iteration"] == k
+        assert set(entry["parameters"]) == {"penalty", "max_abs_lambda", "max_gamma"}
+    steps = [entry["gradient_steps"] for entry in out.history]
+    assert steps == sorted(steps) and steps[-1] == out.num_steps
+    assert sum(entry["inner_steps"] for entry in out.history) == out.num_steps
+    # record_particles adds an entry 0 (the start) and the particles to every entry.
+    out = _run(problem, X0, method="Q", max_steps=200, record_particles=True)
+    assert len(out.history) == out.num_outer_iterations + 1
+    assert out.history[0]["outer_iteration"] == 0
+    np.testing.assert_array_equal(out.history[0]["particles"], X0)
+    np.testing.assert_array_equal(out.history[-1]["particles"], out.particles)
+
+
+def test_p_method_min_pooling_keeps_the_inequality_multiplier_at_zero():
+    # x0 >= 0.5 written g = 0.5 - x0 <= 0, target centred at (-1, 0): particles are pulled
+    # across the bound; one starts deep inside and stays feasible, so "min" pooling keeps
+    # the shared gamma at 0 (see test_formulations for the algebra).
+    def g(X):
+        return (0.5 - X[:, 0])[:, None], np.tile([[[-1.0, 0.0]]], (X.shape[0], 1, 1))
+
+    problem = CallbackProblem(2, _quadratic_cost([-1.0, 0.0]), inequalities=g)
+    X0 = np.array([[0.0, 0.0], [0.2, 1.0], [5.0, 0.0], [0.4, -1.0]])
+    out = _run(problem, X0, method="p", max_steps=100, max_outer_iterations=5,
+               inner_max_steps=20)
+    assert out.num_outer_iterations >= 3
+    assert all(entry["parameters"]["max_gamma"] == 0.0 for entry in out.history)
+    assert np.array_equal(out.params.gamma, [[0.0]])
+    g_end = out.evaluation.inequalities
+    assert np.any(g_end <= 0.0) and np.any(g_end > 0.0)  # mixed: the pooling decides
+    # "max" pooling on the same run takes the most violated particle's candidate: gamma > 0.
+    out = _run(problem, X0, method="p", max_steps=100, max_outer_iterations=5,
+               inner_max_steps=20, pooling="max")
+    assert out.params.gamma[0, 0] > 0.0
+
+
+def test_nan_gradient_from_a_callback_raises():
+    def cost(X):
+        grad = X.copy()
+        grad[1, 0] = np.nan
+        return 0.5 * np.sum(X * X, axis=1), grad
+
+    problem = CallbackProblem(2, cost)
+    with pytest.raises(FloatingPointError, match=r"non-finite cost gradient at particles \[1\]"):
+        _run(problem, np.ones((3, 2)), method="Q")
+
+
+def test_nan_cost_raises():
+    def cost(X):
+        return np.full(X.shape[0], np.nan), X.copy()
+
+    with pytest.raises(FloatingPointError, match="non-finite cost at particles"):
+        _run(CallbackProblem(2, cost), np.ones((2, 2)), method="p")
+
+
+def test_log_barrier_from_an_infeasible_start_raises():
+    problem = CallbackProblem(2, _quadratic_cost([0.0, 0.0]), inequalities=_unit_disk)
+    with pytest.raises(FloatingPointError, match="barrier evaluated outside its domain"):
+        _run(problem, np.array([[2.0, 0.0], [0.0, 0.0]]), formulation=LogBarrier(), method="Q")
+
+
+def test_unknown_method_raises():
+    problem = CallbackProblem(2, _quadratic_cost([0.0, 0.0]))
+    with pytest.raises(ValueError, match=r"`method` must be one of \('Q', 'p'\), got 'q'"):
+        _run(problem, np.zeros((2, 2)), method="q")
+
+
+def test_q_method_samples_a_gaussian_restricted_to_a_line():
+    # Target: standard 2-D Gaussian restricted to x0 = x1. With u = (x0 + x1)/sqrt 2 and
+    # v = (x0 - x1)/sqrt 2 independent N(0, 1), the restriction is v = 0, u ~ N(0, 1), so
+    # x0 = x1 = u / sqrt 2 ~ N(0, 1/2): exact mean 0, std 1 along the line. An independent
+    # exact sample (drawn below) confirms the reference numbers.
+    # Start 200 particles far from the answer (mean u = 0.71, std 0.2) so that they must
+    # travel and spread. The Q method's tangential update is then 1-D SVGD on N(0, 1); at
+    # its fixed point, 1-D SVGD with a median-heuristic RBF kernel and 200 particles is
+    # under-dispersed by ~1 %, and the driver stops on a small-displacement rule a little
+    # before that. Margins: |mean| < 0.05 (5 % of sigma; the target is symmetric and SVGD is
+    # deterministic, so there is no 1/sqrt(n) Monte Carlo error to allow for) and the std
+    # within 5 % of 1 (several times the expected bias, well below the 20 % error of the
+    # starting std or of a run that only projects onto the line).
+    def line(X):
+        return (X[:, 0] - X[:, 1])[:, None], np.tile([[[1.0, -1.0]]], (X.shape[0], 1, 1))
+
+    problem = CallbackProblem(2, _quadratic_cost([0.0, 0.0]), equalities=line)
+    rng = np.random.default_rng(7)
+    X0 = np.array([1.5, -0.5]) + 0.2 * rng.normal(size=(200, 2))
+    out = _run(problem, X0, formulation=make_formulation("augmented_lagrangian",
+                                                         max_penalty=1e3),
+               method="Q", tolerance=1e-5, max_steps=1000, inner_tolerance=1e-4)
+    assert np.all(out.violation <= 1e-5)
+    u = (out.particles[:, 0] + out.particles[:, 1]) / np.sqrt(2.0)
+    exact = rng.normal(size=100_000)[:, None] / np.sqrt(2.0) * np.ones(2)  # exact sampler
+    u_exact = (exact[:, 0] + exact[:, 1]) / np.sqrt(2.0)
+    assert abs(u_exact.mean()) < 0.01 and abs(u_exact.std() - 1.0) < 0.01
+    assert abs(u.mean()) < 0.05
+    assert abs(u.std() - 1.0) < 0.05
+    np.testing.assert_allclose(out.particles[:, 0].std(), 1.0 / np.sqrt(2.0), rtol=0.05)

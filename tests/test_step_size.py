@@ -1,0 +1,237 @@
+"""Tests for drake_svgd.stein.step_size: curvature rule, Armijo, growth, Fixed, Adam, per particle.
+
+The objective in most tests is the 1-D quadratic U(x) = a x^2 / 2 per particle. Along a
+direction phi, U(x + eps phi) - U(x) = eps U'(x) phi + (a/2) eps^2 phi^2 exactly, so with
+slope = U'(x) phi the curvature test
+
+    change - eps * slope <= 1/2 eps phi^2   <=>   (a/2) eps^2 phi^2 <= (1/2) eps phi^2
+                                            <=>   eps <= 1/a,
+
+whatever the sign of the slope. Armijo, change <= c eps slope with 0 < c < 1, can only pass
+when slope < 0, since change - c eps slope = (1 - c) eps slope + (a/2) eps^2 phi^2 > 0 for
+slope >= 0.
+"""
+import numpy as np
+import pytest
+
+from drake_svgd.stein.step_size import (
+    Adam,
+    BacktrackingLineSearch,
+    FixedStep,
+    PerParticleLineSearch,
+    make_step_rule,
+)
+
+
+def _identity(X):
+    return X
+
+
+def _quadratic(a):
+    a = np.asarray(a, float)
+
+    def objective(X, indices=None):
+        aa = a if indices is None else a[indices]
+        return 0.5 * aa * X[:, 0] ** 2, None
+
+    def gradient(X):
+        return a[:, None] * X if a.ndim else a * X
+
+    return objective, gradient
+
+
+def _shared_step(rule, state, X, phi, a):
+    objective, gradient = _quadratic(a)
+    base, _ = objective(X)
+    slope = float(np.sum(gradient(X) * phi))
+    return rule.step(state, X, phi, objective, base, slope, float(np.sum(phi * phi)), _identity)
+
+
+@pytest.mark.parametrize("a", [0.5, 3.0, 40.0])
+def test_curvature_rule_accepts_exactly_when_eps_at_most_one_over_a(a):
+    # One trial (max_trials = 1), growth 1: the step tried is exactly initial_step.
+    X = np.array([[1.3]])
+    phi = -a * X  # plain gradient descent
+    for eps, expected in [(0.99 / a, True), (1.01 / a, False), (0.5 / a, True), (2.0 / a, False)]:
+        rule = BacktrackingLineSearch(initial_step=eps, growth=1.0, max_trials=1)
+        X_new, _, _, info = _shared_step(rule, rule.init(X), X, phi, a)
+        assert info.accepted is expected, (a, eps)
+        if expected:
+            # x (1 - a eps), and the objective change reported is U(new) - U(old).
+            np.testing.assert_allclose(X_new, X * (1 - a * eps), rtol=1e-14)
+            assert info.objective_change == pytest.approx(
+                0.5 * a * 1.3 ** 2 * ((1 - a * eps) ** 2 - 1), rel=1e-10)
+        else:
+            assert np.array_equal(X_new, X)
+            assert info.step_size == 0.0
+
+
+def test_backtracking_halves_to_the_first_step_below_one_over_a():
+    # a = 3, start at eps = 1: 1 and 1/2 exceed 1/3, 1/4 passes -> 3 trials.
+    rule = BacktrackingLineSearch(initial_step=1.0, growth=1.0)
+    X = np.array([[1.0], [-2.0]])
+    _, _, state, info = _shared_step(rule, rule.init(X), X, -3.0 * X, 3.0)
+    assert info.accepted and info.num_trials == 3 and info.step_size == 0.25
+    assert state.step_size == 0.25
+
+
+def test_non_descent_direction_curvature_accepts_and_armijo_fails():
+    # The repulsion case: phi is not a descent direction of U. x = 1, a = 3, U'(1) = 3, and
+    # phi = +1 (the pull -3 plus a repulsion +4): slope = 3 > 0. The curvature rule needs only
+    # eps <= 1/a = 1/3 -> from eps = 1: 1, 1/2 rejected, 1/4 accepted (order 1/a). Armijo
+    # can never pass with slope > 0 (see module docstring): all 40 trials fail and the
+    # particles stay put.
+    X = np.array([[1.0]])
+    phi = np.array([[1.0]])
+    curvature = BacktrackingLineSearch(initial_step=1.0, growth=1.0)
+    X_new, _, _, info = _shared_step(curvature, curvature.init(X), X, phi, 3.0)
+    assert info.accepted and info.step_size == 0.25 and info.num_trials == 3
+    np.testing.assert_allclose(X_new, [[1.25]])
+    armijo = BacktrackingLineSearch(initial_step=1.0, growth=1.0, acceptance="armijo")
+    X_new, payload, _, info = _shared_step(armijo, armijo.init(X), X, phi, 3.0)
+    assert not info.accepted and info.num_trials == 40 and info.step_size == 0.0
+    assert np.array_equal(X_new, X) and payload is None
+    # With a descent direction both rules accept the same first step.
+    X_new, _, _, info = _shared_step(armijo, armijo.init(X), X, -3.0 * X, 3.0)
+    assert info.accepted and info.step_size == 0.5
+
+
+def test_step_grows_after_acceptance_and_is_capped():
+    # a = 1 (accept eps <= 1), initial 0.1, growth 2: init stores 0.05, so the steps tried
+    # first are 0.1, 0.2, 0.4, 0.8, then 1.6 (rejected) -> 0.8, and again 1.6 -> 0.8.
+    rule = BacktrackingLineSearch(initial_step=0.1, growth=2.0)
+    X = np.array([[1.0]])
+    state = rule.init(X)
+    sizes = []
+    for _ in range(6):
+        X, _, state, info = _shared_step(rule, state, X, -X, 1.0)
+        sizes.append(info.step_size)
+    np.testing.assert_allclose(sizes, [0.1, 0.2, 0.4, 0.8, 0.8, 0.8], rtol=1e-14)
+    # max_step caps the trial: 0.1, then 0.2 -> 0.15, then 0.3 -> 0.15.
+    rule = BacktrackingLineSearch(initial_step=0.1, growth=2.0, max_step=0.15)
+    X = np.array([[1.0]])
+    state = rule.init(X)
+    sizes = []
+    for _ in range(3):
+        X, _, state, info = _shared_step(rule, state, X, -X, 1.0)
+        sizes.append(info.step_size)
+    assert sizes == [0.1, 0.15, 0.15]
+
+
+def test_non_finite_objective_is_rejected():
+    # U = x^2 / 2 inside |x| < 1.2, inf (or nan) outside. From x = 1 along phi = +1 the
+    # step eps is accepted only when 1 + eps < 1.2 and eps <= 1 (curvature):
+    # eps = 1, 1/2, 1/4 give 2, 1.5, 1.25 -> non-finite; 1/8 -> 1.125 accepted.
+    for bad in (np.inf, np.nan):
+        def objective(X, bad=bad):
+            return np.where(np.abs(X[:, 0]) < 1.2, 0.5 * X[:, 0] ** 2, bad), None
+
+        rule = BacktrackingLineSearch(initial_step=1.0, growth=1.0)
+        X = np.array([[1.0]])
+        X_new, _, _, info = rule.step(rule.init(X), X, np.ones((1, 1)), objective,
+                                      np.array([0.5]), 1.0, 1.0, _identity)
+        assert info.accepted and info.step_size == 0.125 and info.num_trials == 4
+        np.testing.assert_allclose(X_new, [[1.125]])
+
+
+def test_trial_points_are_projected():
+    rule = BacktrackingLineSearch(initial_step=0.5, growth=1.0)
+    X = np.array([[0.8]])
+    objective, _ = _quadratic(0.1)
+    X_new, _, _, info = rule.step(rule.init(X), X, np.ones((1, 1)), objective,
+                                  objective(X)[0], 0.08, 1.0, lambda Z: np.minimum(Z, 1.0))
+    assert info.accepted and X_new[0, 0] == 1.0
+
+
+def test_line_search_parameter_validation():
+    with pytest.raises(ValueError, match="`acceptance` must be 'curvature' or 'armijo'"):
+        BacktrackingLineSearch(acceptance="wolfe")
+    with pytest.raises(ValueError, match="line search needs 0 < shrink < 1"):
+        BacktrackingLineSearch(shrink=1.5)
+    with pytest.raises(ValueError, match="unknown `step_rule` 'newton'"):
+        make_step_rule("newton")
+    with pytest.raises(ValueError, match="bad `step_parameters` for 'fixed'"):
+        make_step_rule("fixed", growth=2.0)
+    with pytest.raises(ValueError, match="`step_size` must be positive"):
+        FixedStep(0.0)
+    with pytest.raises(ValueError, match="`step_size` must be positive"):
+        Adam(-1.0)
+
+
+def test_fixed_step_moves_by_eps_phi_and_projects():
+    rule = FixedStep(0.25)
+    X = np.array([[0.0, 1.0], [2.0, -1.0]])
+    phi = np.array([[1.0, 2.0], [-4.0, 8.0]])
+    X_new, _, state, info = rule.step(rule.init(X), X, phi, None, None, 0.0, 0.0, _identity)
+    np.testing.assert_allclose(X_new, [[0.25, 1.5], [1.0, 1.0]], rtol=1e-14)
+    assert info.accepted and info.step_size == 0.25 and state.step_size == 0.25
+    X_new, _, _, _ = rule.step(state, X, phi, None, None, 0.0, 0.0,
+                               lambda Z: np.clip(Z, -1.0, 1.2))
+    np.testing.assert_allclose(X_new, [[0.25, 1.2], [1.0, 1.0]], rtol=1e-14)
+
+
+def test_adam_first_step_is_step_size_times_sign():
+    # t = 1: m = (1 - b1) phi, v = (1 - b2) phi^2, bias-corrected m_hat = phi, v_hat = phi^2:
+    # the move is lr phi / (|phi| + 1e-8) = lr sign(phi) up to lr 1e-8 / |phi| (< 1e-9 here).
+    rule = Adam(step_size=0.01)
+    X = np.zeros((2, 3))
+    phi = np.array([[5.0, -0.1, 30.0], [-2.0, 0.5, -1e3]])
+    X_new, _, state, info = rule.step(rule.init(X), X, phi, None, None, 0.0, 0.0, _identity)
+    np.testing.assert_allclose(X_new, 0.01 * np.sign(phi), rtol=1e-6)
+    assert state.t == 1 and info.accepted
+    # Second step with the same phi: m_hat = phi and v_hat = phi^2 again -> same move.
+    X2, _, state, _ = rule.step(state, X_new, phi, None, None, 0.0, 0.0, _identity)
+    np.testing.assert_allclose(X2 - X_new, 0.01 * np.sign(phi), rtol=1e-6)
+    assert state.t == 2
+
+
+def test_per_particle_line_search_gives_each_particle_its_own_step():
+    # Two particles, U_i = a_i x_i^2 / 2, phi_i = -a_i x_i, start eps = 1 (growth 1).
+    # a_0 = 0.8: 1 <= 1/0.8 -> accepted at trial 1, eps_0 = 1.
+    # a_1 = 10:  1, 1/2, 1/4, 1/8 > 1/10, 1/16 passes -> eps_1 = 1/16 after 5 trials.
+    a = np.array([0.8, 10.0])
+    objective, gradient = _quadratic(a)
+    X = np.array([[1.0], [1.0]])
+    phi = -gradient(X)
+    rule = PerParticleLineSearch(initial_step=1.0, growth=1.0)
+    base, _ = objective(X)
+    calls = []
+
+    def recording(Z, indices):
+        calls.append(np.array(indices))
+        return objective(Z, indices)
+
+    X_new, (accepted, _), state, info = rule.step(
+        rule.init(X), X, phi, recording, base, np.sum(gradient(X) * phi, axis=1),
+        np.sum(phi * phi, axis=1), _identity)
+    np.testing.assert_allclose(state.step_size, [1.0, 1.0 / 16], rtol=1e-14)
+    np.testing.assert_allclose(X_new[:, 0], [1 - 0.8, 1 - 10 / 16], rtol=1e-14)
+    assert accepted.all() and info.num_trials == 5
+    # Only the pending particle is re-evaluated after the first trial.
+    assert [c.tolist() for c in calls] == [[0, 1], [1], [1], [1], [1]]
+    # The shared rule on the same problem takes one step for both, set by the stiff one.
+    shared = BacktrackingLineSearch(initial_step=1.0, growth=1.0)
+    _, _, _, info = shared.step(shared.init(X), X, phi, objective, base,
+                                float(np.sum(gradient(X) * phi)), float(np.sum(phi * phi)),
+                                _identity)
+    # Sum test: (0.8 * 0.64 + 10 * 100) eps^2 / 2 <= (0.64 + 100) eps / 2
+    # -> eps <= 100.64 / 1000.512 ~ 0.1006 -> first power of 1/2 below: 1/16.
+    assert info.step_size == 1.0 / 16
+
+
+def test_per_particle_line_search_leaves_a_hopeless_particle_in_place():
+    # Particle 1 has a non-finite objective at every trial point: it stays put, and the
+    # other particle still moves.
+    def objective(Z, indices):
+        values = 0.5 * Z[:, 0] ** 2
+        return np.where(indices == 1, np.inf, values), None
+
+    X = np.array([[1.0], [1.0]])
+    phi = -X
+    rule = PerParticleLineSearch(initial_step=0.5, growth=1.0, max_trials=5)
+    X_new, (accepted, _), _, info = rule.step(
+        rule.init(X), X, phi, objective, 0.5 * X[:, 0] ** 2, np.array([-1.0, -1.0]),
+        np.array([1.0, 1.0]), _identity)
+    assert accepted.tolist() == [True, False]
+    np.testing.assert_allclose(X_new, [[0.5], [1.0]])
+    assert info.accepted
