@@ -62,6 +62,12 @@ class SvgdOptions:
         RMS spread.
     initial_std : float
         Standard deviation of the initial Gaussian draw in unbounded coordinates.
+    hybrid_tolerance : float
+        The hybrid method's p phase ends once every particle violates by at most this (and
+        its inner loop converged); restoration then brings each particle to ``tolerance``.
+        A moderate value keeps the shared penalty, and so the stiffness that sets the one
+        shared step size, small: the particles it leaves outside are this close to the
+        boundary, so moving them onto it changes the distribution by a negligible amount.
     feasibility_phase : bool
         For barriers: move infeasible initial particles strictly inside first (otherwise a
         log barrier with an infeasible start raises).
@@ -90,6 +96,7 @@ class SvgdOptions:
     inner_max_steps: int = 200
     inner_tolerance: float = 1e-3
     initial_std: float = 1.0
+    hybrid_tolerance: float = 1e-2
     feasibility_phase: bool = False
     record_particles: bool = False
     verbose: bool = False
@@ -99,7 +106,8 @@ class SvgdOptions:
         object.__setattr__(self, "step_parameters", _frozen(self.step_parameters))
         if not (isinstance(self.num_particles, int) and self.num_particles >= 1):
             raise ValueError(f"`num_particles` must be a positive int, got {self.num_particles!r}")
-        for name in ("alpha", "tolerance", "inner_tolerance", "initial_std", "bandwidth_factor"):
+        for name in ("alpha", "tolerance", "inner_tolerance", "initial_std", "bandwidth_factor",
+                     "hybrid_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")

@@ -127,7 +127,9 @@ def sample(problem: BatchedProblem, initial_guess=None,
     X0, feasibility_info = _check_interior(problem, X0, formulation, options, inequality_names)
     settings = SteinSettings(
         method="p" if options.method == "hybrid" else options.method, alpha=options.alpha,
-        tolerance=options.tolerance, max_steps=options.max_steps,
+        tolerance=(max(options.hybrid_tolerance, options.tolerance)
+                   if options.method == "hybrid" else options.tolerance),
+        max_steps=options.max_steps,
         max_outer_iterations=options.max_outer_iterations,
         inner_max_steps=options.inner_max_steps, inner_tolerance=options.inner_tolerance,
         pooling=options.pooling, box=options.resolved_box,

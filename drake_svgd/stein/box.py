@@ -63,11 +63,15 @@ class _Map:
 
     @property
     def _centre(self):
-        return np.where(self._mapped, 0.5 * (self.lower + self.upper), 0.0)
+        m = self._mapped
+        return np.where(m, 0.5 * (np.where(m, self.lower, 0.0) + np.where(m, self.upper, 0.0)),
+                        0.0)
 
     @property
     def _radius(self):
-        return np.where(self._mapped, 0.5 * (self.upper - self.lower), 1.0)
+        m = self._mapped
+        return np.where(m, 0.5 * (np.where(m, self.upper, 1.0) - np.where(m, self.lower, -1.0)),
+                        1.0)
 
     def to_problem(self, X: np.ndarray) -> np.ndarray:
         Y = np.where(self._mapped, self._centre + self._radius * self._unit(X), X)
@@ -117,7 +121,7 @@ class TanhMap(_Map):
 
 
 class SigmoidMap(_Map):
-    """y = lower + (upper - lower) sigmoid(2x), written as c + r tanh(x) would be."""
+    """y = lower + (upper - lower) sigmoid(x), i.e. c + r (2 sigmoid(x) - 1)."""
 
     name = "sigmoid"
 

@@ -184,10 +184,13 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         log_det, _ = box.log_det(X_)
         return alpha * E_.cost + L - log_det, dL_dh, dL_dg
 
-    def objective(X_trial):
+    def objective(X_trial, indices=None):
         Y_t, E_t = space.evaluate(X_trial, gradients=False)
-        U_t, _, _ = potential(E_t, X_trial, params)
-        return U_t, (Y_t, E_t)
+        p = params if indices is None else _take_params(params, indices)
+        U_t, _, _ = potential(E_t, X_trial, p)
+        return U_t, None
+
+    per_particle = getattr(step_rule, "needs_subset_objective", False)
 
     step_state = step_rule.init(X)
     largest_step = 0.0
@@ -220,8 +223,10 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 phi = stein_direction(k_eval, -alpha * df) - grad_L
             else:
                 phi = stein_direction(k_eval, -grad_U)
-            slope = float(np.sum(grad_U * phi))
-            phi_norm_sq = float(np.sum(phi * phi))
+            slope = np.sum(grad_U * phi, axis=1)
+            phi_norm_sq = np.sum(phi * phi, axis=1)
+            if not per_particle:
+                slope, phi_norm_sq = float(slope.sum()), float(phi_norm_sq.sum())
             X_new, payload, step_state, info = step_rule.step(
                 step_state, X, phi, objective, U, slope, phi_norm_sq, box.project)
             num_steps += 1
@@ -231,7 +236,6 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                                      displacement)
             if info.accepted:
                 X = X_new
-                # The accepted trial's values are known; only the gradients are new.
                 Y, E = space.evaluate(X, gradients=True)
             if progress is not None and num_steps % 10 == 0:
                 progress({"steps": num_steps, "step_size": info.step_size,
@@ -273,6 +277,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                         history=history, num_steps=num_steps, num_outer_iterations=outer,
                         inner_converged=inner_converged, num_evaluations=space.num_evaluations,
                         wall_time=time.perf_counter() - start)
+
+
+def _take_params(params, indices):
+    """Parameters of a subset of particles (shared parameter sets pass through)."""
+    return type(params)(*[a[indices] if a.shape[0] > 1 else a for a in params])
 
 
 def _strip_box_rows(E: Evaluation, wrapped: InequalityBox) -> Evaluation:

@@ -29,6 +29,7 @@ __all__ = [
     "RBFKernel",
     "IndependentKernel",
     "median_heuristic",
+    "median_heuristic_from_particles",
     "pairwise_squared_distances",
     "stein_direction",
 ]
@@ -55,6 +56,7 @@ class Kernel(Protocol):
 
 def pairwise_squared_distances(X: np.ndarray) -> np.ndarray:
     """``D[i, j] = ||x_i - x_j||^2`` through one matrix product (no (n, n, d) tensor)."""
+    X = X - X.mean(axis=0)  # translation invariant; avoids cancellation far from 0
     sq = np.einsum("ij,ij->i", X, X)
     D = X @ X.T
     D *= -2.0
@@ -65,18 +67,33 @@ def pairwise_squared_distances(X: np.ndarray) -> np.ndarray:
     return D
 
 
-def _pair_sample(D: np.ndarray, max_pairs: int) -> np.ndarray:
-    """Off-diagonal entries of the symmetric D: all pairs i<j, or an evenly spread subset."""
-    n = D.shape[0]
-    num_pairs = n * (n - 1) // 2
-    if num_pairs <= max_pairs:
-        return D[np.triu_indices(n, k=1)]
-    # Pairs (i, i + s mod n) for shifts s in 1..n//2 enumerate every unordered pair once
-    # (twice for s = n/2); take evenly spaced shifts so the subset is deterministic.
+def _pair_indices(n: int, max_pairs: int):
+    """Index pairs (i, j) for the median: all i < j, or a fixed, evenly spread subset.
+
+    Pairs (i, i + s mod n) for shifts s in 1..n//2 enumerate every unordered pair once
+    (twice for s = n/2); evenly spaced shifts keep the subset deterministic.
+    """
+    if n * (n - 1) // 2 <= max_pairs:
+        return np.triu_indices(n, k=1)
     num_shifts = max(1, max_pairs // n)
     shifts = np.unique(np.linspace(1, n // 2, num_shifts).astype(int))
     rows = np.arange(n)
-    return D[rows[None, :], (rows[None, :] + shifts[:, None]) % n].ravel()
+    return (np.broadcast_to(rows, (shifts.size, n)).ravel(),
+            ((rows[None, :] + shifts[:, None]) % n).ravel())
+
+
+def _median(values: np.ndarray) -> float:
+    k = values.size // 2
+    if values.size % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, [k - 1, k])
+    return float(0.5 * (part[k - 1] + part[k]))
+
+
+def _bandwidth(med: float, n: int, factor: float) -> float:
+    if n < 2 or not np.isfinite(med) or med <= 0.0:
+        return 1.0
+    return factor * med / np.log(n + 1.0)
 
 
 def median_heuristic(D: np.ndarray, factor: float = 1.0,
@@ -88,13 +105,59 @@ def median_heuristic(D: np.ndarray, factor: float = 1.0,
     n = D.shape[0]
     if n < 2:
         return 1.0
-    pairs = _pair_sample(D, max_pairs)
-    k = pairs.size // 2
-    med = float(np.partition(pairs, k)[k]) if pairs.size % 2 else float(
-        0.5 * np.sum(np.partition(pairs, [k - 1, k])[k - 1:k + 1]))
-    if not np.isfinite(med) or med <= 0.0:
+    i, j = _pair_indices(n, max_pairs)
+    return _bandwidth(_median(D[i, j]), n, factor)
+
+
+def median_heuristic_from_particles(X: np.ndarray, factor: float = 1.0,
+                                    max_pairs: int = MEDIAN_MAX_PAIRS) -> float:
+    """The same bandwidth as :func:`median_heuristic`, from the particles directly.
+
+    Computes only the sampled pairs' distances, so the bandwidth rule needs no n x n pass.
+    """
+    n = X.shape[0]
+    if n < 2:
         return 1.0
-    return factor * med / np.log(n + 1.0)
+    i, j = _pair_indices(n, max_pairs)
+    diff = X[i] - X[j]
+    return _bandwidth(_median(np.einsum("ij,ij->i", diff, diff)), n, factor)
+
+
+def _rbf_tiles(X: np.ndarray, h: float, block: int):
+    """K and [K @ X, K.sum(1)] built in cache-sized tiles of the upper triangle (X centred).
+
+    Each tile is exponentiated once and mirrored, so K is written once and exp runs on half
+    the entries; the exponent -||x_i - x_j||^2 / h is formed as (2/h) x_i.x_j - |x_i|^2/h
+    - |x_j|^2/h and clamped at 0 (rounding can make a tiny distance negative).
+    """
+    n, d = X.shape
+    a = 2.0 / h
+    s = np.einsum("ij,ij->i", X, X) * (-1.0 / h)
+    XA = np.empty((n, d + 1))
+    XA[:, :d] = X
+    XA[:, d] = 1.0
+    KXA = np.zeros((n, d + 1))
+    K = np.empty((n, n))
+    buf = np.empty(block * block)
+    for i0 in range(0, n, block):
+        i1 = min(i0 + block, n)
+        for j0 in range(i0, n, block):
+            j1 = min(j0 + block, n)
+            T = buf[:(i1 - i0) * (j1 - j0)].reshape(i1 - i0, j1 - j0)
+            np.dot(X[i0:i1], X[j0:j1].T, out=T)
+            T *= a
+            T += s[i0:i1, None]
+            T += s[None, j0:j1]
+            np.minimum(T, 0.0, out=T)
+            if i0 == j0:
+                np.fill_diagonal(T, 0.0)
+            np.exp(T, out=T)
+            K[i0:i1, j0:j1] = T
+            KXA[i0:i1] += T @ XA[j0:j1]
+            if j0 != i0:
+                K[j0:j1, i0:i1] = T.T
+                KXA[j0:j1] += T.T @ XA[i0:i1]
+    return K, KXA
 
 
 @dataclass(frozen=True)
@@ -107,10 +170,14 @@ class RBFKernel:
         Multiplies the median-heuristic bandwidth.
     bandwidth : float, optional
         A fixed bandwidth ``h``; overrides the heuristic.
+    block_size : int
+        Tile size of the kernel matrix build (cache-sized tiles; measured in
+        ``bench/bench_stein_step.py``).
     """
 
     bandwidth_factor: float = 1.0
     bandwidth: Optional[float] = None
+    block_size: int = 192
 
     def __post_init__(self):
         if not self.bandwidth_factor > 0:
@@ -119,13 +186,17 @@ class RBFKernel:
             raise ValueError(f"`bandwidth` must be positive, got {self.bandwidth}")
 
     def __call__(self, X: np.ndarray) -> KernelEvaluation:
-        D = pairwise_squared_distances(X)
-        h = self.bandwidth if self.bandwidth is not None else median_heuristic(
-            D, self.bandwidth_factor)
-        K = np.exp(D * (-1.0 / h), out=D)  # reuse the distance buffer
+        X = np.ascontiguousarray(X, dtype=float)
+        h = self.bandwidth if self.bandwidth is not None else median_heuristic_from_particles(
+            X, self.bandwidth_factor)
+        # Distances are translation invariant; centring keeps |x|^2 small so the expansion
+        # in the tiles does not cancel away the distances of a tight cluster far from 0.
+        X = X - X.mean(axis=0)
+        K, KXA = _rbf_tiles(X, h, self.block_size)
+        d = X.shape[1]
         # grad_{x_j} k(x_j, x_i) = (2/h) (x_i - x_j) k_ij, summed over j.
-        repulsion = (2.0 / h) * (X * K.sum(axis=1)[:, None] - K @ X)
-        return KernelEvaluation(matrix=K, repulsion=repulsion, bandwidth=h)
+        repulsion = (2.0 / h) * (X * KXA[:, d:] - KXA[:, :d])
+        return KernelEvaluation(matrix=K, repulsion=repulsion, bandwidth=float(h))
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from typing import Any, Callable, NamedTuple, Tuple
 
 import numpy as np
 
-__all__ = ["BacktrackingLineSearch", "FixedStep", "Adam", "STEP_RULES", "make_step_rule",
+__all__ = ["BacktrackingLineSearch", "PerParticleLineSearch", "FixedStep", "Adam", "STEP_RULES", "make_step_rule",
            "StepInfo"]
 
 
@@ -101,6 +101,60 @@ class BacktrackingLineSearch:
         return X, None, LineSearchState(max(eps, self.min_step)), StepInfo(0.0, trial, False, 0.0)
 
 
+class PerParticleState(NamedTuple):
+    step_size: np.ndarray  # (n,)
+
+
+class PerParticleLineSearch(BacktrackingLineSearch):
+    """Backtracking with one step size per particle (Chen & Ghattas' choice, noted in the paper).
+
+    The objective sum_i U_i is separable in the particles (the kernel is not in it), so each
+    particle can run the acceptance test on its own U_i with its own eps_i. A stiff particle
+    (near a barrier, on a steep penalty) then no longer sets the step of all the others;
+    the direction is still the coupled Stein direction. Trials re-evaluate only the
+    particles not yet accepted. The ``objective`` callable must accept a subset: it is
+    called as ``objective(X_subset, indices)``.
+    """
+
+    name = "per_particle_line_search"
+    needs_subset_objective = True
+
+    def init(self, X: np.ndarray) -> PerParticleState:
+        return PerParticleState(np.full(X.shape[0], self.initial_step / self.growth))
+
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+        n = X.shape[0]
+        eps = np.minimum(state.step_size * self.growth, self.max_step)
+        slopes = np.asarray(slope)          # per-particle slopes (n,)
+        norms = np.asarray(phi_norm_sq)     # per-particle |phi_i|^2 (n,)
+        accepted = np.zeros(n, dtype=bool)
+        X_new = X.copy()
+        pending = np.arange(n)
+        payloads = []
+        trials = 0
+        for trials in range(1, self.max_trials + 1):
+            X_trial = project(X[pending] + eps[pending, None] * phi[pending])
+            values, payload = objective(X_trial, pending)
+            with np.errstate(invalid="ignore"):
+                change = values - base[pending]
+            if self.acceptance == "armijo":
+                ok = change <= self.armijo_c * eps[pending] * slopes[pending]
+            else:
+                ok = change - eps[pending] * slopes[pending] <= 0.5 * eps[pending] * norms[pending]
+            ok &= np.isfinite(change)
+            done = pending[ok]
+            X_new[done] = X_trial[ok]
+            accepted[done] = True
+            payloads.append((done, ok, payload))
+            eps[pending[~ok]] *= self.shrink
+            pending = pending[~ok]
+            if pending.size == 0 or np.all(eps[pending] < self.min_step):
+                break
+        eps = np.maximum(eps, self.min_step)
+        info = StepInfo(float(np.median(eps)), trials, bool(accepted.any()), float("nan"))
+        return X_new, (accepted, payloads), PerParticleState(eps), info
+
+
 class FixedState(NamedTuple):
     step_size: float
 
@@ -159,7 +213,9 @@ class Adam:
                 StepInfo(state.step_size, 0, True, float("nan")))
 
 
-STEP_RULES = {"line_search": BacktrackingLineSearch, "fixed": FixedStep, "adam": Adam}
+STEP_RULES = {"line_search": BacktrackingLineSearch,
+              "per_particle_line_search": PerParticleLineSearch,
+              "fixed": FixedStep, "adam": Adam}
 
 
 def make_step_rule(name_or_object, **parameters):

@@ -1,0 +1,52 @@
+"""Command line: ``drake-svgd <experiment>``; each experiment has a quick and a full size."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import List, Optional
+
+__all__ = ["main"]
+
+
+def _toy2d(args) -> int:
+    from .experiments.toy_2d import format_table, run_toy_2d
+    n = args.num_particles or (300 if args.quick else 2000)
+    steps = args.max_steps or (600 if args.quick else 1000)
+    print(f"drake-svgd toy2d: {n} particles, alpha {args.alpha:g}, <= {steps} gradient steps "
+          f"per cell, EMD against {args.reference_sets} rejection sets")
+    start = time.perf_counter()
+    report = run_toy_2d(num_particles=n, alpha=args.alpha, seed=args.seed, max_steps=steps,
+                        num_reference_sets=args.reference_sets, out_dir=args.out,
+                        verbose=args.verbose)
+    print()
+    print(format_table(report))
+    best = min((r for r in report.rows if r.feasible_fraction == 1.0),
+               key=lambda r: r.emd, default=None)
+    if best is not None:
+        print(f"best fully feasible: {best.method}/{best.formulation}: EMD {best.emd:.3f} = "
+              f"{best.emd_over_floor:.2f}x the noise floor")
+    print(f"figure: {report.figure}\ntable: {args.out}/toy_2d.md, json: {args.out}/toy_2d.json"
+          f"\ntotal {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="drake-svgd", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    toy = sub.add_parser("toy2d", help="the paper's 2D example: EMD table and figure")
+    toy.add_argument("--quick", action="store_true", help="300 particles, 600 steps per cell")
+    toy.add_argument("--num-particles", type=int, default=None)
+    toy.add_argument("--max-steps", type=int, default=None)
+    toy.add_argument("--alpha", type=float, default=1.0)
+    toy.add_argument("--seed", type=int, default=0)
+    toy.add_argument("--reference-sets", type=int, default=4)
+    toy.add_argument("--out", default="results/toy_2d")
+    toy.add_argument("--verbose", action="store_true", help="progress bars")
+    toy.set_defaults(func=_toy2d)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # The paper's 2D example with drake_svgd
+#
+# f(x) = x1 + x2 on the disk x1² + x2² ≤ 2, box [-2, 2]², α = 1 (the paper states neither α
+# nor the box). We sample p(x) ∝ exp(-α f(x)) on the disk with every method and formulation
+# and score each particle set by its EMD to exact rejection samples.
+#
+# Sizes come from environment variables so the test suite can run this notebook small.
+
+# %%
+import os
+
+import numpy as np
+
+from drake_svgd import SvgdOptions, SvgdSolver
+from drake_svgd.experiments.toy_2d import format_table, run_toy_2d
+from drake_svgd.problems.toy_2d import make_toy_2d_problem
+
+NUM_PARTICLES = int(os.environ.get("DRAKE_SVGD_EXAMPLE_PARTICLES", "2000"))
+MAX_STEPS = int(os.environ.get("DRAKE_SVGD_EXAMPLE_STEPS", "1000"))
+OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/toy_2d_notebook")
+
+# %% [markdown]
+# ## One solve, the way a Drake user writes it
+
+# %%
+toy = make_toy_2d_problem(alpha=1.0)
+result = SvgdSolver().Solve(toy.prog, None, SvgdOptions(num_particles=NUM_PARTICLES,
+                                                        alpha=1.0, seed=0,
+                                                        max_steps=MAX_STEPS))
+print(result.summary())
+print("best particle", result.GetSolution(toy.x), "cost", result.get_optimal_cost())
+print("particles", result.GetParticles(toy.x).shape,
+      "all satisfy CheckSatisfied at 1e-6:",
+      all(toy.prog.CheckSatisfied(toy.prog.GetAllConstraints(), p, 1e-6)
+          for p in result.GetParticles(toy.x)))
+
+# %% [markdown]
+# ## Every cell of the paper's table, plus our default
+
+# %%
+report = run_toy_2d(num_particles=NUM_PARTICLES, max_steps=MAX_STEPS, out_dir=OUT_DIR)
+print(format_table(report))
+
+# %% [markdown]
+# ## The figure (paper Fig. 1 style)
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+display(Image(filename=report.figure))

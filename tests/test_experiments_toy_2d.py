@@ -1,0 +1,57 @@
+"""The 2D experiment: every paper cell is reported, and the default method is accurate and
+exactly feasible. Quick size by default; ``pytest --full`` runs the paper's 2000 particles."""
+import json
+
+import numpy as np
+import pytest
+
+from drake_svgd.experiments.toy_2d import DEFAULT_CELLS, PAPER_EMD, format_table, run_toy_2d
+from drake_svgd.problems.toy_2d import log_density, make_toy_2d_problem, rejection_sample
+
+
+def test_rejection_sampler_matches_the_exact_marginal_mean():
+    # E[x1] under exp(-(x1+x2)) on the disk, by quadrature on a fine grid (independent of the
+    # sampler). With 20000 samples the standard error of the mean is about 0.6/sqrt(2e4)
+    # = 0.004; 0.02 is five standard errors.
+    grid = np.linspace(-np.sqrt(2), np.sqrt(2), 1201)
+    G1, G2 = np.meshgrid(grid, grid)
+    w = np.exp(log_density(np.stack([G1, G2], axis=-1)))
+    exact_mean = float((w * G1).sum() / w.sum())
+    X = rejection_sample(20_000, np.random.default_rng(0))
+    assert np.all(np.sum(X * X, axis=1) <= 2.0)
+    assert abs(X[:, 0].mean() - exact_mean) < 0.02
+    assert abs(X[:, 1].mean() - exact_mean) < 0.02
+
+
+def test_toy_program_is_what_a_drake_user_writes():
+    toy = make_toy_2d_problem()
+    kinds = sorted(type(b.evaluator()).__name__ for b in toy.prog.GetAllConstraints())
+    assert kinds == ["BoundingBoxConstraint", "QuadraticConstraint"]
+
+
+@pytest.mark.slow
+def test_table_has_every_paper_cell_and_hybrid_is_accurate_and_feasible(tmp_path, full_size):
+    n, steps = (2000, 1000) if full_size else (300, 600)
+    report = run_toy_2d(num_particles=n, max_steps=steps, out_dir=str(tmp_path), log=None)
+    cells = {(r.method, r.formulation) for r in report.rows}
+    assert set(PAPER_EMD) <= cells and set(DEFAULT_CELLS) == cells
+    table = format_table(report)
+    for (method, formulation), paper in PAPER_EMD.items():
+        assert f"| {method} | {formulation} |" in table and f"{paper:.3f}" in table
+    saved = json.loads((tmp_path / "toy_2d.json").read_text())
+    assert len(saved["rows"]) == len(DEFAULT_CELLS)
+    assert (tmp_path / "toy_2d.png").stat().st_size > 10_000
+    rows = {(r.method, r.formulation): r for r in report.rows}
+    hybrid = rows[("hybrid", "augmented_lagrangian")]
+    q_al = rows[("Q", "augmented_lagrangian")]
+    # The claim of the default method: every particle feasible at 1e-6 ...
+    assert hybrid.feasible_fraction == 1.0 and hybrid.max_violation <= 1e-6
+    # ... and as close to the exact distribution as the sampling noise allows. The floor is the
+    # mean EMD between independent exact sets of the same size; 1.2x is the issue's target at
+    # the full size. At the quick size (300 particles, 600 steps) we allow 1.5x: the run is
+    # shorter and the four-set average of the floor itself moves by about 10 %.
+    limit = 1.2 if full_size else 1.5
+    assert hybrid.emd_over_floor <= limit, table
+    # The Q method piles particles on the boundary: it must score clearly worse than hybrid.
+    assert q_al.feasible_fraction == 1.0
+    assert q_al.emd > 1.3 * hybrid.emd, table
