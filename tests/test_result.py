@@ -1,0 +1,220 @@
+"""SvgdResult: pydrake-like accessors, the best particle, status/message, history, and the
+conversion to a pydrake MathematicalProgramResult."""
+import numpy as np
+import pytest
+
+from pydrake.solvers import MathematicalProgram, MathematicalProgramResult
+from pydrake.symbolic import Variable
+
+from drake_svgd.options import SvgdOptions
+from drake_svgd.result import SvgdResult, SvgdStatus
+from drake_svgd.solver import SvgdSolver
+
+from reference_programs import bounds_only_program, equality_program, inequality_program
+
+N = 20
+
+
+@pytest.fixture(scope="module")
+def run():
+    """A short Q run on the 3-variable equality program that ends with most, not all,
+    particles feasible (so the best particle has infeasible competitors)."""
+    ref = equality_program()
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=N, method="Q", alpha=10.0, seed=0, max_steps=800,
+        formulation_parameters={"initial_penalty": 10.0}))
+    return ref, result
+
+
+def _crafted(costs, violations, tolerance=1e-6, x=None):
+    n = len(costs)
+    X = np.arange(2 * n, dtype=float).reshape(n, 2)
+    return SvgdResult(particles=X, costs=np.asarray(costs, float),
+                      violations=np.asarray(violations, float), tolerance=tolerance,
+                      num_gradient_steps=0, num_outer_iterations=0,
+                      status=SvgdStatus.FEASIBLE_NOT_CONVERGED, history=[], wall_time=0.0,
+                      options=None, decision_variables=x)
+
+
+# --- accessors ----------------------------------------------------------------------
+
+def test_get_particles_shapes(run):
+    ref, result = run
+    assert result.GetParticles().shape == (N, 3)
+    assert result.GetParticles(ref.x).shape == (N, 3)
+    assert result.GetParticles(ref.x[0]).shape == (N,)
+    assert result.GetParticles(ref.x[[2, 0]]).shape == (N, 2)
+    np.testing.assert_array_equal(result.GetParticles(ref.x[[2, 0]]),
+                                  result.GetParticles()[:, [2, 0]])
+    M = np.array([[ref.x[0], ref.x[1]], [ref.x[2], ref.x[0]]])
+    assert result.GetParticles(M).shape == (N, 2, 2)
+
+
+def test_get_particles_returns_a_copy(run):
+    ref, result = run
+    X = result.GetParticles(ref.x)
+    X[:] = 1e9
+    assert np.all(result.GetParticles(ref.x) < 1e9)
+
+
+def test_get_solution_types(run):
+    ref, result = run
+    value = result.GetSolution(ref.x[0])
+    assert isinstance(value, float)
+    assert result.GetSolution(ref.x).shape == (3,)
+    assert result.GetSolution(ref.x[1]) == result.GetSolution(ref.x)[1]
+    np.testing.assert_array_equal(result.GetSolution(), result.GetSolution(ref.x))
+
+
+def test_foreign_variable_raises(run):
+    _, result = run
+    with pytest.raises(ValueError, match=r"a variable is not a decision variable of the "
+                                         r"solved program"):
+        result.GetSolution(Variable("stranger"))
+    other = MathematicalProgram().NewContinuousVariables(3, "x")   # same names, other ids
+    with pytest.raises(ValueError, match=r"not a decision variable"):
+        result.GetParticles(other)
+
+
+def test_non_variable_raises(run):
+    _, result = run
+    with pytest.raises(TypeError, match=r"expected pydrake symbolic Variable\(s\), got float"):
+        result.GetSolution(np.array([1.0]))
+
+
+# --- best particle ------------------------------------------------------------------
+
+def test_best_is_the_lowest_cost_feasible_particle():
+    # Particle 0 is cheapest but infeasible (1e-3 > 1e-6); of the feasible 1, 2, 3 the
+    # cheapest is 2.
+    r = _crafted(costs=[-5.0, 1.0, 0.5, 2.0], violations=[1e-3, 0.0, 1e-6, 0.0])
+    assert r.best_index == 2
+    assert r.get_optimal_cost() == 0.5
+    np.testing.assert_array_equal(r.GetSolution(), r.particles[2])
+
+
+def test_best_without_feasible_particles_is_the_least_violating():
+    r = _crafted(costs=[-5.0, 1.0, 0.5], violations=[1e-2, 1e-3, 5e-3])
+    assert not r.feasible.any()
+    assert r.best_index == 1
+
+
+def test_best_particle_of_a_real_run(run):
+    ref, result = run
+    feasible = result.feasible
+    assert feasible.any()
+    i = np.flatnonzero(feasible)[np.argmin(result.costs[feasible])]
+    np.testing.assert_array_equal(result.GetSolution(ref.x), result.GetParticles(ref.x)[i])
+    # The costs the result reports are the program's costs at the particles.
+    X = result.GetParticles(ref.x)
+    expected = [sum(ref.prog.EvalBinding(b, x)[0] for b in ref.prog.GetAllCosts()) for x in X]
+    np.testing.assert_allclose(result.costs, expected, rtol=1e-12, atol=1e-12)
+
+
+# --- status, message, violations ------------------------------------------------------
+
+def _check_consistent(ref, result):
+    n = len(result.costs)
+    X = result.GetParticles(ref.x)
+    tol = result.tolerance
+    np.testing.assert_array_equal(result.feasible, result.violations <= tol)
+    # The violations are the program's: CheckSatisfied agrees wherever the violation is not
+    # within rounding of the tolerance.
+    clear = np.abs(result.violations - tol) > 1e-3 * tol
+    drake_ok = np.array([ref.prog.CheckSatisfied(ref.prog.GetAllConstraints(), x, tol)
+                         for x in X])
+    np.testing.assert_array_equal(drake_ok[clear], result.feasible[clear])
+    assert result.is_success() == (result.status is SvgdStatus.SUCCESS)
+    if result.feasible.all():
+        assert result.status in (SvgdStatus.SUCCESS, SvgdStatus.FEASIBLE_NOT_CONVERGED)
+        assert result.message.startswith("every particle is feasible to the tolerance")
+        converged = result.history[-1]["inner_converged"]
+        assert (result.status is SvgdStatus.SUCCESS) == converged
+    else:
+        assert result.status is SvgdStatus.INFEASIBLE_PARTICLES
+        assert not result.is_success()
+        k = int((~result.feasible).sum())
+        assert f"with {k} of {n} particles violating the constraints" in result.message
+        assert f"max violation {result.violations.max():.3g}" in result.message
+    assert result.status.value in result.summary()
+
+
+def test_status_of_a_successful_run():
+    ref = bounds_only_program()   # box only: the p/hybrid tanh map converges in ~300 steps
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=N, alpha=1e3, seed=0, max_steps=2000))
+    assert result.status is SvgdStatus.SUCCESS
+    _check_consistent(ref, result)
+
+
+def test_status_of_a_feasible_unconverged_run():
+    ref = bounds_only_program()   # the tanh map keeps every particle inside the box at once
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=N, alpha=1e3, seed=0, max_steps=20))
+    assert result.status is SvgdStatus.FEASIBLE_NOT_CONVERGED
+    _check_consistent(ref, result)
+
+
+def test_status_of_the_shared_run(run):
+    ref, result = run
+    assert 0 < result.feasible.sum() < N
+    _check_consistent(ref, result)
+
+
+def test_status_of_an_infeasible_run():
+    ref = equality_program()   # 30 steps of the p method cannot reach 1e-6 on two equalities
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=N, method="p", seed=0, max_steps=30))
+    assert result.status is SvgdStatus.INFEASIBLE_PARTICLES
+    _check_consistent(ref, result)
+
+
+# --- history --------------------------------------------------------------------------
+
+def test_history_has_one_entry_per_outer_iteration(run):
+    _, result = run
+    h = result.history
+    assert len(h) == result.num_outer_iterations >= 1
+    assert [e["outer_iteration"] for e in h] == list(range(1, len(h) + 1))
+    steps = [e["gradient_steps"] for e in h]
+    assert steps == sorted(steps) and steps[-1] == result.num_gradient_steps
+    assert sum(e["inner_steps"] for e in h) == result.num_gradient_steps
+    assert h[-1]["max_violation"] == pytest.approx(result.violations.max(), abs=1e-12)
+    assert h[-1]["feasible_fraction"] == pytest.approx(result.feasible.mean())
+    assert all("particles" not in e for e in h)
+
+
+def test_history_with_recorded_particles_starts_with_the_initial_state():
+    ref = inequality_program()
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=N, seed=0, max_steps=60, method="Q", record_particles=True))
+    h = result.history
+    assert len(h) == result.num_outer_iterations + 1
+    assert h[0]["outer_iteration"] == 0 and h[0]["gradient_steps"] == 0
+    assert all(e["particles"].shape == (N, 2) for e in h)
+    # Q has no final restoration, so the last entry holds the result's particles.
+    np.testing.assert_array_equal(h[-1]["particles"], result.GetParticles())
+
+
+# --- MathematicalProgramResult -------------------------------------------------------
+
+def test_to_mathematical_program_result(run):
+    ref, result = run
+    mpr = result.ToMathematicalProgramResult(ref.prog)
+    assert isinstance(mpr, MathematicalProgramResult)
+    np.testing.assert_array_equal(mpr.GetSolution(ref.x), result.GetSolution(ref.x))
+    assert mpr.GetSolution(ref.x[0]) == result.GetSolution(ref.x[0])
+    x_best = mpr.GetSolution(ref.prog.decision_variables())
+    cost = sum(ref.prog.EvalBinding(b, x_best)[0] for b in ref.prog.GetAllCosts())
+    assert cost == pytest.approx(result.get_optimal_cost(), rel=1e-12, abs=1e-12)
+    for b in ref.prog.GetAllConstraints():
+        np.testing.assert_allclose(mpr.EvalBinding(b), ref.prog.EvalBinding(b, x_best))
+    assert ref.prog.CheckSatisfied(ref.prog.GetAllConstraints(), x_best, 1e-6)
+
+
+def test_to_mathematical_program_result_of_a_different_program(run):
+    _, result = run
+    other = MathematicalProgram()
+    other.NewContinuousVariables(2, "y")
+    with pytest.raises(ValueError, match=r"program has 2 decision variables, the result 3"):
+        result.ToMathematicalProgramResult(other)
