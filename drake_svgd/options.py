@@ -47,7 +47,9 @@ class SvgdOptions:
     step_parameters : mapping
         Keyword arguments of the step rule.
     box : {"project", "tanh", "sigmoid", "sin", "inequalities"} or None
-        Box-bound handling; None picks ``"project"`` for Q and ``"tanh"`` for p and hybrid.
+        Box-bound handling; None picks ``"project"`` for Q, ``"tanh"`` for p and
+        ``"inequalities"`` for hybrid (its restoration then treats bounds like any row; a
+        tanh map saturates where a strong cost pushes particles to a face, and they stay).
     include_log_det : bool
         Include log|det m'(x)| of a box map so the density is right in the unbounded space.
     pooling : {"min", "max", "mean"}
@@ -71,6 +73,11 @@ class SvgdOptions:
     feasibility_phase : bool
         For barriers: move infeasible initial particles strictly inside first (otherwise a
         log barrier with an infeasible start raises).
+    preconditioner : (d, d) array or None
+        A constant symmetric positive definite matrix P: the kernel becomes the matrix-valued
+        k(x, y) P, so every particle moves along P times its Stein direction. The target is
+        unchanged; a P close to the inverse Hessian of a badly conditioned cost (e.g. a
+        trajectory's acceleration cost) removes the crawl of plain gradient steps.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -98,6 +105,7 @@ class SvgdOptions:
     initial_std: float = 1.0
     hybrid_tolerance: float = 1e-2
     feasibility_phase: bool = False
+    preconditioner: Any = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -134,7 +142,7 @@ class SvgdOptions:
     def resolved_box(self) -> str:
         if self.box is not None:
             return self.box
-        return "project" if self.method == "Q" else "tanh"
+        return {"Q": "project", "hybrid": "inequalities"}.get(self.method, "tanh")
 
     def replace(self, **changes) -> "SvgdOptions":
         return dataclasses.replace(self, **changes)

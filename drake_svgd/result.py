@@ -131,11 +131,11 @@ class SvgdResult:
 
         ``set_x_val`` on a fresh ``MathematicalProgramResult()`` aborts the process in Drake
         1.51 (its variable index is unset), so the result comes from solving a program over
-        the same decision variables pinned to the best particle with Drake's
-        LinearSystemSolver; ``GetSolution`` and ``EvalBinding`` then work as usual. Its
-        solver id is the linear-system solver's, not SVGD's.
+        the same decision variables pinned to the best particle (Drake solves it with its
+        linear-system solver); ``GetSolution`` and ``EvalBinding`` then work as usual. Its
+        solver id is that linear-system solver's, not SVGD's.
         """
-        from pydrake.solvers import LinearSystemSolver, MathematicalProgram
+        from pydrake.solvers import MathematicalProgram, Solve
         variables = prog.decision_variables()
         if len(variables) != self.particles.shape[1]:
             raise ValueError(f"program has {len(variables)} decision variables, the result "
@@ -144,7 +144,7 @@ class SvgdResult:
         pinned.AddDecisionVariables(variables)
         x = self.GetSolution(variables)
         pinned.AddLinearEqualityConstraint(np.eye(len(variables)), x, variables)
-        result = LinearSystemSolver().Solve(pinned)
+        result = Solve(pinned)  # Drake picks its linear-system solver for x = x_best
         result.set_x_val(x)
         return result
 

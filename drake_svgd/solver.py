@@ -133,7 +133,8 @@ def sample(problem: BatchedProblem, initial_guess=None,
         max_outer_iterations=options.max_outer_iterations,
         inner_max_steps=options.inner_max_steps, inner_tolerance=options.inner_tolerance,
         pooling=options.pooling, box=options.resolved_box,
-        include_log_det=options.include_log_det, record_particles=options.record_particles)
+        include_log_det=options.include_log_det, record_particles=options.record_particles,
+        preconditioner=options.preconditioner)
 
     bar = None
     progress = None

@@ -17,7 +17,10 @@ def test_defaults():
     assert o.method == "hybrid" and o.method in METHODS
     assert o.formulation == "augmented_lagrangian"
     assert o.tolerance == 1e-6
-    assert o.resolved_box == "tanh"
+    # hybrid treats the box as inequality rows (its restoration then handles bounds like any
+    # row); p maps the box with tanh; Q projects.
+    assert o.resolved_box == "inequalities"
+    assert SvgdOptions(method="p").resolved_box == "tanh"
     assert SvgdOptions(method="Q").resolved_box == "project"
     assert SvgdOptions(method="p", box="sin").resolved_box == "sin"
 

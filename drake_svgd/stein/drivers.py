@@ -50,6 +50,8 @@ class SteinSettings:
     box: str = "project"
     include_log_det: bool = True
     record_particles: bool = False
+    preconditioner: Optional[np.ndarray] = None
+    trust_radius: float = 0.2
 
 
 class StepRecord(NamedTuple):
@@ -175,6 +177,12 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         params = formulation.init(n if is_q else 1, m_h, m_g)
 
     alpha = settings.alpha
+    P = None
+    if settings.preconditioner is not None:
+        P = np.asarray(settings.preconditioner, dtype=float)
+        if P.shape != (d, d) or not np.allclose(P, P.T) or np.any(np.linalg.eigvalsh(P) <= 0):
+            raise ValueError(f"`preconditioner` must be a symmetric positive definite ({d}, {d}) "
+                             f"matrix, got shape {P.shape}")
     X = box.project(box.to_particles(np.asarray(X0, float)))
     Y, E = space.evaluate(X, gradients=True)
 
@@ -223,12 +231,26 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 phi = stein_direction(k_eval, -alpha * df) - grad_L
             else:
                 phi = stein_direction(k_eval, -grad_U)
+            if isinstance(box, Projection):
+                # Projected direction: a particle on a bound does not push through it, so
+                # the slope and |phi|^2 the line search sees match the step it can take.
+                phi = np.where(((X <= box.lower) & (phi < 0)) | ((X >= box.upper) & (phi > 0)),
+                               0.0, phi)
+            if P is not None:
+                # Matrix-valued kernel k(x, y) P (Wang et al. 2019): the Stein direction and
+                # the repulsion both get P, the target stays the same.
+                phi_raw = phi
+                phi = phi_raw @ P
+                phi_norm_sq = np.sum(phi_raw * phi, axis=1)  # |phi|^2 in the P^-1 metric
+            else:
+                phi_norm_sq = np.sum(phi * phi, axis=1)
             slope = np.sum(grad_U * phi, axis=1)
-            phi_norm_sq = np.sum(phi * phi, axis=1)
             if not per_particle:
                 slope, phi_norm_sq = float(slope.sum()), float(phi_norm_sq.sum())
+            max_disp = settings.trust_radius * np.sqrt(k_eval.bandwidth)
             X_new, payload, step_state, info = step_rule.step(
-                step_state, X, phi, objective, U, slope, phi_norm_sq, box.project)
+                step_state, X, phi, objective, U, slope, phi_norm_sq, box.project,
+                max_displacement=max_disp)
             num_steps += 1
             inner_steps += 1
             displacement = float(np.sqrt(np.mean(np.sum((X_new - X) ** 2, axis=1))))

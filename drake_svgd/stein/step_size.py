@@ -25,7 +25,7 @@ the target, not by the sign of the repulsion, so it never stalls at tiny steps.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Tuple
+from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -84,7 +84,8 @@ class BacktrackingLineSearch:
 
     def step(self, state: LineSearchState, X: np.ndarray, phi: np.ndarray,
              objective: Callable[[np.ndarray], Tuple[np.ndarray, Any]], base: np.ndarray,
-             slope: float, phi_norm_sq: float, project: Callable[[np.ndarray], np.ndarray]):
+             slope: float, phi_norm_sq: float, project: Callable[[np.ndarray], np.ndarray],
+             max_displacement: Optional[float] = None):
         eps = min(state.step_size * self.growth, self.max_step)
         for trial in range(1, self.max_trials + 1):
             X_trial = project(X + eps * phi)
@@ -122,9 +123,17 @@ class PerParticleLineSearch(BacktrackingLineSearch):
     def init(self, X: np.ndarray) -> PerParticleState:
         return PerParticleState(np.full(X.shape[0], self.initial_step / self.growth))
 
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
+             max_displacement=None):
         n = X.shape[0]
         eps = np.minimum(state.step_size * self.growth, self.max_step)
+        if max_displacement is not None and np.isfinite(max_displacement):
+            # Trust region in the kernel's length scale: the separable objective cannot see
+            # the repulsion's stiffness, so a particle on a flat (e.g. linear) cost would
+            # otherwise grow its step without bound.
+            speed = np.sqrt(np.sum(phi * phi, axis=1))
+            with np.errstate(divide="ignore"):
+                eps = np.minimum(eps, np.where(speed > 0, max_displacement / speed, np.inf))
         slopes = np.asarray(slope)          # per-particle slopes (n,)
         norms = np.asarray(phi_norm_sq)     # per-particle |phi_i|^2 (n,)
         accepted = np.zeros(n, dtype=bool)
@@ -172,7 +181,8 @@ class FixedStep:
     def init(self, X: np.ndarray) -> FixedState:
         return FixedState(self.step_size)
 
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
+             max_displacement=None):
         X_new = project(X + state.step_size * phi)
         return X_new, None, state, StepInfo(state.step_size, 0, True, float("nan"))
 
@@ -202,7 +212,8 @@ class Adam:
     def init(self, X: np.ndarray) -> AdamState:
         return AdamState(self.step_size, np.zeros_like(X), np.zeros_like(X), 0)
 
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project):
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
+             max_displacement=None):
         t = state.t + 1
         m = self.beta1 * state.m + (1 - self.beta1) * phi
         v = self.beta2 * state.v + (1 - self.beta2) * phi * phi
