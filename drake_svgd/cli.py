@@ -31,6 +31,13 @@ def _toy2d(args) -> int:
     return 0
 
 
+EXPERIMENTS = (
+    ("trajectory", "trajectory", "2D trajectories around circular obstacles (paper V-A)"),
+    ("ik", "arm_ik", "7-DOF arm IK as an SE(3) Gaussian with placement constraints (V-B)"),
+    ("icp", "pose_estimation", "constrained Stein ICP on a rendered partial view (V-C)"),
+)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="drake-svgd", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -44,6 +51,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     toy.add_argument("--out", default="results/toy_2d")
     toy.add_argument("--verbose", action="store_true", help="progress bars")
     toy.set_defaults(func=_toy2d)
+    # Later experiments live in their own modules, each with add_arguments(parser) and
+    # run_cli(args) -> int; a module that is not there yet is simply not offered.
+    import importlib
+    for name, module, help_text in EXPERIMENTS:
+        try:
+            mod = importlib.import_module(f".experiments.{module}", __package__)
+        except ImportError:
+            continue
+        if not hasattr(mod, "run_cli"):
+            continue
+        p = sub.add_parser(name, help=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run_cli)
     args = parser.parse_args(argv)
     return args.func(args)
 

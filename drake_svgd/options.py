@@ -64,6 +64,13 @@ class SvgdOptions:
         RMS spread.
     initial_std : float
         Standard deviation of the initial Gaussian draw in unbounded coordinates.
+    hybrid_max_penalty : float
+        Cap on the hybrid method's penalty weights (unless ``formulation_parameters`` sets
+        ``max_penalty``). The p phase stops once the penalty is at the cap and its inner loop
+        has converged. A moderate cap keeps the stiffness that sets the one shared step size
+        small, so the particles keep moving; the few left just outside (about 1/sqrt(cap)
+        away) are then restored. Measured on the 2D example: cap 100 gave EMD 0.94x the noise
+        floor, while letting the penalty grow to 1e6 froze the step at 1e-7 and ended at 2x.
     hybrid_tolerance : float
         The hybrid method's p phase ends once every particle violates by at most this (and
         its inner loop converged); restoration then brings each particle to ``tolerance``.
@@ -78,6 +85,11 @@ class SvgdOptions:
         k(x, y) P, so every particle moves along P times its Stein direction. The target is
         unchanged; a P close to the inverse Hessian of a badly conditioned cost (e.g. a
         trajectory's acceleration cost) removes the crawl of plain gradient steps.
+    before_step : callable or None
+        Called as ``before_step(step_index)`` before every gradient step, e.g. to draw a new
+        point subset of a stochastic objective (Stein ICP); the particles are re-evaluated
+        after it. Pair it with ``step_rule="adam"`` or ``"fixed"``: a line search on an
+        objective that changes every step compares different functions.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -101,11 +113,13 @@ class SvgdOptions:
     max_steps: int = 5000
     max_outer_iterations: int = 50
     inner_max_steps: int = 200
-    inner_tolerance: float = 1e-3
+    inner_tolerance: float = 3e-4
     initial_std: float = 1.0
+    hybrid_max_penalty: float = 100.0
     hybrid_tolerance: float = 1e-2
     feasibility_phase: bool = False
     preconditioner: Any = None
+    before_step: Any = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -115,7 +129,7 @@ class SvgdOptions:
         if not (isinstance(self.num_particles, int) and self.num_particles >= 1):
             raise ValueError(f"`num_particles` must be a positive int, got {self.num_particles!r}")
         for name in ("alpha", "tolerance", "inner_tolerance", "initial_std", "bandwidth_factor",
-                     "hybrid_tolerance"):
+                     "hybrid_tolerance", "hybrid_max_penalty"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0 and value < float("inf")):
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")

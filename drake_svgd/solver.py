@@ -121,7 +121,11 @@ def sample(problem: BatchedProblem, initial_guess=None,
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     X0 = _initial_particles(problem, initial_guess, options, rng, program_guess)
-    formulation = make_formulation(options.formulation, **options.formulation_parameters)
+    formulation_parameters = dict(options.formulation_parameters)
+    if (options.method == "hybrid" and isinstance(options.formulation, str)
+            and "max_penalty" not in formulation_parameters):
+        formulation_parameters["max_penalty"] = options.hybrid_max_penalty
+    formulation = make_formulation(options.formulation, **formulation_parameters)
     step_rule = make_step_rule(options.step_rule, **options.step_parameters)
     kernel = _make_kernel(options)
     X0, feasibility_info = _check_interior(problem, X0, formulation, options, inequality_names)
@@ -134,7 +138,8 @@ def sample(problem: BatchedProblem, initial_guess=None,
         inner_max_steps=options.inner_max_steps, inner_tolerance=options.inner_tolerance,
         pooling=options.pooling, box=options.resolved_box,
         include_log_det=options.include_log_det, record_particles=options.record_particles,
-        preconditioner=options.preconditioner)
+        preconditioner=options.preconditioner,
+        stop_when_saturated=options.method == "hybrid", before_step=options.before_step)
 
     bar = None
     progress = None

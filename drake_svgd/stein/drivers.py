@@ -52,6 +52,8 @@ class SteinSettings:
     record_particles: bool = False
     preconditioner: Optional[np.ndarray] = None
     trust_radius: float = 0.2
+    stop_when_saturated: bool = False
+    before_step: Optional[Callable[[int], None]] = None
 
 
 class StepRecord(NamedTuple):
@@ -215,6 +217,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         quiet_steps = 0
         inner_converged = False
         while inner_steps < settings.inner_max_steps and num_steps < settings.max_steps:
+            if settings.before_step is not None:
+                # A stochastic objective (e.g. ICP's fresh point subset) changes here, once per
+                # step; the particles are re-evaluated on the new objective.
+                settings.before_step(num_steps)
+                Y, E = space.evaluate(X, gradients=True)
             U, dL_dh, dL_dg = potential(E, X, params)
             dy_dx = box.derivative(X)
             df, Jh, Jg = _particle_gradients(E, dy_dx)
@@ -288,6 +295,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                                       settings, violation))
         if (all_feasible and inner_converged) or num_steps >= settings.max_steps \
                 or outer >= settings.max_outer_iterations:
+            break
+        if (settings.stop_when_saturated and inner_converged
+                and getattr(formulation, "saturated", lambda _: False)(params)):
+            # The schedule is at its limit and the inner loop has converged on it: more
+            # outer iterations would repeat the same inner problem.
             break
         params = formulation.update(params, E.equalities, E.inequalities, settings.pooling)
         # Barrier parameters changed: the step state's memory is still a fine first guess.

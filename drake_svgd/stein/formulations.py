@@ -51,6 +51,10 @@ class Formulation(Protocol):
 
     def summary(self, params) -> dict: ...
 
+    def saturated(self, params) -> bool:
+        """True when the schedule has reached its limit (further updates change little)."""
+        ...
+
 
 def _pool(candidates: np.ndarray, violation: np.ndarray, num_sets: int, pooling: str):
     """Reduce per-particle candidates (n, m) to ``num_sets`` rows.
@@ -129,6 +133,9 @@ class AugmentedLagrangian:
             lam=lam, gamma=gamma, c=_grow(params.c, self.penalty_growth, self.max_penalty),
             d=_grow(params.d, self.penalty_growth, self.max_penalty))
 
+    def saturated(self, params: AugmentedLagrangianParams) -> bool:
+        return bool(np.all(params.c >= self.max_penalty) and np.all(params.d >= self.max_penalty))
+
     def summary(self, params: AugmentedLagrangianParams) -> dict:
         return {"penalty": float(np.max(params.c)),
                 "max_abs_lambda": float(np.max(np.abs(params.lam), initial=0.0)),
@@ -165,6 +172,9 @@ class QuadraticPenalty:
     def update(self, params: PenaltyParams, h, g, pooling: str = "min") -> PenaltyParams:
         return PenaltyParams(c=_grow(params.c, self.penalty_growth, self.max_penalty),
                              d=_grow(params.d, self.penalty_growth, self.max_penalty))
+
+    def saturated(self, params: PenaltyParams) -> bool:
+        return bool(np.all(params.c >= self.max_penalty) and np.all(params.d >= self.max_penalty))
 
     def summary(self, params: PenaltyParams) -> dict:
         return {"penalty": float(np.max(params.c))}
@@ -222,6 +232,9 @@ class LogBarrier:
         return params._replace(
             mu=np.maximum(params.mu * self.barrier_decay, self.min_barrier),
             c=_grow(params.c, self.penalty_growth, self.max_penalty))
+
+    def saturated(self, params: BarrierParams) -> bool:
+        return bool(np.all(params.mu <= self.min_barrier) and np.all(params.c >= self.max_penalty))
 
     def summary(self, params: BarrierParams) -> dict:
         return {"barrier": float(np.max(params.mu)), "penalty": float(np.max(params.c))}
