@@ -1,0 +1,32 @@
+"""Run an example notebook on a real Jupyter kernel (shared by the example tests)."""
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_notebook(path: Path, env: dict, tmp_path: Path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    import jupytext
+    script = path.with_suffix(".py")
+    notebook = nbformat.read(path, as_version=4)
+    # The committed notebook must be the script's pairing, not a stale copy.
+    paired = jupytext.read(script)
+    assert [c.source for c in notebook.cells] == [c.source for c in paired.cells], (
+        f"{path.name} is out of date: run `jupytext --sync {script}`")
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        client = nbclient.NotebookClient(notebook, timeout=600, kernel_name="python3",
+                                         resources={"metadata": {"path": str(tmp_path)}})
+        client.execute()
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return notebook
