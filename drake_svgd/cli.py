@@ -12,7 +12,7 @@ __all__ = ["main"]
 def _toy2d(args) -> int:
     from .experiments.toy_2d import format_table, run_toy_2d
     n = args.num_particles or (300 if args.quick else 2000)
-    steps = args.max_steps or (600 if args.quick else 1000)
+    steps = args.max_steps or (1000 if args.quick else 2000)
     print(f"drake-svgd toy2d: {n} particles, alpha {args.alpha:g}, <= {steps} gradient steps "
           f"per cell, EMD against {args.reference_sets} rejection sets")
     start = time.perf_counter()
@@ -42,7 +42,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="drake-svgd", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     toy = sub.add_parser("toy2d", help="the paper's 2D example: EMD table and figure")
-    toy.add_argument("--quick", action="store_true", help="300 particles, 600 steps per cell")
+    toy.add_argument("--quick", action="store_true", help="300 particles, 1000 steps per cell")
     toy.add_argument("--num-particles", type=int, default=None)
     toy.add_argument("--max-steps", type=int, default=None)
     toy.add_argument("--alpha", type=float, default=1.0)

@@ -113,7 +113,7 @@ class SvgdOptions:
     max_steps: int = 5000
     max_outer_iterations: int = 50
     inner_max_steps: int = 200
-    inner_tolerance: float = 3e-4
+    inner_tolerance: float = 1e-4
     initial_std: float = 1.0
     hybrid_max_penalty: float = 100.0
     hybrid_tolerance: float = 1e-2

@@ -67,7 +67,7 @@ class Toy2dReport:
 
 
 def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets: int = 4,
-               seed: int = 0, max_steps: int = 1000,
+               seed: int = 0, max_steps: int = 2000,
                cells: Sequence[Tuple[str, str]] = DEFAULT_CELLS,
                out_dir: Optional[str] = "results/toy_2d", make_figure: bool = True,
                verbose: bool = False, log=print) -> Toy2dReport:

@@ -45,7 +45,7 @@ class SteinSettings:
     inner_min_steps: int = 10
     inner_patience: int = 3
     collapsed_step_ratio: float = 1e-2
-    inner_tolerance: float = 1e-3
+    inner_tolerance: float = 1e-4
     pooling: str = "min"
     box: str = "project"
     include_log_det: bool = True
