@@ -1,0 +1,533 @@
+"""The paper's arm IK experiment (Sec. V-B): an SE(3) Gaussian of end-effector poses on the
+placement manifold, sampled in joint space by the Q, p and hybrid methods.
+
+Used by ``drake-svgd ik``, by ``examples/arm_ik`` and by the tests (at a small size).
+
+What is measured, per cell (method x formulation x number of particles):
+
+* ``steps_to_feasible``: gradient steps until *every* particle is feasible to 1e-6 (read
+  from the history at the end of each outer iteration; the paper's number), and the wall
+  time to that point. The Q method's repulsion keeps particles moving, so its inner loop
+  rarely meets the displacement test and the run itself goes on to ``max_steps``; the
+  particles it returns are the ones at the end of the run, re-checked here.
+* every final particle against ``prog.CheckSatisfied`` at 1e-6, the joint limits and the
+  table clearance (``ArmIkProblem.check_particles``).
+
+Two designs are compared (the ablation table adds one change at a time):
+
+* ``"paper"``: the paper's plain form: one shared backtracking step, inner loops of up to
+  200 steps, penalties from 1, initial particles uniform in the whole joint box.
+* ``"ours"``: one backtracking step per particle (a stiff particle no longer sets everyone's
+  step), short inner loops (20 steps) with penalties from 10 growing 4x to 1e8 (the
+  schedule, not the inner convergence test, drives feasibility), and initial particles
+  uniform in the central half of every joint range (the repulsion then does not start
+  particles pinned on joint limits, where the Q method's clipped steps cannot reach h = 0).
+
+alpha = 10 is our choice (the paper does not state it): the Gaussian's standard deviation
+along each free twist direction is then 1/sqrt(2 alpha) ~ 0.22 rad / 0.22 m.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..options import SvgdOptions
+from ..problems.arm_ik import ArmIkProblem, make_arm_ik_problem
+
+__all__ = ["PAPER_STEPS", "DESIGNS", "ABLATION", "IkRow", "SnoptReport", "ArmIkReport",
+           "initial_particles", "run_cell", "run_snopt", "run_arm_ik", "farthest_points",
+           "format_table", "format_ablation", "format_snopt", "plot_arm_ik", "add_arguments",
+           "run_cli"]
+
+DEFAULT_ALPHA = 10.0
+TOLERANCE = 1e-6
+
+#: The paper's gradient-step counts (Sec. V-B text): (method, formulation, n) -> steps.
+#: None: did not converge within the stated budget (100,000 steps).
+PAPER_STEPS: Dict[Tuple[str, str, int], Optional[int]] = {
+    ("Q", "augmented_lagrangian", 50): 4000, ("Q", "quadratic_penalty", 50): 4000,
+    ("p", "augmented_lagrangian", 50): None, ("p", "augmented_lagrangian", 10): 100_000,
+}
+
+_PER_PARTICLE = {"step_rule": "per_particle_line_search"}
+_SCHEDULE = {"inner_max_steps": 20,
+             "formulation_parameters": {"initial_penalty": 10.0, "penalty_growth": 4.0,
+                                        "max_penalty": 1e8}}
+
+#: The hybrid as we run it: the p phase with a local kernel (its shared penalty gradients
+#: then barely mix between particles), capped at the hybrid's default penalty 100, then
+#: Gauss-Newton restoration of every particle left outside.
+_HYBRID = {**_PER_PARTICLE, "inner_max_steps": 20, "bandwidth_factor": 0.05,
+           "formulation_parameters": {"initial_penalty": 10.0}}
+
+#: name -> (initial box fraction, SvgdOptions overrides). The box fraction is the part of
+#: every joint range the initial particles are drawn from, uniformly, around its centre.
+DESIGNS: Dict[str, Tuple[float, Mapping]] = {
+    "paper": (1.0, {}),
+    "ours": (0.5, {**_PER_PARTICLE, **_SCHEDULE}),
+}
+
+#: The ablation at one particle count: each row adds one change to the row above
+#: (label, method, formulation, box fraction, overrides). The preconditioner row is filled
+#: in by :func:`run_arm_ik` (it needs the problem's Jacobians).
+ABLATION: Tuple[Tuple[str, str, str, float, Mapping], ...] = (
+    ("paper: Q-AL, shared step, whole box", "Q", "augmented_lagrangian", 1.0, {}),
+    ("+ per-particle steps", "Q", "augmented_lagrangian", 1.0, _PER_PARTICLE),
+    ("+ short inner loops, penalty 10 -> 1e8", "Q", "augmented_lagrangian", 1.0,
+     {**_PER_PARTICLE, **_SCHEDULE}),
+    ("+ start in the central half of the box (= ours)", "Q", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE}),
+    ("ours + preconditioner (J^T W J)^-1", "Q", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, "preconditioner": "jacobian"}),
+    ("ours, no repulsion (independent kernel)", "Q", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, "kernel": "independent"}),
+    ("ours as p method, box by tanh", "p", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE}),
+    ("ours as p method, box as inequalities", "p", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, "box": "inequalities"}),
+    ("ours as p method, local kernel (bandwidth x0.05)", "p", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, "bandwidth_factor": 0.05}),
+    ("hybrid: p (cap 100) + Gauss-Newton restoration", "hybrid", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, "inner_max_steps": 20,
+      "formulation_parameters": {"initial_penalty": 10.0}}),
+    ("hybrid, local kernel (bandwidth x0.05)", "hybrid", "augmented_lagrangian", 0.5,
+     _HYBRID),
+)
+
+
+@dataclass
+class IkRow:
+    label: str
+    method: str
+    formulation: str
+    num_particles: int
+    steps_to_feasible: Optional[int]
+    time_to_feasible: Optional[float]
+    gradient_steps: int
+    outer_iterations: int
+    wall_time: float
+    feasible_fraction: float
+    max_violation: float
+    check_satisfied_fraction: float
+    within_limits_fraction: float
+    min_clearance: float
+    median_rotation_error: float
+    median_position_error: float
+    status: str
+    paper_steps: Optional[int] = None
+    paper_known: bool = False
+
+
+@dataclass
+class SnoptReport:
+    num_solves: int
+    num_success: int
+    num_checked: int
+    num_distinct: int
+    num_at_target: int
+    wall_time: float
+    distinct_tolerance: float
+    solutions: np.ndarray = field(repr=False, default=None)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d.pop("solutions")
+        return d
+
+
+@dataclass
+class ArmIkReport:
+    alpha: float
+    max_steps: int
+    rows: List[IkRow]
+    ablation: List[IkRow]
+    snopt: Optional[SnoptReport]
+    particles: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    figure: Optional[str] = None
+    meshcat_html: Optional[str] = None
+
+    def to_json(self) -> dict:
+        return {"alpha": self.alpha, "max_steps": self.max_steps,
+                "rows": [asdict(r) for r in self.rows],
+                "ablation": [asdict(r) for r in self.ablation],
+                "snopt": None if self.snopt is None else self.snopt.to_json(),
+                "figure": self.figure, "meshcat_html": self.meshcat_html}
+
+
+# ----------------------------------------------------------------------------------------
+# Pieces
+# ----------------------------------------------------------------------------------------
+def initial_particles(problem: ArmIkProblem, num_particles: int, seed: int,
+                      box_fraction: float = 1.0) -> np.ndarray:
+    """Uniform in the central ``box_fraction`` of every joint range (1.0: the whole box)."""
+    if not 0 < box_fraction <= 1:
+        raise ValueError(f"`box_fraction` must be in (0, 1], got {box_fraction!r}")
+    mid = 0.5 * (problem.q_lower + problem.q_upper)
+    half = 0.5 * box_fraction * (problem.q_upper - problem.q_lower)
+    rng = np.random.default_rng(seed)
+    return rng.uniform(mid - half, mid + half, size=(int(num_particles), problem.num_q))
+
+
+def jacobian_preconditioner(problem: ArmIkProblem, Q: np.ndarray,
+                            regularization: float = 1e-2) -> np.ndarray:
+    """A constant P = (mean_i J_i^T J_i + r I)^-1, normalised to unit mean eigenvalue.
+
+    J_i stacks the placement residuals' Jacobian and the cost's twist Jacobian (through the
+    cost gradient's outer product would be rank one, so the residual rows are used, plus
+    the identity's r for the self-motion). Constant, so the target is unchanged.
+    """
+    ht = problem.tilt_residual_batch(Q)[1]
+    hz = problem.height_residual_batch(Q)[1]
+    J = np.concatenate([ht, hz], axis=1)
+    H = np.einsum("nmi,nmj->ij", J, J) / Q.shape[0]
+    H = H / np.mean(np.diag(H)) + regularization * np.eye(Q.shape[1])
+    P = np.linalg.inv(H)
+    P = 0.5 * (P + P.T)
+    return P / np.mean(np.linalg.eigvalsh(P))
+
+
+def _steps_to_feasible(history: Sequence[dict]) -> Tuple[Optional[int], Optional[float]]:
+    for h in history:
+        if h["feasible_fraction"] >= 1.0 and h["max_violation"] <= TOLERANCE:
+            return int(h["gradient_steps"]), float(h["wall_time"])
+    return None, None
+
+
+def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
+             num_particles: int, box_fraction: float, overrides: Mapping, alpha: float,
+             max_steps: int, seed: int = 0, verbose: bool = False
+             ) -> Tuple[IkRow, np.ndarray]:
+    """One SVGD run from its own initial draw; returns the row and the final particles."""
+    from ..solver import SvgdSolver
+    X0 = initial_particles(problem, num_particles, seed, box_fraction)
+    overrides = dict(overrides)
+    if isinstance(overrides.get("preconditioner"), str):
+        overrides["preconditioner"] = jacobian_preconditioner(problem, X0)
+    options = SvgdOptions(num_particles=num_particles, alpha=alpha, seed=seed, method=method,
+                          formulation=formulation, max_steps=max_steps, tolerance=TOLERANCE,
+                          verbose=verbose, **overrides)
+    start = time.perf_counter()
+    result = SvgdSolver().Solve(problem.prog, X0, options)
+    elapsed = time.perf_counter() - start
+    steps, t_feasible = _steps_to_feasible(result.history)
+    if method == "hybrid":
+        # Exact feasibility comes from the restoration after the last gradient step.
+        steps, t_feasible = ((result.num_gradient_steps, elapsed) if result.feasible.all()
+                             else (None, None))
+    Q = result.particles
+    check = problem.check_particles(Q, tol=TOLERANCE)
+    errors = problem.pose_errors(Q)
+    key = (method, formulation, num_particles)
+    row = IkRow(label=label, method=method, formulation=formulation,
+                num_particles=num_particles, steps_to_feasible=steps,
+                time_to_feasible=t_feasible, gradient_steps=result.num_gradient_steps,
+                outer_iterations=result.num_outer_iterations, wall_time=elapsed,
+                feasible_fraction=float(result.feasible.mean()),
+                max_violation=float(result.violations.max()),
+                check_satisfied_fraction=float(check["satisfied"].mean()),
+                within_limits_fraction=float(check["within_limits"].mean()),
+                min_clearance=float(check["min_clearance"].min()),
+                median_rotation_error=float(np.median(errors[:, 0])),
+                median_position_error=float(np.median(errors[:, 1])),
+                status=result.status.value, paper_steps=PAPER_STEPS.get(key),
+                paper_known=key in PAPER_STEPS)
+    return row, Q
+
+
+def _distinct(Q: np.ndarray, tolerance: float) -> int:
+    """Greedy count of solutions farther than ``tolerance`` (max |dq|, rad) from all kept."""
+    kept: List[np.ndarray] = []
+    for q in Q:
+        if all(np.max(np.abs(q - k)) > tolerance for k in kept):
+            kept.append(q)
+    return len(kept)
+
+
+def run_snopt(problem: ArmIkProblem, initial: np.ndarray,
+              distinct_tolerance: float = 1e-3) -> Optional[SnoptReport]:
+    """Independent SNOPT solves of the same program, one per initial particle.
+
+    Success: SNOPT reports success *and* the solution passes ``check_particles`` at 1e-6.
+    None when SNOPT is not available.
+    """
+    from pydrake.solvers import SnoptSolver
+    solver = SnoptSolver()
+    if not solver.available():
+        return None
+    start = time.perf_counter()
+    solutions, success = [], 0
+    for q0 in initial:
+        r = solver.Solve(problem.prog, q0)
+        if r.is_success():
+            success += 1
+            solutions.append(r.GetSolution(problem.q))
+    elapsed = time.perf_counter() - start
+    Q = np.array(solutions).reshape(-1, problem.num_q)
+    checked = np.zeros(0, dtype=bool)
+    at_target = 0
+    if Q.shape[0]:
+        c = problem.check_particles(Q, tol=TOLERANCE)
+        checked = c["satisfied"] & c["within_limits"] & c["clear"]
+        at_target = int(np.sum(problem.cost_batch(Q)[0] < 1e-10))
+    good = Q[checked]
+    return SnoptReport(num_solves=len(initial), num_success=success,
+                       num_checked=int(checked.sum()),
+                       num_distinct=_distinct(good, distinct_tolerance),
+                       num_at_target=at_target, wall_time=elapsed,
+                       distinct_tolerance=distinct_tolerance, solutions=good)
+
+
+def farthest_points(Q: np.ndarray, k: int = 4) -> np.ndarray:
+    """Indices of ``k`` particles far from each other (greedy farthest-point, joint space),
+    starting from the pair farthest apart."""
+    Q = np.asarray(Q, float)
+    if Q.shape[0] <= k:
+        return np.arange(Q.shape[0])
+    D = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    i, j = np.unravel_index(np.argmax(D), D.shape)
+    chosen = [int(i), int(j)]
+    while len(chosen) < k:
+        chosen.append(int(np.argmax(D[:, chosen].min(axis=1))))
+    return np.array(chosen)
+
+
+# ----------------------------------------------------------------------------------------
+# The experiment
+# ----------------------------------------------------------------------------------------
+def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
+               p_particle_counts: Sequence[int] = (10, 50),
+               ablation_particles: Optional[int] = 50, alpha: float = DEFAULT_ALPHA,
+               max_steps: int = 1000, seed: int = 0, num_snopt: Optional[int] = 50,
+               design: str = "ours", out_dir: Optional[str] = "results/arm_ik",
+               make_figure: bool = True, meshcat: bool = True, verbose: bool = False,
+               log=print) -> ArmIkReport:
+    """Main table (Q: AL and QP at every count; p: AL; hybrid), ablation, SNOPT, figure."""
+    if design not in DESIGNS:
+        raise ValueError(f"`design` must be one of {tuple(DESIGNS)}, got {design!r}")
+    problem = make_arm_ik_problem()
+    fraction, overrides = DESIGNS[design]
+    hybrid_overrides = _HYBRID
+    cells = ([("Q", f, n, overrides) for n in particle_counts
+              for f in ("augmented_lagrangian", "quadratic_penalty")]
+             + [("p", "augmented_lagrangian", n, overrides) for n in p_particle_counts]
+             + [("hybrid", "augmented_lagrangian", n, hybrid_overrides)
+                for n in particle_counts])
+    rows: List[IkRow] = []
+    particles: Dict[str, np.ndarray] = {}
+
+    def _log(row: IkRow):
+        if log is not None:
+            stf = "-" if row.steps_to_feasible is None else row.steps_to_feasible
+            log(f"  {row.label:48s} n={row.num_particles:<4d} feasible after {stf} steps; "
+                f"final feasible {row.feasible_fraction:.2f}, {row.gradient_steps} steps, "
+                f"{row.wall_time:.1f} s")
+
+    for method, formulation, n, ov in cells:
+        label = f"{method}/{formulation} ({design})"
+        row, Q = run_cell(problem, label, method, formulation, n, fraction, ov, alpha,
+                          max_steps, seed, verbose)
+        rows.append(row)
+        particles[f"{method}/{formulation}/{n}"] = Q
+        _log(row)
+    ablation: List[IkRow] = []
+    if ablation_particles:
+        for label, method, formulation, frac, ov in ABLATION:
+            row, Q = run_cell(problem, label, method, formulation, ablation_particles, frac,
+                              ov, alpha, max_steps, seed, verbose)
+            ablation.append(row)
+            _log(row)
+    snopt = None
+    if num_snopt:
+        snopt = run_snopt(problem, initial_particles(problem, num_snopt, seed, fraction))
+        if log is not None and snopt is not None:
+            log(f"  SNOPT: {snopt.num_checked}/{snopt.num_solves} solves feasible, "
+                f"{snopt.num_distinct} distinct, {snopt.wall_time:.1f} s")
+    report = ArmIkReport(alpha, max_steps, rows, ablation, snopt, particles)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        if make_figure:
+            report.figure = str(plot_arm_ik(report, problem, out / "arm_ik.png"))
+            if meshcat:
+                key = _figure_key(report)
+                if key is not None:
+                    Q = report.particles[key]
+                    try:
+                        report.meshcat_html = problem.export_meshcat_html(
+                            Q[farthest_points(Q)], str(out / "arm_ik_four_solutions.html"))
+                    except Exception as err:  # a Meshcat server may not start in a sandbox
+                        if log is not None:
+                            log(f"  meshcat export failed: {err}")
+        (out / "arm_ik.json").write_text(json.dumps(report.to_json(), indent=2))
+        (out / "arm_ik.md").write_text(format_table(report) + "\n" + format_ablation(report)
+                                       + "\n" + format_snopt(report.snopt))
+        np.savez(out / "arm_ik_particles.npz", **{k.replace("/", "__"): v
+                                                   for k, v in report.particles.items()})
+    return report
+
+
+# ----------------------------------------------------------------------------------------
+# Tables
+# ----------------------------------------------------------------------------------------
+def _fmt_steps(value: Optional[int]) -> str:
+    return "not feasible" if value is None else str(value)
+
+
+def _paper(row: IkRow) -> str:
+    if not row.paper_known:
+        return "-"
+    return "failed in 100,000" if row.paper_steps is None else f"~{row.paper_steps:,}"
+
+
+_HEADER = ("| {first} | n | steps to all feasible @1e-6 | paper steps | time to feasible [s] "
+           "| steps run | run time [s] | final feasible | CheckSatisfied | in limits "
+           "| min clearance [m] | median rot / lin error | status |")
+
+
+def _line(row: IkRow, first: str) -> str:
+    t = "-" if row.time_to_feasible is None else f"{row.time_to_feasible:.1f}"
+    return (f"| {first} | {row.num_particles} | {_fmt_steps(row.steps_to_feasible)} | "
+            f"{_paper(row)} | {t} | {row.gradient_steps} | {row.wall_time:.1f} | "
+            f"{row.feasible_fraction:.2f} | {row.check_satisfied_fraction:.2f} | "
+            f"{row.within_limits_fraction:.2f} | {row.min_clearance:.3f} | "
+            f"{row.median_rotation_error:.2f} rad / {row.median_position_error:.2f} m | "
+            f"{row.status} |")
+
+
+def format_table(report: ArmIkReport) -> str:
+    """Markdown: steps and time until every particle is feasible, beside the paper's."""
+    lines = [f"Arm IK (paper V-B), alpha = {report.alpha:g}, budget {report.max_steps} "
+             "gradient steps per run. 'steps to all feasible': first outer iteration at "
+             "which every particle is feasible to 1e-6 (hybrid: after its restoration).", "",
+             _HEADER.format(first="method / formulation"), "|" + "---|" * 13]
+    lines += [_line(r, r.label) for r in report.rows]
+    return "\n".join(lines) + "\n"
+
+
+def format_ablation(report: ArmIkReport) -> str:
+    if not report.ablation:
+        return ""
+    lines = ["Ablation (each row adds one change to the one above, unless it says otherwise)",
+             "", _HEADER.format(first="change"), "|" + "---|" * 13]
+    lines += [_line(r, r.label) for r in report.ablation]
+    return "\n".join(lines) + "\n"
+
+
+def format_snopt(snopt: Optional[SnoptReport]) -> str:
+    if snopt is None:
+        return "SNOPT: not run (or not available)\n"
+    return ("| SNOPT solves | success (SNOPT) | pass check @1e-6 | distinct (max dq > "
+            f"{snopt.distinct_tolerance:g} rad) | at the target pose (f < 1e-10) | "
+            "total time [s] |\n|---|---|---|---|---|---|\n"
+            f"| {snopt.num_solves} | {snopt.num_success} | {snopt.num_checked} | "
+            f"{snopt.num_distinct} | {snopt.num_at_target} | {snopt.wall_time:.1f} |\n")
+
+
+# ----------------------------------------------------------------------------------------
+# Figure
+# ----------------------------------------------------------------------------------------
+def _figure_key(report: ArmIkReport) -> Optional[str]:
+    keys = [k for k in report.particles if k.startswith("Q/augmented_lagrangian/")]
+    if not keys:
+        return None
+    return sorted(keys, key=lambda k: abs(int(k.rsplit("/", 1)[1]) - 50))[0]
+
+
+def plot_arm_ik(report: ArmIkReport, problem: ArmIkProblem, path) -> Path:
+    """Paper Fig. (IK) style: every particle by rotational and linear distance from the
+    target pose, one panel per particle count (Q method, augmented Lagrangian); below, the
+    four particles farthest from each other drawn on the robot."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = sorted((k for k in report.particles if k.startswith("Q/augmented_lagrangian/")),
+                  key=lambda k: int(k.rsplit("/", 1)[1]))
+    ncols = max(len(keys), 4)
+    fig = plt.figure(figsize=(3.4 * ncols, 7.0))
+    for j, key in enumerate(keys):
+        ax = fig.add_subplot(2, ncols, j + 1)
+        E = problem.pose_errors(report.particles[key])
+        ax.scatter(E[:, 0], E[:, 1], s=10, alpha=0.7, label="SVGD (Q, AL)")
+        if report.snopt is not None and report.snopt.solutions is not None \
+                and len(report.snopt.solutions):
+            S = problem.pose_errors(report.snopt.solutions)
+            ax.scatter(S[:, 0], S[:, 1], s=14, marker="x", color="k", alpha=0.6,
+                       label="SNOPT solutions")
+        ax.set_xlabel("rotation from target [rad]", fontsize=8)
+        ax.set_ylabel("distance from target [m]", fontsize=8)
+        ax.set_title(f"{key.rsplit('/', 1)[1]} particles", fontsize=9)
+        ax.tick_params(labelsize=7)
+        if j == 0:
+            ax.legend(fontsize=7)
+    key = _figure_key(report)
+    if key is not None:
+        Q = report.particles[key]
+        for j, idx in enumerate(farthest_points(Q)):
+            ax = fig.add_subplot(2, ncols, ncols + j + 1, projection="3d")
+            problem.draw_arm(ax, Q[idx], color=f"C{j}")
+            ax.set_xlim(-0.3, 1.0)
+            ax.set_ylim(-0.65, 0.65)
+            ax.set_zlim(0.0, 1.3)
+            err = problem.pose_errors(Q[idx][None])[0]
+            ax.set_title(f"{key.rsplit('/', 1)[1]} particles: #{idx} "
+                         f"({err[0]:.2f} rad, {err[1]:.2f} m)", fontsize=8)
+            ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------
+# Command line (discovered by drake_svgd.cli)
+# ----------------------------------------------------------------------------------------
+def add_arguments(parser) -> None:
+    parser.add_argument("--quick", action="store_true",
+                        help="10 and 20 particles, 300 steps, ablation at 20, 10 SNOPT solves")
+    parser.add_argument("--particles", type=int, nargs="+", default=None,
+                        help="particle counts of the Q method and hybrid (default 10 50 100)")
+    parser.add_argument("--p-particles", type=int, nargs="+", default=None,
+                        help="particle counts of the p method (default 10 50)")
+    parser.add_argument("--ablation-particles", type=int, default=None,
+                        help="particle count of the ablation (default 50; 0 skips it)")
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--snopt-solves", type=int, default=None)
+    parser.add_argument("--design", choices=tuple(DESIGNS), default="ours")
+    parser.add_argument("--no-meshcat", action="store_true", help="skip the HTML export")
+    parser.add_argument("--out", default="results/arm_ik")
+    parser.add_argument("--verbose", action="store_true", help="progress bars")
+
+
+def run_cli(args) -> int:
+    quick = args.quick
+    counts = args.particles or ([10, 20] if quick else [10, 50, 100])
+    p_counts = args.p_particles or ([10, 20] if quick else [10, 50])
+    ablation_n = (args.ablation_particles if args.ablation_particles is not None
+                  else (20 if quick else 50))
+    steps = args.max_steps or (300 if quick else 1000)
+    num_snopt = args.snopt_solves if args.snopt_solves is not None else (10 if quick else 50)
+    print(f"drake-svgd ik: alpha {args.alpha:g}, Q/hybrid at {counts}, p at {p_counts}, "
+          f"ablation at {ablation_n}, <= {steps} gradient steps per run, {num_snopt} SNOPT "
+          f"solves, design {args.design!r}")
+    start = time.perf_counter()
+    report = run_arm_ik(particle_counts=counts, p_particle_counts=p_counts,
+                        ablation_particles=ablation_n, alpha=args.alpha, max_steps=steps,
+                        seed=args.seed, num_snopt=num_snopt, design=args.design,
+                        out_dir=args.out, meshcat=not args.no_meshcat, verbose=args.verbose)
+    print()
+    print(format_table(report))
+    print(format_ablation(report))
+    print(format_snopt(report.snopt))
+    print(f"figure: {report.figure}\nmeshcat: {report.meshcat_html}\n"
+          f"tables: {args.out}/arm_ik.md, json: {args.out}/arm_ik.json\n"
+          f"total {time.perf_counter() - start:.0f} s")
+    return 0

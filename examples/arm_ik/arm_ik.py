@@ -1,0 +1,75 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Arm IK over an SE(3) Gaussian with placement constraints (paper Sec. V-B)
+#
+# The iiwa14's joint angles q are sampled from p(q) ∝ exp(−α ‖log(X_WE(q)⁻¹ X_WT)‖²) on
+# the placement manifold: approach axis along the target's, end-effector height fixed above
+# the table, joint limits, and every link clear of the table by 2 cm. α = 10 (our choice).
+#
+# Sizes come from environment variables so the test suite can run this notebook small.
+
+# %%
+import os
+
+import numpy as np
+
+from drake_svgd import SvgdOptions, SvgdSolver
+from drake_svgd.experiments.arm_ik import (DESIGNS, format_ablation, format_snopt,
+                                           format_table, initial_particles, run_arm_ik)
+from drake_svgd.problems.arm_ik import make_arm_ik_problem
+
+COUNTS = [int(n) for n in os.environ.get("DRAKE_SVGD_EXAMPLE_PARTICLES", "10 50 100").split()]
+MAX_STEPS = int(os.environ.get("DRAKE_SVGD_EXAMPLE_STEPS", "1000"))
+ABLATION = int(os.environ.get("DRAKE_SVGD_EXAMPLE_ABLATION", "50"))
+SNOPT = int(os.environ.get("DRAKE_SVGD_EXAMPLE_SNOPT", "50"))
+OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/arm_ik_notebook")
+
+# %% [markdown]
+# ## One solve, the way a Drake user writes it
+#
+# Our design for this problem: one backtracking step per particle, short inner loops with
+# a fast penalty schedule, initial particles in the central half of every joint range.
+
+# %%
+arm = make_arm_ik_problem()
+box_fraction, overrides = DESIGNS["ours"]
+X0 = initial_particles(arm, COUNTS[0], seed=0, box_fraction=box_fraction)
+result = SvgdSolver().Solve(arm.prog, X0, SvgdOptions(method="Q", alpha=10.0,
+                                                      max_steps=MAX_STEPS, **overrides))
+print(result.summary())
+Q = result.GetParticles(arm.q)
+print("every particle satisfies CheckSatisfied at 1e-6:",
+      all(arm.prog.CheckSatisfied(arm.prog.GetAllConstraints(), q, 1e-6) for q in Q))
+print("rotation / distance from the target pose:\n", np.round(arm.pose_errors(Q), 3))
+
+# %% [markdown]
+# ## The paper's table, our ablation and the SNOPT comparison
+
+# %%
+report = run_arm_ik(particle_counts=COUNTS, p_particle_counts=COUNTS[:2],
+                    ablation_particles=ABLATION, max_steps=MAX_STEPS, num_snopt=SNOPT,
+                    out_dir=OUT_DIR)
+print(format_table(report))
+print(format_ablation(report))
+print(format_snopt(report.snopt))
+
+# %% [markdown]
+# ## The figure (paper Fig. IK style) and the four solutions farthest apart
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+display(Image(filename=report.figure))
+print("Meshcat HTML of the four solutions:", report.meshcat_html)

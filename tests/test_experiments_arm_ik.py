@@ -1,0 +1,109 @@
+"""The arm IK experiment (paper V-B): helpers with hand-derived answers, then the experiment
+at a quick size (``pytest --full``: the paper's 10/50/100 particles and 50 SNOPT solves)."""
+import json
+
+import numpy as np
+import pytest
+
+from drake_svgd.experiments.arm_ik import (ABLATION, PAPER_STEPS, _distinct, _steps_to_feasible,
+                                           farthest_points, format_ablation, format_snopt,
+                                           format_table, initial_particles,
+                                           jacobian_preconditioner, run_arm_ik)
+from drake_svgd.problems.arm_ik import make_arm_ik_problem
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return make_arm_ik_problem()
+
+
+def test_initial_particles_fill_the_central_fraction_of_each_joint_range(arm):
+    X = initial_particles(arm, 2000, seed=0, box_fraction=0.5)
+    mid = 0.5 * (arm.q_lower + arm.q_upper)
+    quarter = 0.25 * (arm.q_upper - arm.q_lower)
+    assert np.all(np.abs(X - mid) <= quarter)
+    # Uniform on [mid - r/4, mid + r/4]: the max of 2000 draws is within r/4 * (1 - 1/200)
+    # of the edge with probability 1 - (1 - 1/400)^2000 > 0.99.
+    assert np.all(np.abs(X - mid).max(axis=0) > 0.99 * quarter)
+    with pytest.raises(ValueError, match="`box_fraction` must be in"):
+        initial_particles(arm, 3, seed=0, box_fraction=1.5)
+
+
+def test_farthest_points_picks_the_corners_of_a_square():
+    # Four corners of a unit square, its centre and two points near the centre: the four
+    # points farthest from each other are the corners (any other pick has a pair < 1 apart).
+    Q = np.array([[0.5, 0.5], [0, 0], [0.45, 0.5], [1, 0], [1, 1], [0.5, 0.55], [0, 1]])
+    assert sorted(farthest_points(Q, 4).tolist()) == [1, 3, 4, 6]
+    assert sorted(farthest_points(Q[:3], 4).tolist()) == [0, 1, 2]
+
+
+def test_distinct_counts_solutions_farther_than_the_tolerance():
+    Q = np.array([[0.0, 0.0], [5e-4, 0.0], [0.0, 2e-3], [1.0, 1.0]])
+    # [5e-4, 0] is within 1e-3 of [0, 0]; [0, 2e-3] is not; [1, 1] is far: 3 distinct.
+    assert _distinct(Q, 1e-3) == 3
+    assert _distinct(Q, 1e-2) == 2
+
+
+def test_steps_to_feasible_is_the_first_fully_feasible_outer_iteration():
+    history = [{"feasible_fraction": 0.5, "max_violation": 1e-2, "gradient_steps": 20,
+                "wall_time": 1.0},
+               {"feasible_fraction": 1.0, "max_violation": 2e-6, "gradient_steps": 40,
+                "wall_time": 2.0},
+               {"feasible_fraction": 1.0, "max_violation": 5e-7, "gradient_steps": 60,
+                "wall_time": 3.0},
+               {"feasible_fraction": 1.0, "max_violation": 1e-8, "gradient_steps": 80,
+                "wall_time": 4.0}]
+    assert _steps_to_feasible(history) == (60, 3.0)
+    assert _steps_to_feasible(history[:2]) == (None, None)
+
+
+def test_jacobian_preconditioner_is_spd_with_unit_mean_eigenvalue(arm):
+    P = jacobian_preconditioner(arm, initial_particles(arm, 20, seed=1, box_fraction=0.5))
+    eig = np.linalg.eigvalsh(P)
+    np.testing.assert_allclose(P, P.T)
+    assert eig.min() > 0 and eig.mean() == pytest.approx(1.0)
+    # Three residual rows on 7 joints leave a 4-D null space, where P is largest: the
+    # manifold's directions get the large steps, its normal the small ones.
+    assert eig.max() / eig.min() > 10
+
+
+@pytest.mark.slow
+def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, full_size):
+    counts = (10, 50, 100) if full_size else (10,)
+    steps = 1000 if full_size else 300
+    report = run_arm_ik(particle_counts=counts, p_particle_counts=counts[:2],
+                        ablation_particles=50 if full_size else None,
+                        max_steps=steps, num_snopt=50 if full_size else 6,
+                        out_dir=str(tmp_path), meshcat=False, log=None)
+    table = format_table(report)
+    # Every row of the paper's setting that our counts cover is in the table, with its number.
+    for (method, formulation, n), paper in PAPER_STEPS.items():
+        if n in counts:
+            assert f"| {method}/{formulation} (ours) | {n} |" in table
+            assert (paper is None and "failed in 100,000" in table) or f"~{paper:,}" in table
+    saved = json.loads((tmp_path / "arm_ik.json").read_text())
+    assert len(saved["rows"]) == len(report.rows) == 3 * len(counts) + len(counts[:2])
+    assert (tmp_path / "arm_ik.png").stat().st_size > 10_000
+    rows = {(r.method, r.formulation, r.num_particles): r for r in report.rows}
+    # The issue's requirement 4 for our Q design: every final particle feasible at 1e-6,
+    # checked again here by Drake's own CheckSatisfied, the joint limits and the clearance.
+    arm = make_arm_ik_problem()
+    for n in counts:
+        q_al = rows[("Q", "augmented_lagrangian", n)]
+        assert q_al.steps_to_feasible is not None, table
+        Q = report.particles[f"Q/augmented_lagrangian/{n}"]
+        cons = arm.prog.GetAllConstraints()
+        assert all(arm.prog.CheckSatisfied(cons, q, 1e-6) for q in Q)
+        assert np.all((Q >= arm.q_lower) & (Q <= arm.q_upper))
+        assert arm.check_particles(Q)["min_clearance"].min() >= arm.clearance_margin - 1e-6
+        assert q_al.check_satisfied_fraction == 1.0 and q_al.within_limits_fraction == 1.0
+    if full_size:
+        # The issue's target: Q at 50 particles feasible within 1000 steps.
+        assert rows[("Q", "augmented_lagrangian", 50)].steps_to_feasible <= 1000
+        assert len(report.ablation) == len(ABLATION)
+        assert format_ablation(report).count("\n| ") == len(ABLATION) + 1
+    snopt = report.snopt
+    if snopt is not None:
+        assert snopt.num_checked <= snopt.num_success <= snopt.num_solves
+        assert 1 <= snopt.num_distinct <= snopt.num_checked
+        assert f"| {snopt.num_solves} | {snopt.num_success} |" in format_snopt(snopt)
