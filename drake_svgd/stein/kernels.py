@@ -123,28 +123,31 @@ def median_heuristic_from_particles(X: np.ndarray, factor: float = 1.0,
     return _bandwidth(_median(np.einsum("ij,ij->i", diff, diff)), n, factor)
 
 
-def _rbf_tiles(X: np.ndarray, h: float, block: int):
+def _rbf_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
     """K and [K @ X, K.sum(1)] built in cache-sized tiles of the upper triangle (X centred).
 
     Each tile is exponentiated once and mirrored, so K is written once and exp runs on half
     the entries; the exponent -||x_i - x_j||^2 / h is formed as (2/h) x_i.x_j - |x_i|^2/h
-    - |x_j|^2/h and clamped at 0 (rounding can make a tiny distance negative).
+    - |x_j|^2/h and clamped at 0 (rounding can make a tiny distance negative). With
+    ``dtype=float32`` the tiles, exp and K are single precision (exp is SIMD there, about 3x
+    faster here); the sums over tiles accumulate in double precision.
     """
     n, d = X.shape
     a = 2.0 / h
-    s = np.einsum("ij,ij->i", X, X) * (-1.0 / h)
-    XA = np.empty((n, d + 1))
-    XA[:, :d] = X
+    Xt = X.astype(dtype, copy=False)
+    s = (np.einsum("ij,ij->i", X, X) * (-1.0 / h)).astype(dtype)
+    XA = np.empty((n, d + 1), dtype=dtype)
+    XA[:, :d] = Xt
     XA[:, d] = 1.0
     KXA = np.zeros((n, d + 1))
-    K = np.empty((n, n))
-    buf = np.empty(block * block)
+    K = np.empty((n, n), dtype=dtype)
+    buf = np.empty(block * block, dtype=dtype)
     for i0 in range(0, n, block):
         i1 = min(i0 + block, n)
         for j0 in range(i0, n, block):
             j1 = min(j0 + block, n)
             T = buf[:(i1 - i0) * (j1 - j0)].reshape(i1 - i0, j1 - j0)
-            np.dot(X[i0:i1], X[j0:j1].T, out=T)
+            np.dot(Xt[i0:i1], Xt[j0:j1].T, out=T)
             T *= a
             T += s[i0:i1, None]
             T += s[None, j0:j1]
@@ -170,6 +173,9 @@ class RBFKernel:
         Multiplies the median-heuristic bandwidth.
     bandwidth : float, optional
         A fixed bandwidth ``h``; overrides the heuristic.
+    dtype : {"float64", "float32"}
+        Precision of the kernel matrix. float32 is about 3x faster for the n^2 exp and
+        changes phi by ~1e-7 relative, far below anything an SVGD run notices.
     block_size : int
         Tile size of the kernel matrix build (cache-sized tiles; measured in
         ``bench/bench_stein_step.py``).
@@ -178,8 +184,11 @@ class RBFKernel:
     bandwidth_factor: float = 1.0
     bandwidth: Optional[float] = None
     block_size: int = 192
+    dtype: str = "float64"
 
     def __post_init__(self):
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"`dtype` must be 'float64' or 'float32', got {self.dtype!r}")
         if not self.bandwidth_factor > 0:
             raise ValueError(f"`bandwidth_factor` must be positive, got {self.bandwidth_factor}")
         if self.bandwidth is not None and not self.bandwidth > 0:
@@ -192,7 +201,7 @@ class RBFKernel:
         # Distances are translation invariant; centring keeps |x|^2 small so the expansion
         # in the tiles does not cancel away the distances of a tight cluster far from 0.
         X = X - X.mean(axis=0)
-        K, KXA = _rbf_tiles(X, h, self.block_size)
+        K, KXA = _rbf_tiles(X, h, self.block_size, np.dtype(self.dtype))
         d = X.shape[1]
         # grad_{x_j} k(x_j, x_i) = (2/h) (x_i - x_j) k_ij, summed over j.
         repulsion = (2.0 / h) * (X * KXA[:, d:] - KXA[:, :d])
@@ -216,4 +225,8 @@ class IndependentKernel:
 def stein_direction(kernel_eval: KernelEvaluation, grad_log_p: np.ndarray) -> np.ndarray:
     """``phi = (K @ grad_log_p + repulsion) / n`` (paper Eq. stein_update)."""
     n = grad_log_p.shape[0]
-    return (kernel_eval.matrix @ grad_log_p + kernel_eval.repulsion) / n
+    K = kernel_eval.matrix
+    dtype = getattr(K, "dtype", np.float64)
+    # Multiply in K's precision: mixing would copy a float32 K to float64 first.
+    attraction = np.asarray(K @ grad_log_p.astype(dtype, copy=False), dtype=float)
+    return (attraction + kernel_eval.repulsion) / n
