@@ -1,0 +1,568 @@
+"""The paper's trajectory experiment (Section V-A): diverse obstacle-avoiding 2D paths.
+
+Used by ``drake-svgd trajectory``, by ``examples/trajectory`` and by the tests (small sizes).
+
+What is run, all from the *same* initial particles of a start kind (``"perturbed"``: smooth
+random perturbations of the straight line; ``"straight"``: the straight line plus 1e-3
+noise, where independent optimisation has to collapse onto few classes):
+
+* SVGD: Q and p x augmented Lagrangian and quadratic penalty, RBF kernel with the median
+  heuristic, small initial penalty; our default ``hybrid``;
+* independent optimisation: the same Q/augmented-Lagrangian gradient descent with the kernel
+  switched off (``kernel="independent"``), and SNOPT and IPOPT from each initial particle on
+  the same ``MathematicalProgram``;
+* diversity (homotopy classes among the feasible final particles, cost spread) per method;
+* gradient steps until convergence over many seeds for the four Q/p x AL/QP permutations;
+* a preconditioner ablation (``P = inv(acceleration_hessian())`` scaled to largest
+  eigenvalue 1, against none).
+
+Our choices (the paper states none of them): ``alpha = 1000``. The cost is a sum of squared
+second differences of a path with ``d = 2T`` coordinates; under exp(-alpha f) the mean
+excess cost over a local optimum is about ``d / (2 alpha)`` (a Gaussian in d dimensions),
+0.02 for T = 20: small beside the spread of good classes (0.03 - 0.3), so the target
+concentrates on low-cost paths without being an optimiser. At alpha = 10 the excess is 2,
+and SVGD's paths then cost ~0.4 (measured). Initial penalty 0.1, growth 4.
+
+Initial particles are clipped 0.05 inside the workspace box: with the preconditioner the
+Q driver zeroes the direction at an active bound *before* multiplying by P (see the report
+of this experiment), so a particle starting on the box face gets a direction the projection
+then cuts, and the line-search test fails.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..options import SvgdOptions
+from ..problems.trajectory import TrajectoryProblem, make_trajectory_problem
+
+__all__ = ["SVGD_METHODS", "PERMUTATIONS", "START_KINDS", "TrajectoryRow", "TrialStats",
+           "TrajectoryReport", "run_trajectory", "check_trajectories", "scaled_preconditioner",
+           "initial_particles", "format_tables", "plot_outer_iterations",
+           "plot_comparison", "plot_steps", "add_arguments", "run_cli"]
+
+#: (label, method, formulation, kernel) of every SVGD-core run, in table order.
+SVGD_METHODS: Tuple[Tuple[str, str, str, str], ...] = (
+    ("Q/augmented_lagrangian", "Q", "augmented_lagrangian", "rbf"),
+    ("Q/quadratic_penalty", "Q", "quadratic_penalty", "rbf"),
+    ("p/augmented_lagrangian", "p", "augmented_lagrangian", "rbf"),
+    ("p/quadratic_penalty", "p", "quadratic_penalty", "rbf"),
+    ("hybrid/augmented_lagrangian", "hybrid", "augmented_lagrangian", "rbf"),
+    ("independent/augmented_lagrangian", "Q", "augmented_lagrangian", "independent"),
+)
+#: The paper's four permutations for the step-count study (Fig. traj_iterations).
+PERMUTATIONS: Tuple[Tuple[str, str], ...] = (
+    ("Q", "augmented_lagrangian"), ("Q", "quadratic_penalty"),
+    ("p", "augmented_lagrangian"), ("p", "quadratic_penalty"))
+START_KINDS = ("perturbed", "straight")
+CLEARANCE_TOLERANCE = 1e-6
+BOX_INSET = 0.05
+
+
+@dataclass
+class TrajectoryRow:
+    """One method from one start kind."""
+
+    start: str
+    method: str
+    status: str
+    feasible_fraction: float
+    max_violation: float
+    check_passed_fraction: float  # requirement 5: clearance >= margin - 1e-6, exact endpoints
+    homotopy_classes: int         # among the final particles that pass the check
+    initial_classes: int
+    cost_min: float
+    cost_median: float
+    cost_max: float
+    cost_iqr: float
+    gradient_steps: Optional[int]
+    steps_to_feasible: Optional[int]
+    outer_iterations: Optional[int]
+    wall_time: float
+
+
+@dataclass
+class TrialStats:
+    """Step counts of one permutation over seeds; None = not reached within the budget."""
+
+    method: str
+    formulation: str
+    steps_to_convergence: List[Optional[int]]
+    steps_to_feasible: List[Optional[int]]
+    wall_times: List[float]
+
+    def quartiles(self, which: str) -> Tuple[float, float, float, int]:
+        """(q1, median, q3, number reached); unreached trials count as +inf (censored)."""
+        values = getattr(self, which)
+        arr = np.array([np.inf if v is None else v for v in values], dtype=float)
+        reached = int(np.isfinite(arr).sum())
+        if arr.size == 0:
+            return (np.nan, np.nan, np.nan, 0)
+        q1, q2, q3 = np.percentile(arr, [25, 50, 75], method="lower")
+        return (float(q1), float(q2), float(q3), reached)
+
+
+@dataclass
+class TrajectoryReport:
+    num_particles: int
+    num_waypoints: int
+    alpha: float
+    max_steps: int
+    num_trials: int
+    rows: List[TrajectoryRow]
+    trials: List[TrialStats]
+    ablation: List[dict]
+    snapshots: Dict[str, List[np.ndarray]] = field(repr=False, default_factory=dict)
+    finals: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    figures: Dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"num_particles": self.num_particles, "num_waypoints": self.num_waypoints,
+                "alpha": self.alpha, "max_steps": self.max_steps,
+                "num_trials": self.num_trials, "rows": [asdict(r) for r in self.rows],
+                "trials": [asdict(t) for t in self.trials], "ablation": self.ablation,
+                "figures": self.figures}
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces
+# --------------------------------------------------------------------------------------------
+
+
+def scaled_preconditioner(problem: TrajectoryProblem) -> np.ndarray:
+    """``inv(H)`` of the acceleration cost, scaled so its largest eigenvalue is 1.
+
+    H has condition number ~3e4 (T = 20); P = inv(H) makes every smoothness mode of the
+    cost equally fast. The scale only changes the line search's first trial.
+    """
+    P = np.linalg.inv(problem.acceleration_hessian())
+    P = 0.5 * (P + P.T)
+    return P / float(np.linalg.eigvalsh(P).max())
+
+
+def initial_particles(problem: TrajectoryProblem, n: int, seed: int, kind: str) -> np.ndarray:
+    """The builder's initial particles, clipped ``BOX_INSET`` inside the workspace."""
+    X = problem.initial_particles(n, np.random.default_rng(seed), kind=kind)
+    T = problem.num_waypoints
+    lo = np.tile(problem.workspace[0] + BOX_INSET, T)
+    hi = np.tile(problem.workspace[1] - BOX_INSET, T)
+    return np.clip(X, lo, hi)
+
+
+def check_trajectories(problem: TrajectoryProblem, X: np.ndarray,
+                       tol: float = CLEARANCE_TOLERANCE) -> np.ndarray:
+    """(n,) bool: every segment-circle distance >= margin - tol, and exact endpoints.
+
+    The endpoints are constants of the builder: the check is that the full path returned by
+    :meth:`TrajectoryProblem.path` starts and ends exactly (``==``) at them, and that every
+    waypoint is finite and inside the workspace.
+    """
+    X = np.asarray(X, dtype=float)
+    paths = problem.path(X)
+    ends = (np.all(paths[:, 0] == problem.start, axis=1)
+            & np.all(paths[:, -1] == problem.goal, axis=1))
+    W = X.reshape(X.shape[0], -1, 2)
+    inside = (np.all(np.isfinite(X), axis=1)
+              & np.all(W >= problem.workspace[0] - tol, axis=(1, 2))
+              & np.all(W <= problem.workspace[1] + tol, axis=(1, 2)))
+    clear = problem.min_clearance(X) >= -tol
+    return ends & inside & clear
+
+
+def _steps_to_feasible(history: Sequence[dict]) -> Optional[int]:
+    """Gradient steps at the end of the first outer iteration with every particle feasible.
+
+    The history has one entry per outer iteration, so this is resolved to outer iterations
+    (an upper bound on the first step at which all particles were feasible).
+    """
+    for h in history:
+        if h.get("outer_iteration", 0) > 0 and h["feasible_fraction"] == 1.0:
+            return int(h["gradient_steps"])
+    return None
+
+
+def _row(problem, start, label, X_init, X, costs, feasible, violations, status, steps,
+         steps_feasible, outer, wall) -> TrajectoryRow:
+    ok = check_trajectories(problem, X)
+    costs = np.asarray(costs, float)
+    q1, q3 = np.percentile(costs, [25, 75])
+    return TrajectoryRow(
+        start=start, method=label, status=status,
+        feasible_fraction=float(np.mean(feasible)), max_violation=float(np.max(violations)),
+        check_passed_fraction=float(ok.mean()),
+        homotopy_classes=int(problem.count_homotopy_classes(X[ok])) if ok.any() else 0,
+        initial_classes=int(problem.count_homotopy_classes(X_init)),
+        cost_min=float(costs.min()), cost_median=float(np.median(costs)),
+        cost_max=float(costs.max()), cost_iqr=float(q3 - q1), gradient_steps=steps,
+        steps_to_feasible=steps_feasible, outer_iterations=outer, wall_time=wall)
+
+
+def _svgd_options(method, formulation, kernel, alpha, max_steps, preconditioner,
+                  record=False, initial_penalty=0.1) -> SvgdOptions:
+    return SvgdOptions(alpha=alpha, method=method, formulation=formulation, kernel=kernel,
+                       formulation_parameters={"initial_penalty": initial_penalty,
+                                               "penalty_growth": 4.0},
+                       preconditioner=preconditioner, max_steps=max_steps,
+                       record_particles=record)
+
+
+def _run_solver(problem, solver, X_init) -> Tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Solve from each initial particle; (particles, costs, success, seconds per solve)."""
+    out = np.empty_like(X_init)
+    success = np.zeros(X_init.shape[0], dtype=bool)
+    start = time.perf_counter()
+    for i, x0 in enumerate(X_init):
+        result = solver.Solve(problem.prog, x0, None)
+        out[i] = result.GetSolution(problem.decision_variables)
+        success[i] = result.is_success()
+    costs = problem.acceleration_cost(out)
+    return out, costs, success, (time.perf_counter() - start) / max(1, X_init.shape[0])
+
+
+# --------------------------------------------------------------------------------------------
+# The experiment
+# --------------------------------------------------------------------------------------------
+
+
+def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: float = 1000.0,
+                   max_steps: int = 5000, num_trials: int = 50, trial_particles: Optional[int] = None,
+                   trial_max_steps: Optional[int] = None, seed: int = 0,
+                   starts: Sequence[str] = START_KINDS,
+                   methods: Sequence[Tuple[str, str, str, str]] = SVGD_METHODS,
+                   num_snopt: Optional[int] = None, num_ipopt: Optional[int] = None,
+                   ablation: bool = True, preconditioner: bool = True,
+                   out_dir: Optional[str] = "results/trajectory", make_figures: bool = True,
+                   log=print) -> TrajectoryReport:
+    """Run every method from the same initial particles, the step study and the ablation.
+
+    Parameters
+    ----------
+    num_particles, num_waypoints, alpha, max_steps : size of the main comparison.
+    num_trials : seeds of the step-count study (each permutation runs from the same
+        particles per seed). ``trial_particles`` / ``trial_max_steps`` default to the main
+        sizes.
+    num_snopt, num_ipopt : how many initial particles the Drake solvers start from (None =
+        all; IPOPT through Python callbacks takes seconds per solve here).
+    preconditioner : use ``scaled_preconditioner`` in every SVGD run (the ablation runs the
+        Q/augmented-Lagrangian cell both ways regardless).
+    """
+    from pydrake.solvers import IpoptSolver, SnoptSolver
+
+    from ..solver import SvgdSolver
+    problem = make_trajectory_problem(num_waypoints)
+    P = scaled_preconditioner(problem) if preconditioner else None
+    rows: List[TrajectoryRow] = []
+    snapshots: Dict[str, List[np.ndarray]] = {}
+    finals: Dict[str, np.ndarray] = {}
+
+    def say(text):
+        if log is not None:
+            log(text)
+
+    for start in starts:
+        X_init = initial_particles(problem, num_particles, seed, start)
+        finals[f"{start}/initial"] = X_init
+        for label, method, formulation, kernel in methods:
+            options = _svgd_options(method, formulation, kernel, alpha, max_steps, P,
+                                    record=make_figures)
+            t0 = time.perf_counter()
+            result = SvgdSolver().Solve(problem.prog, X_init, options)
+            wall = time.perf_counter() - t0
+            row = _row(problem, start, label, X_init, result.particles, result.costs,
+                       result.feasible, result.violations, result.status.value,
+                       result.num_gradient_steps, _steps_to_feasible(result.history),
+                       result.num_outer_iterations, wall)
+            rows.append(row)
+            finals[f"{start}/{label}"] = result.particles
+            if make_figures:
+                snapshots[f"{start}/{label}"] = [h["particles"] for h in result.history
+                                                  if "particles" in h]
+            say(f"  {start:9s} {label:32s} {row.status:22s} steps {row.gradient_steps:5d} "
+                f"feasible {row.feasible_fraction:.2f} classes {row.homotopy_classes:2d} "
+                f"cost median {row.cost_median:.3f} {wall:.1f} s")
+        for name, solver, count in (("SNOPT", SnoptSolver(), num_snopt),
+                                    ("IPOPT", IpoptSolver(), num_ipopt)):
+            if not solver.available() or count == 0:
+                continue
+            X_s = X_init if count is None else X_init[:count]
+            t0 = time.perf_counter()
+            X_out, costs, success, per_solve = _run_solver(problem, solver, X_s)
+            wall = time.perf_counter() - t0
+            violations = np.maximum(-problem.min_clearance(X_out), 0.0)
+            row = _row(problem, start, name, X_s, X_out, costs, success, violations,
+                       f"{int(success.sum())}/{len(success)} solved", None, None, None, wall)
+            rows.append(row)
+            finals[f"{start}/{name}"] = X_out
+            say(f"  {start:9s} {name:32s} solved {int(success.sum())}/{len(success)} "
+                f"classes {row.homotopy_classes:2d} cost median {row.cost_median:.3f} "
+                f"{per_solve:.2f} s per solve")
+
+    trials: List[TrialStats] = []
+    n_trial = trial_particles or num_particles
+    steps_trial = trial_max_steps or max_steps
+    stats = {pf: TrialStats(pf[0], pf[1], [], [], []) for pf in PERMUTATIONS}
+    for trial in range(num_trials):
+        X_init = initial_particles(problem, n_trial, 1000 + trial, "perturbed")
+        for method, formulation in PERMUTATIONS:  # interleaved: load drift hits all alike
+            options = _svgd_options(method, formulation, "rbf", alpha, steps_trial, P)
+            result = SvgdSolver().Solve(problem.prog, X_init, options)
+            s = stats[(method, formulation)]
+            s.steps_to_convergence.append(
+                result.num_gradient_steps if result.is_success() else None)
+            s.steps_to_feasible.append(_steps_to_feasible(result.history))
+            s.wall_times.append(result.wall_time)
+        if num_trials:
+            say(f"  trial {trial + 1}/{num_trials} done")
+    trials = list(stats.values())
+
+    ablation_rows: List[dict] = []
+    if ablation:
+        X_init = initial_particles(problem, num_particles, seed, "perturbed")
+        for use in (False, True):
+            pre = scaled_preconditioner(problem) if use else None
+            options = _svgd_options("Q", "augmented_lagrangian", "rbf", alpha, max_steps, pre)
+            result = SvgdSolver().Solve(problem.prog, X_init, options)
+            ablation_rows.append({
+                "preconditioner": "inv(H), max eig 1" if use else "none",
+                "status": result.status.value, "gradient_steps": result.num_gradient_steps,
+                "steps_to_feasible": _steps_to_feasible(result.history),
+                "feasible_fraction": float(result.feasible.mean()),
+                "max_violation": float(result.violations.max()),
+                "cost_median": float(np.median(result.costs)),
+                "wall_time": result.wall_time})
+            say(f"  ablation preconditioner={use}: {result.status.value}, "
+                f"{result.num_gradient_steps} steps, {result.wall_time:.1f} s")
+
+    report = TrajectoryReport(num_particles, num_waypoints, alpha, max_steps, num_trials,
+                              rows, trials, ablation_rows, snapshots, finals)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        if make_figures:
+            for start in starts:
+                report.figures[f"outer_{start}"] = str(plot_outer_iterations(
+                    report, problem, start, out / f"trajectory_outer_{start}.png"))
+                report.figures[f"comparison_{start}"] = str(plot_comparison(
+                    report, problem, start, out / f"trajectory_comparison_{start}.png"))
+            if num_trials:
+                report.figures["steps"] = str(plot_steps(report, out / "trajectory_steps.png"))
+        (out / "trajectory.json").write_text(json.dumps(report.to_json(), indent=2))
+        (out / "trajectory.md").write_text(format_tables(report))
+    return report
+
+
+# --------------------------------------------------------------------------------------------
+# Tables and figures
+# --------------------------------------------------------------------------------------------
+
+
+def _fmt(v, spec="d"):
+    return "-" if v is None else format(v, spec)
+
+
+def format_tables(report: TrajectoryReport) -> str:
+    """Markdown: diversity per method and start, step quartiles per permutation, ablation."""
+    lines = [
+        f"Trajectory (paper V-A): {report.num_particles} particles, T = "
+        f"{report.num_waypoints} waypoints, alpha = {report.alpha:g} (our choice), <= "
+        f"{report.max_steps} gradient steps. Classes = distinct homotopy classes among the "
+        "final particles that pass the check (clearance >= margin - 1e-6, exact endpoints).",
+        "",
+        "| start | method | status | feasible @1e-6 | check passed | classes (initial) | cost "
+        "min / median / max | cost IQR | steps | steps to all feasible | time [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report.rows:
+        lines.append(
+            f"| {r.start} | {r.method} | {r.status} | {r.feasible_fraction:.2f} | "
+            f"{r.check_passed_fraction:.2f} | {r.homotopy_classes} ({r.initial_classes}) | "
+            f"{r.cost_min:.3f} / {r.cost_median:.3f} / {r.cost_max:.3f} | {r.cost_iqr:.3f} | "
+            f"{_fmt(r.gradient_steps)} | {_fmt(r.steps_to_feasible)} | {r.wall_time:.1f} |")
+    if report.trials:
+        lines += [
+            "",
+            f"Gradient steps over {report.num_trials} seeds (perturbed start). Quartiles "
+            "treat a trial that did not get there within the budget as +inf (censored), so "
+            "'inf' means more than a quarter / half / three quarters did not. Steps to all "
+            "feasible are resolved to outer iterations (the history has one entry per outer "
+            "iteration).",
+            "",
+            "| method | formulation | converged | convergence q1 / median / q3 | all feasible "
+            "| all feasible q1 / median / q3 | median time [s] |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for t in report.trials:
+            c1, c2, c3, nc = t.quartiles("steps_to_convergence")
+            f1, f2, f3, nf = t.quartiles("steps_to_feasible")
+            n = len(t.steps_to_convergence)
+            lines.append(
+                f"| {t.method} | {t.formulation} | {nc}/{n} | {c1:g} / {c2:g} / {c3:g} | "
+                f"{nf}/{n} | {f1:g} / {f2:g} / {f3:g} | {np.median(t.wall_times):.1f} |")
+    if report.ablation:
+        lines += ["", "Preconditioner ablation (Q / augmented Lagrangian, perturbed start):", "",
+                  "| preconditioner | status | steps | steps to all feasible | feasible "
+                  "| max violation | cost median | time [s] |", "|---|---|---|---|---|---|---|---|"]
+        for a in report.ablation:
+            lines.append(
+                f"| {a['preconditioner']} | {a['status']} | {a['gradient_steps']} | "
+                f"{_fmt(a['steps_to_feasible'])} | {a['feasible_fraction']:.2f} | "
+                f"{a['max_violation']:.1e} | {a['cost_median']:.3f} | {a['wall_time']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _draw_scene(ax, problem: TrajectoryProblem, paths: np.ndarray, title: str, ok=None):
+    import matplotlib.patches as mpatches
+    for c, r in zip(problem.centres, problem.radii):
+        ax.add_patch(mpatches.Circle(c, r, color="0.6"))
+        ax.add_patch(mpatches.Circle(c, r + problem.margin, fill=False, ls=":", color="0.4"))
+    for k, p in enumerate(paths):
+        bad = ok is not None and not ok[k]
+        ax.plot(p[:, 0], p[:, 1], "-", lw=0.8, color="tab:red" if bad else "tab:blue",
+                alpha=0.7)
+    ax.plot(*problem.start, "ko", ms=3)
+    ax.plot(*problem.goal, "ko", ms=3)
+    ax.set_xlim(-0.5, 10.5)
+    ax.set_ylim(-3.5, 3.5)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=7)
+    ax.tick_params(labelsize=5)
+
+
+def plot_outer_iterations(report: TrajectoryReport, problem: TrajectoryProblem, start: str,
+                          path) -> Path:
+    """Paper Fig. traj: per SVGD method, the paths at four outer iterations (last = final).
+
+    Red paths fail the clearance check at 1e-6.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    keys = [k for k in report.snapshots if k.startswith(start + "/")]
+    ncols = 4
+    fig, axes = plt.subplots(max(1, len(keys)), ncols, figsize=(3.2 * ncols, 2.2 * len(keys)),
+                             squeeze=False)
+    for i, key in enumerate(keys):
+        snaps = report.snapshots[key]
+        picks = np.unique(np.linspace(0, len(snaps) - 1, ncols).round().astype(int))
+        for j in range(ncols):
+            ax = axes[i, j]
+            if j >= len(picks):
+                ax.axis("off")
+                continue
+            X = snaps[picks[j]]
+            ok = check_trajectories(problem, X)
+            title = f"{key.split('/', 1)[1]} outer {picks[j]}"
+            if j == len(picks) - 1:
+                title += f" ({problem.count_homotopy_classes(X[ok]) if ok.any() else 0} cl.)"
+            _draw_scene(ax, problem, problem.path(X), title, ok)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_comparison(report: TrajectoryReport, problem: TrajectoryProblem, start: str,
+                    path) -> Path:
+    """Initial particles and the final paths of every method side by side."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    keys = [k for k in report.finals if k.startswith(start + "/")]
+    ncols = 3
+    nrows = int(np.ceil(len(keys) / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.4 * nrows), squeeze=False)
+    rows = {f"{r.start}/{r.method}": r for r in report.rows}
+    for ax, key in zip(axes.ravel(), keys):
+        X = report.finals[key]
+        ok = check_trajectories(problem, X)
+        r = rows.get(key)
+        title = key.split("/", 1)[1]
+        if r is not None:
+            title += f": {r.homotopy_classes} classes, median cost {r.cost_median:.3f}"
+        _draw_scene(ax, problem, problem.path(X), title, None if r is None else ok)
+    for ax in axes.ravel()[len(keys):]:
+        ax.axis("off")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_steps(report: TrajectoryReport, path) -> Path:
+    """Box plot of gradient steps per permutation (paper Fig. traj_iterations).
+
+    Trials that did not converge are drawn at the budget (marked x) and counted in the label.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for ax, which, title in ((axes[0], "steps_to_convergence", "until convergence"),
+                             (axes[1], "steps_to_feasible", "until every particle feasible")):
+        data, labels = [], []
+        for t in report.trials:
+            values = getattr(t, which)
+            arr = np.array([report.max_steps if v is None else v for v in values], float)
+            data.append(arr)
+            missed = sum(v is None for v in values)
+            labels.append(f"{t.method}-{'AL' if t.formulation.startswith('aug') else 'QP'}"
+                          f"\n({missed}/{len(values)} not)")
+        ax.boxplot(data)
+        ax.set_xticks(range(1, len(labels) + 1), labels)
+        for k, (t, arr) in enumerate(zip(report.trials, data), start=1):
+            miss = np.array([v is None for v in getattr(t, which)])
+            ax.plot(np.full(miss.sum(), k), arr[miss], "rx", ms=4)
+        ax.set_title(f"gradient steps {title}", fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--quick", action="store_true",
+                        help="small size: 8 particles, T = 20, 400 steps, 3 trials")
+    parser.add_argument("--num-particles", type=int, default=None)
+    parser.add_argument("--num-waypoints", type=int, default=20)
+    parser.add_argument("--alpha", type=float, default=1000.0)
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--trials", type=int, default=None)
+    parser.add_argument("--num-ipopt", type=int, default=None,
+                        help="initial particles IPOPT starts from (default: all; quick: 1)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/trajectory")
+
+
+def run_cli(args) -> int:
+    quick = args.quick
+    n = args.num_particles or (8 if quick else 20)
+    steps = args.max_steps or (400 if quick else 5000)
+    trials = args.trials if args.trials is not None else (3 if quick else 50)
+    num_ipopt = args.num_ipopt if args.num_ipopt is not None else (1 if quick else None)
+    print(f"drake-svgd trajectory: {n} particles, T = {args.num_waypoints}, alpha "
+          f"{args.alpha:g}, <= {steps} steps, {trials} trials")
+    start = time.perf_counter()
+    report = run_trajectory(num_particles=n, num_waypoints=args.num_waypoints,
+                            alpha=args.alpha, max_steps=steps, num_trials=trials,
+                            seed=args.seed, num_ipopt=num_ipopt, out_dir=args.out)
+    print()
+    print(format_tables(report))
+    for name, fig in report.figures.items():
+        print(f"figure {name}: {fig}")
+    print(f"table: {args.out}/trajectory.md, json: {args.out}/trajectory.json\n"
+          f"total {time.perf_counter() - start:.0f} s")
+    return 0

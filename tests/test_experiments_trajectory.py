@@ -1,0 +1,129 @@
+"""The trajectory experiment (paper V-A): its checks, statistics and the report.
+
+Quick size by default; ``pytest --full`` runs the paper's sizes (20 particles, 50 trials;
+hours on a shared 2-core machine).
+"""
+import json
+
+import numpy as np
+import pytest
+
+from drake_svgd.experiments.trajectory import (
+    PERMUTATIONS, SVGD_METHODS, TrialStats, _steps_to_feasible, check_trajectories,
+    format_tables, initial_particles, run_trajectory, scaled_preconditioner)
+from drake_svgd.problems.trajectory import make_trajectory_problem
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return make_trajectory_problem(20)
+
+
+@pytest.fixture(scope="module")
+def snopt_path(problem):
+    from pydrake.solvers import SnoptSolver
+    solver = SnoptSolver()
+    if not solver.available():
+        pytest.skip("SNOPT not available")
+    x0 = initial_particles(problem, 1, 0, "perturbed")[0]
+    result = solver.Solve(problem.prog, x0, None)
+    assert result.is_success()
+    return result.GetSolution(problem.decision_variables)
+
+
+def test_check_accepts_a_snopt_solution_and_rejects_a_path_into_an_obstacle(problem,
+                                                                            snopt_path):
+    assert check_trajectories(problem, snopt_path[None]).tolist() == [True]
+    # Put waypoint 5 on the centre of obstacle 3: its two segments then cross the disc.
+    bad = snopt_path.copy()
+    bad[10:12] = problem.centres[3]
+    # A violation of 1e-5 (> the 1e-6 tolerance): move a waypoint of the SNOPT path along the
+    # gradient of its tightest row, so the distance shrinks by about 1e-5.
+    values, jac = problem.clearance_batch(snopt_path[None])
+    row = int(np.argmin(values[0]))
+    grad = jac[0, row]
+    slightly = snopt_path - 1e-5 * grad / float(grad @ grad)
+    assert check_trajectories(problem, np.stack([bad, slightly, snopt_path])).tolist() == [
+        False, False, True]
+    # The straight line cuts four circles.
+    assert not check_trajectories(problem, problem.straight_line()[None])[0]
+
+
+def test_check_rejects_a_waypoint_outside_the_workspace(problem, snopt_path):
+    far = snopt_path.copy()
+    far[1] = problem.workspace[1, 1] + 1.0
+    assert not check_trajectories(problem, far[None])[0]
+
+
+def test_preconditioner_is_the_scaled_inverse_hessian(problem):
+    P = scaled_preconditioner(problem)
+    H = problem.acceleration_hessian()
+    eig = np.linalg.eigvalsh(P)
+    assert np.allclose(P, P.T) and eig.min() > 0 and abs(eig.max() - 1.0) < 1e-12
+    # P H = I / lambda_min(H): inv(H) scaled by 1 / max eig(inv(H)) = lambda_min(H).
+    lam_min = np.linalg.eigvalsh(H).min()
+    assert np.allclose(P @ H, np.eye(H.shape[0]) * lam_min, atol=1e-8 * lam_min)
+
+
+def test_initial_particles_are_strictly_inside_the_box(problem):
+    for kind in ("perturbed", "straight"):
+        X = initial_particles(problem, 30, 0, kind)
+        W = X.reshape(30, -1, 2)
+        assert np.all(W > problem.workspace[0]) and np.all(W < problem.workspace[1])
+    # The builder's perturbed draw does touch the box (that is why we clip inside).
+    raw = problem.initial_particles(30, np.random.default_rng(0)).reshape(30, -1, 2)
+    assert np.any(raw == problem.workspace[0]) or np.any(raw == problem.workspace[1])
+
+
+def test_steps_to_feasible_reads_the_first_fully_feasible_outer_iteration():
+    history = [{"outer_iteration": 0, "gradient_steps": 0, "feasible_fraction": 1.0},
+               {"outer_iteration": 1, "gradient_steps": 50, "feasible_fraction": 0.5},
+               {"outer_iteration": 2, "gradient_steps": 90, "feasible_fraction": 1.0},
+               {"outer_iteration": 3, "gradient_steps": 120, "feasible_fraction": 1.0}]
+    # Entry 0 is the initial state (record_particles) and does not count.
+    assert _steps_to_feasible(history) == 90
+    assert _steps_to_feasible(history[:2]) is None
+
+
+def test_quartiles_treat_unreached_trials_as_censored():
+    stats = TrialStats("Q", "augmented_lagrangian", [10, 40, None, 20], [5, 5, 7, None], [])
+    # Sorted with None = inf: 10, 20, 40, inf; "lower" percentiles pick indices 0, 1, 2.
+    assert stats.quartiles("steps_to_convergence") == (10.0, 20.0, 40.0, 3)
+    assert stats.quartiles("steps_to_feasible") == (5.0, 5.0, 7.0, 3)
+
+
+@pytest.mark.slow
+def test_report_covers_every_method_and_start_and_checks_every_path(tmp_path, full_size):
+    if full_size:
+        sizes = dict(num_particles=20, max_steps=5000, num_trials=50, num_ipopt=None)
+    else:
+        sizes = dict(num_particles=4, max_steps=120, num_trials=1, num_ipopt=0)
+    report = run_trajectory(num_waypoints=20, out_dir=str(tmp_path), log=None, **sizes)
+    labels = {label for label, *_ in SVGD_METHODS} | {"SNOPT"}
+    for start in ("perturbed", "straight"):
+        assert labels <= {r.method for r in report.rows if r.start == start}
+    table = format_tables(report)
+    for method, formulation in PERMUTATIONS:
+        assert f"| {method} | {formulation} |" in table
+    saved = json.loads((tmp_path / "trajectory.json").read_text())
+    assert len(saved["rows"]) == len(report.rows) and len(saved["trials"]) == 4
+    assert set(report.figures) == {"outer_perturbed", "outer_straight",
+                                   "comparison_perturbed", "comparison_straight", "steps"}
+    for path in report.figures.values():
+        assert (tmp_path / path.split("/")[-1]).stat().st_size > 10_000
+    for r in report.rows:
+        # Requirement 5: the geometric check (exact segment-circle distances, constant
+        # endpoints) agrees with the adapter's feasibility: a particle the solver calls
+        # feasible at 1e-6 must pass it.
+        if r.feasible_fraction == 1.0:
+            assert r.check_passed_fraction == 1.0, (r.start, r.method)
+    # The hybrid method restores exact feasibility, so every path passes the check.
+    hybrid = [r for r in report.rows if r.method.startswith("hybrid")]
+    assert all(r.check_passed_fraction == 1.0 for r in hybrid), table
+    # Independent optimisation from one straight line collapses: SNOPT from the straight
+    # start (1e-3 noise) finds fewer classes than from the perturbed start. Measured with 4
+    # particles: 4 classes from perturbed, 1 from straight; from the straight line every
+    # solve sees nearly the same problem, so a tie would already be a surprise.
+    snopt = {r.start: r for r in report.rows if r.method == "SNOPT"}
+    assert snopt["straight"].homotopy_classes < snopt["perturbed"].homotopy_classes, table
+    assert snopt["perturbed"].check_passed_fraction == 1.0
