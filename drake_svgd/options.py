@@ -65,8 +65,9 @@ class SvgdOptions:
     initial_std : float
         Standard deviation of the initial Gaussian draw in unbounded coordinates.
     hybrid_max_penalty : float
-        Cap on the hybrid method's penalty weights (unless ``formulation_parameters`` sets
-        ``max_penalty``). The p phase stops once the penalty is at the cap and its inner loop
+        Cap on the hybrid method's penalty weights, relative to ``alpha`` (the cap is
+        ``hybrid_max_penalty * alpha`` unless ``formulation_parameters`` sets
+        ``max_penalty``): the violation left at the cap scales with alpha / penalty. The p phase stops once the penalty is at the cap and its inner loop
         has converged. A moderate cap keeps the stiffness that sets the one shared step size
         small, so the particles keep moving; the few left just outside (about 1/sqrt(cap)
         away) are then restored. Measured on the 2D example: cap 100 gave EMD 0.94x the noise

@@ -124,7 +124,9 @@ def sample(problem: BatchedProblem, initial_guess=None,
     formulation_parameters = dict(options.formulation_parameters)
     if (options.method == "hybrid" and isinstance(options.formulation, str)
             and "max_penalty" not in formulation_parameters):
-        formulation_parameters["max_penalty"] = options.hybrid_max_penalty
+        # The outward push on a boundary particle is alpha |grad f| and the penalty's pull
+        # 2 d g |grad g|, so the violation left at the cap scales with alpha / d.
+        formulation_parameters["max_penalty"] = options.hybrid_max_penalty * options.alpha
     formulation = make_formulation(options.formulation, **formulation_parameters)
     step_rule = make_step_rule(options.step_rule, **options.step_parameters)
     kernel = _make_kernel(options)

@@ -42,7 +42,8 @@ Choices the paper leaves open, and why:
   ~7 cm wide and the position repulsion too weak to keep a spread.
 * Initial positions: uniform within +-10 cm of the true x, y and 10 cm above the table
   (:func:`default_position_box`, the cost's capture range); initial rotations as the paper.
-* The penalty schedule: x4 every 15 steps up to 1e8 (:func:`make_options`).
+* The penalty schedule: x4 per outer iteration up to 1e8, reached when the rate starts to
+  fall (:func:`penalty_interval`: 15 steps per outer iteration at 500 steps).
 
 Wall time per gradient step is split into the nearest-neighbour queries (a timing subclass
 of the cKDTree the cost uses), the kernel (a timing wrapper) and the rest.
@@ -458,23 +459,34 @@ def default_position_box(p_WO: Sequence[float], table_height: float,
             np.array([p[0] + half_width, p[1] + half_width, table_height + half_width]))
 
 
-#: Penalty caps (x4 per 15 steps from 1). The quadratic penalty needs c ~ 1e8 for an
+#: Penalty caps (x4 per outer iteration from 1). The quadratic penalty needs c ~ 1e8 for an
 #: offset s / 2c below 1e-6. The augmented Lagrangian gets the same cap: measured at 60
-#: particles and 240 steps, caps 1e4 and 1e2 left tilts of 7e-2 and 0.5 rad (its
-#: multipliers integrate the stochastic jitter of h, 2 c h per update), 1e8 left 4e-2.
+#: particles, 240 steps, 15 steps per outer iteration, caps 1e4 and 1e2 left tilts of
+#: 7e-2 and 0.5 rad (its multipliers integrate the stochastic jitter of h, 2 c h per
+#: update), 1e8 left 4e-2.
 MAX_PENALTY = {"quadratic_penalty": 1e8, "augmented_lagrangian": 1e8}
+
+
+def penalty_interval(max_steps: int) -> int:
+    """Steps per outer iteration so that 1 * 4^k reaches 1e8 (k = 13.3) at 40 % of the
+    budget: 15 for 500 steps. Measured at 150 steps with a fixed 15, the penalty was at
+    2.6e5 when the rate had fallen and no particle reached a tilt of 1e-6."""
+    return max(5, int(0.4 * max_steps / (np.log(1e8) / np.log(4.0))))
 
 
 def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, max_steps: int,
                  alpha: float = 1000.0, translation_weight: float = 1e4,
-                 inner_max_steps: int = 15, step_rule=None, kernel=None, seed: int = 0,
+                 inner_max_steps: Optional[int] = None, step_rule=None, kernel=None, seed: int = 0,
                  max_penalty: Optional[float] = None, verbose: bool = False) -> SvgdOptions:
     """SvgdOptions of the experiment: Q method, SE(3) kernel, a fresh subset every step.
 
-    ``inner_max_steps = 15``: the stochastic inner loop rarely meets the displacement test,
-    so the penalty grows by 4 every 15 steps and reaches its cap 1e8 (so the quadratic
-    penalty's offset ``s / 2c`` is below 1e-6) at ~200 steps, before the rate is small.
+    ``inner_max_steps`` (default :func:`penalty_interval`): the stochastic inner loop rarely
+    meets the displacement test, so the penalty grows by 4 every ``inner_max_steps`` steps;
+    the default makes it reach its cap 1e8 (so the quadratic penalty's offset ``s / 2c`` is
+    below 1e-6) when the rate starts to fall, at 40 % of the budget.
     """
+    if inner_max_steps is None:
+        inner_max_steps = penalty_interval(max_steps)
     return SvgdOptions(
         alpha=alpha, seed=seed, method="Q", formulation=formulation,
         formulation_parameters={"initial_penalty": 1.0, "penalty_growth": 4.0,
@@ -490,7 +502,7 @@ def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, 
 def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: float = 1000.0,
                         subset_size: int = 100, seed: int = 0, d_max: float = 0.05,
                         translation_weight: float = 1e4, step_size: float = 1e-2,
-                        final_step_size: float = 1e-7, inner_max_steps: int = 15,
+                        final_step_size: float = 1e-7, inner_max_steps: Optional[int] = None,
                         position_half_width: float = 0.1,
                         cases: Sequence[PoseCase] = DEFAULT_CASES,
                         model_points: int = 2000,
@@ -570,7 +582,6 @@ def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: f
 # --------------------------------------------------------------------------- table
 def format_table(report: PoseReport) -> str:
     """Markdown: per case the pose errors, the constraint numbers, the marginals, the time."""
-    z_true = report.p_WO_true[2]
     lines = [
         f"Constrained Stein ICP (paper Sec. V-C): {report.num_particles} particles, "
         f"alpha = {report.alpha:g}, {report.subset_size} model points per step (a fresh "
@@ -608,7 +619,6 @@ def format_table(report: PoseReport) -> str:
         "",
         "Paper (Sec. V-C): " + "; ".join(f"{k}: {v}" for k, v in PAPER_CLAIMS.items()) + ".",
     ]
-    _ = z_true
     return "\n".join(lines) + "\n"
 
 
@@ -666,8 +676,7 @@ def plot_pose_estimation(report: PoseReport, case: str, path) -> Path:
     side.add_collection(LineCollection(outlines[..., [0, 2]].reshape(-1, 2, 2),
                                        colors="tab:red", linewidths=0.3, alpha=0.25))
     side.set_aspect("equal")
-    zmin = min(report.rows[0].z_mode_values[0] if False else p_true[2] - 0.05,
-               float(P[:, 2].min()) - 0.02)
+    zmin = min(p_true[2] - 0.05, float(P[:, 2].min()) - 0.02)
     side.set_xlim(p_true[0] - 0.15, p_true[0] + 0.15)
     side.set_ylim(zmin, max(p_true[2] + 0.2, float(P[:, 2].max()) + CAN_HEIGHT + 0.02))
     side.set_title("side view (x-z) near the can", fontsize=8)
