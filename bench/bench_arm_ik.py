@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     last_ours = None
     for rep in range(args.repeats):
         for design in ("paper", "ours"):
-            fraction, overrides = DESIGNS[design]
+            fraction, overrides = DESIGNS[design]["Q"]
             row, Q = run_cell(arm, design, "Q", "augmented_lagrangian", args.n, fraction,
                               overrides, args.alpha, args.max_steps, seed=rep)
             runs[design].append(row)

@@ -28,6 +28,7 @@ along each free twist direction is then 1/sqrt(2 alpha) ~ 0.22 rad / 0.22 m.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -54,49 +55,82 @@ PAPER_STEPS: Dict[Tuple[str, str, int], Optional[int]] = {
     ("p", "augmented_lagrangian", 50): None, ("p", "augmented_lagrangian", 10): 100_000,
 }
 
+class RowNormalizedRBF:
+    """RBF kernel with each particle's Stein direction divided by its kernel mass.
+
+    ``phi_i = (sum_j k_ij grad log p_j + sum_j grad_j k_ij) / sum_j k_ij`` instead of
+    ``/ n``. Why: in 7-D with tens of particles a particle's neighbours are far in kernel
+    terms, so ``sum_j k_ij ~ 1`` and the p method's own constraint pull enters with weight
+    ``1/n``; the curvature-limited line search bounds the step size, not the displacement,
+    so it cannot make that up and a particle far from the manifold crawls n times slower
+    than under the Q method (measured: 20 particles, 200 steps, max residual 1 vs 2e-6 for
+    independent descents). Scaling each phi_i by a positive number is a per-particle
+    change of time scale: the fixed points (phi_i = 0 for all i), and so the distribution
+    SVGD converges to, are unchanged.
+    """
+
+    def __init__(self, bandwidth_factor: float = 1.0):
+        from ..stein.kernels import RBFKernel
+        self._rbf = RBFKernel(bandwidth_factor=bandwidth_factor)
+
+    def __call__(self, X: np.ndarray):
+        from ..stein.kernels import KernelEvaluation
+        e = self._rbf(X)
+        K = np.asarray(e.matrix, dtype=float)
+        scale = X.shape[0] / K.sum(axis=1)
+        return KernelEvaluation(matrix=K * scale[:, None], repulsion=e.repulsion * scale[:, None],
+                                bandwidth=e.bandwidth)
+
+
 _PER_PARTICLE = {"step_rule": "per_particle_line_search"}
 _SCHEDULE = {"inner_max_steps": 20,
              "formulation_parameters": {"initial_penalty": 10.0, "penalty_growth": 4.0,
                                         "max_penalty": 1e8}}
 
-#: The hybrid as we run it: the p phase with a local kernel (its shared penalty gradients
-#: then barely mix between particles), capped at the hybrid's default penalty 100, then
-#: Gauss-Newton restoration of every particle left outside.
+#: The p method as we run it: the same schedule, and a row-normalised RBF kernel with a
+#: local bandwidth, so that each particle's own constraint pull is not divided by n and
+#: its neighbours' (differently oriented) constraint gradients barely mix in.
+_P_OURS = {**_PER_PARTICLE, **_SCHEDULE, "kernel": RowNormalizedRBF(bandwidth_factor=0.05)}
+
+#: The hybrid as we run it: the p phase with a local kernel, capped at the hybrid's default
+#: penalty 100, then Gauss-Newton restoration of every particle left outside.
 _HYBRID = {**_PER_PARTICLE, "inner_max_steps": 20, "bandwidth_factor": 0.05,
            "formulation_parameters": {"initial_penalty": 10.0}}
 
-#: name -> (initial box fraction, SvgdOptions overrides). The box fraction is the part of
-#: every joint range the initial particles are drawn from, uniformly, around its centre.
-DESIGNS: Dict[str, Tuple[float, Mapping]] = {
-    "paper": (1.0, {}),
-    "ours": (0.5, {**_PER_PARTICLE, **_SCHEDULE}),
+#: name -> {method: (initial box fraction, SvgdOptions overrides)}. The box fraction is
+#: the part of every joint range the initial particles are drawn from, uniformly, around
+#: its centre.
+DESIGNS: Dict[str, Dict[str, Tuple[float, Mapping]]] = {
+    "paper": {"Q": (1.0, {}), "p": (1.0, {}), "hybrid": (1.0, {})},
+    "ours": {"Q": (0.5, {**_PER_PARTICLE, **_SCHEDULE}), "p": (0.5, _P_OURS),
+             "hybrid": (0.5, _HYBRID)},
 }
 
 #: The ablation at one particle count: each row adds one change to the row above
-#: (label, method, formulation, box fraction, overrides). The preconditioner row is filled
-#: in by :func:`run_arm_ik` (it needs the problem's Jacobians).
+#: (label, method, formulation, box fraction, overrides). ``"preconditioner": "jacobian"``
+#: is replaced by :func:`jacobian_preconditioner` at the initial particles.
 ABLATION: Tuple[Tuple[str, str, str, float, Mapping], ...] = (
     ("paper: Q-AL, shared step, whole box", "Q", "augmented_lagrangian", 1.0, {}),
     ("+ per-particle steps", "Q", "augmented_lagrangian", 1.0, _PER_PARTICLE),
     ("+ short inner loops, penalty 10 -> 1e8", "Q", "augmented_lagrangian", 1.0,
      {**_PER_PARTICLE, **_SCHEDULE}),
-    ("+ start in the central half of the box (= ours)", "Q", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, **_SCHEDULE}),
-    ("ours + preconditioner (J^T W J)^-1", "Q", "augmented_lagrangian", 0.5,
+    ("+ start in the central half of the box (= ours, Q)", "Q", "augmented_lagrangian",
+     *DESIGNS["ours"]["Q"]),
+    ("ours + preconditioner (J^T J + r I)^-1", "Q", "augmented_lagrangian", 0.5,
      {**_PER_PARTICLE, **_SCHEDULE, "preconditioner": "jacobian"}),
     ("ours, no repulsion (independent kernel)", "Q", "augmented_lagrangian", 0.5,
      {**_PER_PARTICLE, **_SCHEDULE, "kernel": "independent"}),
-    ("ours as p method, box by tanh", "p", "augmented_lagrangian", 0.5,
+    ("ours' Q settings as p method (RBF, box by tanh)", "p", "augmented_lagrangian", 0.5,
      {**_PER_PARTICLE, **_SCHEDULE}),
-    ("ours as p method, box as inequalities", "p", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, **_SCHEDULE, "box": "inequalities"}),
-    ("ours as p method, local kernel (bandwidth x0.05)", "p", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, **_SCHEDULE, "bandwidth_factor": 0.05}),
-    ("hybrid: p (cap 100) + Gauss-Newton restoration", "hybrid", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, "inner_max_steps": 20,
-      "formulation_parameters": {"initial_penalty": 10.0}}),
-    ("hybrid, local kernel (bandwidth x0.05)", "hybrid", "augmented_lagrangian", 0.5,
-     _HYBRID),
+    ("p + row-normalised kernel", "p", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, "kernel": RowNormalizedRBF()}),
+    ("p + row-normalised, local bandwidth x0.05 (= ours, p)", "p", "augmented_lagrangian",
+     *DESIGNS["ours"]["p"]),
+    ("hybrid: p (RBF, cap 100) + Gauss-Newton restoration", "hybrid",
+     "augmented_lagrangian", 0.5, {**_PER_PARTICLE, "inner_max_steps": 20,
+                                   "formulation_parameters": {"initial_penalty": 10.0}}),
+    ("hybrid, local bandwidth x0.05 (= ours, hybrid)", "hybrid", "augmented_lagrangian",
+     *DESIGNS["ours"]["hybrid"]),
 )
 
 
@@ -310,15 +344,14 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
     if design not in DESIGNS:
         raise ValueError(f"`design` must be one of {tuple(DESIGNS)}, got {design!r}")
     problem = make_arm_ik_problem()
-    fraction, overrides = DESIGNS[design]
-    hybrid_overrides = _HYBRID
-    cells = ([("Q", f, n, overrides) for n in particle_counts
+    chosen = DESIGNS[design]
+    cells = ([("Q", f, n) for n in particle_counts
               for f in ("augmented_lagrangian", "quadratic_penalty")]
-             + [("p", "augmented_lagrangian", n, overrides) for n in p_particle_counts]
-             + [("hybrid", "augmented_lagrangian", n, hybrid_overrides)
-                for n in particle_counts])
+             + [("p", "augmented_lagrangian", n) for n in p_particle_counts]
+             + [("hybrid", "augmented_lagrangian", n) for n in particle_counts])
     rows: List[IkRow] = []
     particles: Dict[str, np.ndarray] = {}
+    done: Dict[tuple, IkRow] = {}  # identical runs (same options object) are not repeated
 
     def _log(row: IkRow):
         if log is not None:
@@ -327,23 +360,30 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
                 f"final feasible {row.feasible_fraction:.2f}, {row.gradient_steps} steps, "
                 f"{row.wall_time:.1f} s")
 
-    for method, formulation, n, ov in cells:
+    for method, formulation, n in cells:
         label = f"{method}/{formulation} ({design})"
+        fraction, ov = chosen[method]
         row, Q = run_cell(problem, label, method, formulation, n, fraction, ov, alpha,
                           max_steps, seed, verbose)
         rows.append(row)
+        done[(method, formulation, n, fraction, id(ov))] = row
         particles[f"{method}/{formulation}/{n}"] = Q
         _log(row)
     ablation: List[IkRow] = []
     if ablation_particles:
         for label, method, formulation, frac, ov in ABLATION:
-            row, Q = run_cell(problem, label, method, formulation, ablation_particles, frac,
+            same = done.get((method, formulation, ablation_particles, frac, id(ov)))
+            if same is not None:
+                ablation.append(dataclasses.replace(same, label=label))
+                continue
+            row, _ = run_cell(problem, label, method, formulation, ablation_particles, frac,
                               ov, alpha, max_steps, seed, verbose)
             ablation.append(row)
             _log(row)
     snopt = None
     if num_snopt:
-        snopt = run_snopt(problem, initial_particles(problem, num_snopt, seed, fraction))
+        snopt = run_snopt(problem, initial_particles(problem, num_snopt, seed,
+                                                     chosen["Q"][0]))
         if log is not None and snopt is not None:
             log(f"  SNOPT: {snopt.num_checked}/{snopt.num_solves} solves feasible, "
                 f"{snopt.num_distinct} distinct, {snopt.wall_time:.1f} s")

@@ -44,7 +44,7 @@ OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/arm_ik_notebook")
 
 # %%
 arm = make_arm_ik_problem()
-box_fraction, overrides = DESIGNS["ours"]
+box_fraction, overrides = DESIGNS["ours"]["Q"]
 X0 = initial_particles(arm, COUNTS[0], seed=0, box_fraction=box_fraction)
 result = SvgdSolver().Solve(arm.prog, X0, SvgdOptions(method="Q", alpha=10.0,
                                                       max_steps=MAX_STEPS, **overrides))
