@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from drake_svgd.experiments.arm_ik import (ABLATION, PAPER_STEPS, _distinct, _steps_to_feasible,
+from drake_svgd.experiments.arm_ik import (ABLATION, PAPER_STEPS, RowNormalizedRBF, _distinct,
+                                           _steps_to_feasible,
                                            farthest_points, format_ablation, format_snopt,
                                            format_table, initial_particles,
                                            jacobian_preconditioner, run_arm_ik)
@@ -55,6 +56,23 @@ def test_steps_to_feasible_is_the_first_fully_feasible_outer_iteration():
                 "wall_time": 4.0}]
     assert _steps_to_feasible(history) == (60, 3.0)
     assert _steps_to_feasible(history[:2]) == (None, None)
+
+
+def test_row_normalised_kernel_rescales_each_stein_direction_by_n_over_its_kernel_mass():
+    from drake_svgd.stein.kernels import RBFKernel, stein_direction
+    # Two particles 1 apart: median squared distance 1, h = 1 / log(3), so
+    # k_12 = exp(-1 / h) = 1/3, each row's mass is 4/3 and n / mass = 2 / (4/3) = 1.5.
+    X = np.array([[0.0, 0.0], [1.0, 0.0]])
+    G = np.array([[0.3, -1.0], [2.0, 0.5]])
+    e = RowNormalizedRBF()(X)
+    np.testing.assert_allclose(np.asarray(e.matrix).sum(axis=1), [2.0, 2.0])
+    np.testing.assert_allclose(stein_direction(e, G),
+                               1.5 * stein_direction(RBFKernel()(X), G), rtol=1e-12)
+    # A per-particle positive rescaling: where the plain direction vanishes, so does this one.
+    plain = RBFKernel()(X)
+    G0 = np.linalg.solve(np.asarray(plain.matrix), -plain.repulsion)  # K G0 + repulsion = 0
+    assert np.abs(stein_direction(plain, G0)).max() < 1e-12
+    assert np.abs(stein_direction(e, G0)).max() < 1e-12
 
 
 def test_jacobian_preconditioner_is_spd_with_unit_mean_eigenvalue(arm):

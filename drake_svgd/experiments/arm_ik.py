@@ -22,6 +22,8 @@ Two designs are compared (the ablation table adds one change at a time):
   schedule, not the inner convergence test, drives feasibility), and initial particles
   uniform in the central half of every joint range (the repulsion then does not start
   particles pinned on joint limits, where the Q method's clipped steps cannot reach h = 0).
+  The p method additionally uses :class:`RowNormalizedRBF` with a local bandwidth (its
+  own constraint pull is otherwise divided by n), the hybrid a local bandwidth.
 
 alpha = 10 is our choice (the paper does not state it): the Gaussian's standard deviation
 along each free twist direction is then 1/sqrt(2 alpha) ~ 0.22 rad / 0.22 m.
