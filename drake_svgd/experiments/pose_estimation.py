@@ -42,8 +42,7 @@ Choices the paper leaves open, and why:
   ~7 cm wide and the position repulsion too weak to keep a spread.
 * Initial positions: uniform within +-10 cm of the true x, y and 10 cm above the table
   (:func:`default_position_box`, the cost's capture range); initial rotations as the paper.
-* The penalty schedule: x4 per outer iteration up to 1e8, reached when the rate starts to
-  fall (:func:`penalty_interval`: 15 steps per outer iteration at 500 steps).
+* The penalty schedule: x4 every 15 steps up to 1e8 (:func:`make_options`).
 
 Wall time per gradient step is split into the nearest-neighbour queries (a timing subclass
 of the cKDTree the cost uses), the kernel (a timing wrapper) and the rest.
@@ -467,26 +466,20 @@ def default_position_box(p_WO: Sequence[float], table_height: float,
 MAX_PENALTY = {"quadratic_penalty": 1e8, "augmented_lagrangian": 1e8}
 
 
-def penalty_interval(max_steps: int) -> int:
-    """Steps per outer iteration so that 1 * 4^k reaches 1e8 (k = 13.3) at 40 % of the
-    budget: 15 for 500 steps. Measured at 150 steps with a fixed 15, the penalty was at
-    2.6e5 when the rate had fallen and no particle reached a tilt of 1e-6."""
-    return max(5, int(0.4 * max_steps / (np.log(1e8) / np.log(4.0))))
-
-
 def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, max_steps: int,
                  alpha: float = 1000.0, translation_weight: float = 1e4,
-                 inner_max_steps: Optional[int] = None, step_rule=None, kernel=None, seed: int = 0,
+                 inner_max_steps: int = 15, step_rule=None, kernel=None, seed: int = 0,
                  max_penalty: Optional[float] = None, verbose: bool = False) -> SvgdOptions:
     """SvgdOptions of the experiment: Q method, SE(3) kernel, a fresh subset every step.
 
-    ``inner_max_steps`` (default :func:`penalty_interval`): the stochastic inner loop rarely
-    meets the displacement test, so the penalty grows by 4 every ``inner_max_steps`` steps;
-    the default makes it reach its cap 1e8 (so the quadratic penalty's offset ``s / 2c`` is
-    below 1e-6) when the rate starts to fall, at 40 % of the budget.
+    ``inner_max_steps = 15``: the stochastic inner loop rarely meets the displacement test,
+    so the penalty grows by 4 every 15 steps and reaches its cap 1e8 (so the quadratic
+    penalty's offset ``s / 2c`` is below 1e-6) after 200 steps. Not scaled with the budget:
+    a particle needs ~100 steps at the full rate to remove a tilt of up to pi, and a faster
+    penalty growth takes Adam's per-particle normalisation from the position part (measured
+    at 30 particles and 240 steps: 7 steps per outer iteration left tilts of 2e-3 and a
+    median position error of 62 mm; 15 gave 4e-7 and 21 mm at 60 particles).
     """
-    if inner_max_steps is None:
-        inner_max_steps = penalty_interval(max_steps)
     return SvgdOptions(
         alpha=alpha, seed=seed, method="Q", formulation=formulation,
         formulation_parameters={"initial_penalty": 1.0, "penalty_growth": 4.0,
@@ -502,7 +495,7 @@ def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, 
 def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: float = 1000.0,
                         subset_size: int = 100, seed: int = 0, d_max: float = 0.05,
                         translation_weight: float = 1e4, step_size: float = 1e-2,
-                        final_step_size: float = 1e-7, inner_max_steps: Optional[int] = None,
+                        final_step_size: float = 1e-7, inner_max_steps: int = 15,
                         position_half_width: float = 0.1,
                         cases: Sequence[PoseCase] = DEFAULT_CASES,
                         model_points: int = 2000,
