@@ -26,6 +26,8 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from .registry import build_named
+
 __all__ = [
     "Formulation",
     "AugmentedLagrangian",
@@ -295,17 +297,5 @@ FORMULATIONS = {
 
 def make_formulation(name_or_object, **parameters) -> Formulation:
     """A formulation from its name (see ``FORMULATIONS``) or a ready object."""
-    if not isinstance(name_or_object, str):
-        if parameters:
-            raise ValueError("`formulation_parameters` given with a formulation object; "
-                             "configure the object instead")
-        return name_or_object
-    try:
-        cls = FORMULATIONS[name_or_object]
-    except KeyError:
-        raise ValueError(f"unknown `formulation` {name_or_object!r}; expected one of "
-                         f"{tuple(FORMULATIONS)}") from None
-    try:
-        return cls(**parameters)
-    except TypeError as err:
-        raise ValueError(f"bad `formulation_parameters` for {name_or_object!r}: {err}") from None
+    return build_named(FORMULATIONS, name_or_object, parameters, "formulation",
+                       "formulation_parameters")

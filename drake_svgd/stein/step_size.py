@@ -29,6 +29,8 @@ from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from .registry import build_named
+
 __all__ = ["BacktrackingLineSearch", "PerParticleLineSearch", "FixedStep", "Adam", "STEP_RULES", "make_step_rule",
            "StepInfo"]
 
@@ -231,14 +233,4 @@ STEP_RULES = {"line_search": BacktrackingLineSearch,
 
 def make_step_rule(name_or_object, **parameters):
     """A step rule from its name (see ``STEP_RULES``) or a ready object."""
-    if not isinstance(name_or_object, str):
-        return name_or_object
-    try:
-        cls = STEP_RULES[name_or_object]
-    except KeyError:
-        raise ValueError(f"unknown `step_rule` {name_or_object!r}; expected one of "
-                         f"{tuple(STEP_RULES)}") from None
-    try:
-        return cls(**parameters)
-    except TypeError as err:
-        raise ValueError(f"bad `step_parameters` for {name_or_object!r}: {err}") from None
+    return build_named(STEP_RULES, name_or_object, parameters, "step_rule", "step_parameters")
