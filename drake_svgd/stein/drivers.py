@@ -212,6 +212,7 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
     if settings.record_particles:
         history.append(_history_entry(0, 0, 0, Y, E, box, params, formulation, last_record,
                                       start, True, settings))
+    stale = False  # E lags X (only with before_step: see below)
     while True:
         inner_steps = 0
         quiet_steps = 0
@@ -219,9 +220,10 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         while inner_steps < settings.inner_max_steps and num_steps < settings.max_steps:
             if settings.before_step is not None:
                 # A stochastic objective (e.g. ICP's fresh point subset) changes here, once per
-                # step; the particles are re-evaluated on the new objective.
+                # step; the particles are evaluated on the new objective only.
                 settings.before_step(num_steps)
                 Y, E = space.evaluate(X, gradients=True)
+                stale = False
             U, dL_dh, dL_dg = potential(E, X, params)
             dy_dx = box.derivative(X)
             df, Jh, Jg = _particle_gradients(E, dy_dx)
@@ -265,7 +267,12 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                                      displacement)
             if info.accepted:
                 X = X_new
-                Y, E = space.evaluate(X, gradients=True)
+                if settings.before_step is None:
+                    Y, E = space.evaluate(X, gradients=True)
+                else:
+                    # The next step draws a new objective first; evaluating on the old one
+                    # here would be thrown away.
+                    Y, stale = box.to_problem(X), True
             if progress is not None and num_steps % 10 == 0:
                 progress({"steps": num_steps, "step_size": info.step_size,
                           "feasible": float(np.mean(max_violation(E, Y, problem.lower,
@@ -288,6 +295,9 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 # No step size passes the test: end this inner loop, not converged.
                 break
         outer += 1
+        if stale:
+            Y, E = space.evaluate(X, gradients=True)
+            stale = False
         violation = max_violation(E, Y, problem.lower, problem.upper)
         all_feasible = bool(np.all(violation <= settings.tolerance))
         history.append(_history_entry(outer, num_steps, inner_steps, Y, E, box, params,
