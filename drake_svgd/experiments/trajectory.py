@@ -23,10 +23,19 @@ excess cost over a local optimum is about ``d / (2 alpha)`` (a Gaussian in d dim
 concentrates on low-cost paths without being an optimiser. At alpha = 10 the excess is 2,
 and SVGD's paths then cost ~0.4 (measured). Initial penalty 0.1, growth 4.
 
-Initial particles are clipped 0.05 inside the workspace box: with the preconditioner the
-Q driver zeroes the direction at an active bound *before* multiplying by P (see the report
-of this experiment), so a particle starting on the box face gets a direction the projection
-then cuts, and the line-search test fails.
+Initial particles are clipped 0.05 inside the workspace box (the builder's perturbed draw
+puts some waypoints exactly on it): ``stein/drivers.py`` zeroes the direction of a particle
+on an active bound *before* multiplying by the preconditioner P, so ``phi @ P`` points
+through the bound again, the projection cuts that part, and the line search's predicted
+slope no longer matches the step it takes.
+
+Measured caveat of the core, kept visible: ``stein/drivers.py`` counts a step as quiet
+(inner-loop convergence) only if its size is at least ``collapsed_step_ratio`` (1e-2) times
+the largest step of the *whole run*. The line search's step shrinks as the penalty grows,
+so after a few outer iterations no inner loop can converge and each runs to
+``inner_max_steps``: with the core as is, Q/p x AL/QP rarely reach ``success`` here.
+``bench/bench_trajectory.py --prototype-trials N`` measures the same study with that guard
+off.
 """
 from __future__ import annotations
 
@@ -230,7 +239,8 @@ def _run_solver(problem, solver, X_init) -> Tuple[np.ndarray, np.ndarray, np.nda
 
 
 def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: float = 1000.0,
-                   max_steps: int = 5000, num_trials: int = 50, trial_particles: Optional[int] = None,
+                   max_steps: int = 5000, num_trials: int = 50,
+                   trial_particles: Optional[int] = None,
                    trial_max_steps: Optional[int] = None, seed: int = 0,
                    starts: Sequence[str] = START_KINDS,
                    methods: Sequence[Tuple[str, str, str, str]] = SVGD_METHODS,
@@ -302,7 +312,6 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
                 f"classes {row.homotopy_classes:2d} cost median {row.cost_median:.3f} "
                 f"{per_solve:.2f} s per solve")
 
-    trials: List[TrialStats] = []
     n_trial = trial_particles or num_particles
     steps_trial = trial_max_steps or max_steps
     stats = {pf: TrialStats(pf[0], pf[1], [], [], []) for pf in PERMUTATIONS}
