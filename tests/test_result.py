@@ -17,11 +17,12 @@ N = 20
 
 @pytest.fixture(scope="module")
 def run():
-    """A short Q run on the 3-variable equality program that ends with most, not all,
-    particles feasible (so the best particle has infeasible competitors)."""
+    """A Q run on the 3-variable equality program stopped just before all particles are
+    feasible (measured: 2 of 20 at 500 steps, all 20 by 533), so the best particle has
+    infeasible competitors."""
     ref = equality_program()
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
-        num_particles=N, method="Q", alpha=10.0, seed=0, max_steps=800,
+        num_particles=N, method="Q", alpha=10.0, seed=0, max_steps=500,
         formulation_parameters={"initial_penalty": 10.0}))
     return ref, result
 

@@ -179,12 +179,13 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         params = formulation.init(n if is_q else 1, m_h, m_g)
 
     alpha = settings.alpha
-    P = None
+    P = P_inv = None
     if settings.preconditioner is not None:
         P = np.asarray(settings.preconditioner, dtype=float)
         if P.shape != (d, d) or not np.allclose(P, P.T) or np.any(np.linalg.eigvalsh(P) <= 0):
             raise ValueError(f"`preconditioner` must be a symmetric positive definite ({d}, {d}) "
                              f"matrix, got shape {P.shape}")
+        P_inv = np.linalg.inv(P)
     X = box.project(box.to_particles(np.asarray(X0, float)))
     Y, E = space.evaluate(X, gradients=True)
 
@@ -203,7 +204,6 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
     per_particle = getattr(step_rule, "needs_subset_objective", False)
 
     step_state = step_rule.init(X)
-    largest_step = 0.0
     history: List[dict] = []
     num_steps = 0
     outer = 0
@@ -217,6 +217,9 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         inner_steps = 0
         quiet_steps = 0
         inner_converged = False
+        # The collapse test compares with this inner loop's steps: a penalty that grew in
+        # the outer loop shrinks the step for good reason.
+        largest_step = 0.0
         while inner_steps < settings.inner_max_steps and num_steps < settings.max_steps:
             if settings.before_step is not None:
                 # A stochastic objective (e.g. ICP's fresh point subset) changes here, once per
@@ -240,19 +243,18 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 phi = stein_direction(k_eval, -alpha * df) - grad_L
             else:
                 phi = stein_direction(k_eval, -grad_U)
-            if isinstance(box, Projection):
-                # Projected direction: a particle on a bound does not push through it, so
-                # the slope and |phi|^2 the line search sees match the step it can take.
-                phi = np.where(((X <= box.lower) & (phi < 0)) | ((X >= box.upper) & (phi > 0)),
-                               0.0, phi)
             if P is not None:
                 # Matrix-valued kernel k(x, y) P (Wang et al. 2019): the Stein direction and
                 # the repulsion both get P, the target stays the same.
-                phi_raw = phi
-                phi = phi_raw @ P
-                phi_norm_sq = np.sum(phi_raw * phi, axis=1)  # |phi|^2 in the P^-1 metric
-            else:
-                phi_norm_sq = np.sum(phi * phi, axis=1)
+                phi = phi @ P
+            if isinstance(box, Projection):
+                # Projected direction (after P, which could turn it back through the bound):
+                # a particle on a bound does not push through it, so the slope and |phi|^2
+                # the line search sees match the step it can take.
+                phi = np.where(((X <= box.lower) & (phi < 0)) | ((X >= box.upper) & (phi > 0)),
+                               0.0, phi)
+            # |phi|^2 in the metric of the step (P^-1 with a preconditioner).
+            phi_norm_sq = np.sum(phi * (phi if P_inv is None else phi @ P_inv), axis=1)
             slope = np.sum(grad_U * phi, axis=1)
             if not per_particle:
                 slope, phi_norm_sq = float(slope.sum()), float(phi_norm_sq.sum())
