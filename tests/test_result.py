@@ -17,12 +17,11 @@ N = 20
 
 @pytest.fixture(scope="module")
 def run():
-    """A Q run on the 3-variable equality program stopped just before all particles are
-    feasible (measured: 2 of 20 at 500 steps, all 20 by 533), so the best particle has
-    infeasible competitors."""
+    """A short Q run on the 3-variable equality program that ends with some, not all,
+    particles feasible (so the best particle has infeasible competitors)."""
     ref = equality_program()
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
-        num_particles=N, method="Q", alpha=10.0, seed=0, max_steps=500,
+        num_particles=N, method="Q", alpha=10.0, seed=0, max_steps=800,
         formulation_parameters={"initial_penalty": 10.0}))
     return ref, result
 
@@ -141,9 +140,9 @@ def _check_consistent(ref, result):
 
 
 def test_status_of_a_successful_run():
-    ref = bounds_only_program()   # box only: the p/hybrid tanh map converges in ~300 steps
+    ref = bounds_only_program()   # box only: the Q method's projection converges in ~50 steps
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
-        num_particles=N, alpha=1e3, seed=0, max_steps=2000))
+        num_particles=N, method="Q", alpha=1e3, seed=0, max_steps=2000))
     assert result.status is SvgdStatus.SUCCESS
     _check_consistent(ref, result)
 

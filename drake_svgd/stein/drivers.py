@@ -204,6 +204,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
     per_particle = getattr(step_rule, "needs_subset_objective", False)
 
     step_state = step_rule.init(X)
+    # The collapse test compares a step with the largest of the whole run. Measured trade-off:
+    # resetting it per inner loop lets Q-AL on the trajectory problem converge (a grown penalty
+    # shrinks the step for good reason), but stops the hybrid on the 2D example early (EMD
+    # 1.31x the noise floor instead of 0.90x). A step-free stationarity test is the fix.
+    largest_step = 0.0
     history: List[dict] = []
     num_steps = 0
     outer = 0
@@ -217,9 +222,6 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         inner_steps = 0
         quiet_steps = 0
         inner_converged = False
-        # The collapse test compares with this inner loop's steps: a penalty that grew in
-        # the outer loop shrinks the step for good reason.
-        largest_step = 0.0
         while inner_steps < settings.inner_max_steps and num_steps < settings.max_steps:
             if settings.before_step is not None:
                 # A stochastic objective (e.g. ICP's fresh point subset) changes here, once per
