@@ -189,16 +189,15 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
     X = box.project(box.to_particles(np.asarray(X0, float)))
     Y, E = space.evaluate(X, gradients=True)
 
-    def potential(E_, X_, params_):
+    def potential(E_, log_det, params_):
         """Per-particle objective U_i and the formulation's residual derivatives."""
         L, dL_dh, dL_dg = formulation.evaluate(params_, E_.equalities, E_.inequalities)
-        log_det, _ = box.log_det(X_)
         return alpha * E_.cost + L - log_det, dL_dh, dL_dg
 
     def objective(X_trial, indices=None):
         Y_t, E_t = space.evaluate(X_trial, gradients=False)
         p = params if indices is None else _take_params(params, indices)
-        U_t, _, _ = potential(E_t, X_trial, p)
+        U_t, _, _ = potential(E_t, box.log_det(X_trial)[0], p)
         return U_t, None
 
     per_particle = getattr(step_rule, "needs_subset_objective", False)
@@ -229,11 +228,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 settings.before_step(num_steps)
                 Y, E = space.evaluate(X, gradients=True)
                 stale = False
-            U, dL_dh, dL_dg = potential(E, X, params)
+            log_det, grad_log_det = box.log_det(X)
+            U, dL_dh, dL_dg = potential(E, log_det, params)
             dy_dx = box.derivative(X)
             df, Jh, Jg = _particle_gradients(E, dy_dx)
             grad_L = (np.einsum("nm,nmd->nd", dL_dh, Jh) + np.einsum("nm,nmd->nd", dL_dg, Jg))
-            _, grad_log_det = box.log_det(X)
             grad_U = alpha * df + grad_L - grad_log_det
             if not np.all(np.isfinite(grad_U)):
                 bad = np.unique(np.argwhere(~np.isfinite(grad_U))[:, 0])[:5]
