@@ -89,6 +89,26 @@ def _check_positive(**kwargs):
             raise ValueError(f"`{name}` must be positive and finite, got {value}")
 
 
+class _PenaltySchedule:
+    """The growing penalty shared by the augmented Lagrangian and the quadratic penalty."""
+
+    def __init__(self, initial_penalty: float, penalty_growth: float, max_penalty: float):
+        _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
+                        max_penalty=max_penalty)
+        self.initial_penalty = initial_penalty
+        self.penalty_growth = penalty_growth
+        self.max_penalty = max_penalty
+
+    def _initial(self, num_sets: int) -> np.ndarray:
+        return np.full((num_sets, 1), self.initial_penalty)
+
+    def _grown(self, penalty: np.ndarray) -> np.ndarray:
+        return _grow(penalty, self.penalty_growth, self.max_penalty)
+
+    def saturated(self, params) -> bool:
+        return bool(np.all(params.c >= self.max_penalty) and np.all(params.d >= self.max_penalty))
+
+
 class AugmentedLagrangianParams(NamedTuple):
     lam: np.ndarray     # (P, m_h) equality multipliers
     gamma: np.ndarray   # (P, m_g) inequality multipliers, >= 0
@@ -96,7 +116,7 @@ class AugmentedLagrangianParams(NamedTuple):
     d: np.ndarray       # (P, 1) inequality penalty
 
 
-class AugmentedLagrangian:
+class AugmentedLagrangian(_PenaltySchedule):
     """Toussaint's augmented Lagrangian (paper Eq. augla).
 
     L = lam.h + gamma.g + c sum h^2 + d sum [g > 0 or gamma > 0] g^2.
@@ -107,17 +127,12 @@ class AugmentedLagrangian:
 
     def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
                  max_penalty: float = 1e6):
-        _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
-                        max_penalty=max_penalty)
-        self.initial_penalty = initial_penalty
-        self.penalty_growth = penalty_growth
-        self.max_penalty = max_penalty
+        super().__init__(initial_penalty, penalty_growth, max_penalty)
 
     def init(self, num_sets: int, m_h: int, m_g: int) -> AugmentedLagrangianParams:
         return AugmentedLagrangianParams(
             lam=np.zeros((num_sets, m_h)), gamma=np.zeros((num_sets, m_g)),
-            c=np.full((num_sets, 1), self.initial_penalty),
-            d=np.full((num_sets, 1), self.initial_penalty))
+            c=self._initial(num_sets), d=self._initial(num_sets))
 
     def evaluate(self, params: AugmentedLagrangianParams, h: np.ndarray, g: np.ndarray):
         active = (g > 0) | (params.gamma > 0)
@@ -131,12 +146,8 @@ class AugmentedLagrangian:
         P = params.c.shape[0]
         lam = _pool(params.lam + 2.0 * params.c * h, np.abs(h), P, pooling)
         gamma = np.maximum(_pool(params.gamma + 2.0 * params.d * g, g, P, pooling), 0.0)
-        return AugmentedLagrangianParams(
-            lam=lam, gamma=gamma, c=_grow(params.c, self.penalty_growth, self.max_penalty),
-            d=_grow(params.d, self.penalty_growth, self.max_penalty))
-
-    def saturated(self, params: AugmentedLagrangianParams) -> bool:
-        return bool(np.all(params.c >= self.max_penalty) and np.all(params.d >= self.max_penalty))
+        return AugmentedLagrangianParams(lam=lam, gamma=gamma, c=self._grown(params.c),
+                                         d=self._grown(params.d))
 
     def summary(self, params: AugmentedLagrangianParams) -> dict:
         return {"penalty": float(np.max(params.c)),
@@ -149,22 +160,17 @@ class PenaltyParams(NamedTuple):
     d: np.ndarray  # (P, 1) inequality penalty
 
 
-class QuadraticPenalty:
+class QuadraticPenalty(_PenaltySchedule):
     """L = c sum h^2 + d sum max(g, 0)^2; c, d *= growth each outer iteration."""
 
     name = "quadratic_penalty"
 
     def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
                  max_penalty: float = 1e8):
-        _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
-                        max_penalty=max_penalty)
-        self.initial_penalty = initial_penalty
-        self.penalty_growth = penalty_growth
-        self.max_penalty = max_penalty
+        super().__init__(initial_penalty, penalty_growth, max_penalty)
 
     def init(self, num_sets: int, m_h: int, m_g: int) -> PenaltyParams:
-        return PenaltyParams(c=np.full((num_sets, 1), self.initial_penalty),
-                             d=np.full((num_sets, 1), self.initial_penalty))
+        return PenaltyParams(c=self._initial(num_sets), d=self._initial(num_sets))
 
     def evaluate(self, params: PenaltyParams, h: np.ndarray, g: np.ndarray):
         gp = np.maximum(g, 0.0)
@@ -172,11 +178,7 @@ class QuadraticPenalty:
         return L, 2.0 * params.c * h, 2.0 * params.d * gp
 
     def update(self, params: PenaltyParams, h, g, pooling: str = "min") -> PenaltyParams:
-        return PenaltyParams(c=_grow(params.c, self.penalty_growth, self.max_penalty),
-                             d=_grow(params.d, self.penalty_growth, self.max_penalty))
-
-    def saturated(self, params: PenaltyParams) -> bool:
-        return bool(np.all(params.c >= self.max_penalty) and np.all(params.d >= self.max_penalty))
+        return PenaltyParams(c=self._grown(params.c), d=self._grown(params.d))
 
     def summary(self, params: PenaltyParams) -> dict:
         return {"penalty": float(np.max(params.c))}
