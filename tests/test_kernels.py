@@ -217,3 +217,18 @@ def test_bad_bandwidth_factor_raises(bad):
 def test_bad_fixed_bandwidth_raises(bad):
     with pytest.raises(ValueError, match="`bandwidth` must be positive"):
         RBFKernel(bandwidth=bad)
+
+
+def test_row_normalization_divides_each_direction_by_its_kernel_mass():
+    # phi_i = (sum_j k_ij g_j + sum_j grad_j k_ij) / sum_j k_ij, instead of / n: the same
+    # fixed points (a positive per-particle factor), particle i's own gradient no longer
+    # diluted by the n - 1 far particles.
+    rng = np.random.default_rng(3)
+    X, G = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    plain = RBFKernel(bandwidth=0.8)(X)
+    row = RBFKernel(bandwidth=0.8, normalization="row")(X)
+    mass = plain.matrix.sum(axis=1)
+    expected = (plain.matrix @ G + plain.repulsion) / mass[:, None]
+    np.testing.assert_allclose(stein_direction(row, G), expected, rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="`normalization` must be 'n' or 'row'"):
+        RBFKernel(normalization="rows")

@@ -57,31 +57,11 @@ PAPER_STEPS: Dict[Tuple[str, str, int], Optional[int]] = {
     ("p", "augmented_lagrangian", 50): None, ("p", "augmented_lagrangian", 10): 100_000,
 }
 
-class RowNormalizedRBF:
-    """RBF kernel with each particle's Stein direction divided by its kernel mass.
-
-    ``phi_i = (sum_j k_ij grad log p_j + sum_j grad_j k_ij) / sum_j k_ij`` instead of
-    ``/ n``. Why: in 7-D with tens of particles a particle's neighbours are far in kernel
-    terms, so ``sum_j k_ij ~ 1`` and the p method's own constraint pull enters with weight
-    ``1/n``; the curvature-limited line search bounds the step size, not the displacement,
-    so it cannot make that up and a particle far from the manifold crawls n times slower
-    than under the Q method (measured: 20 particles, 200 steps, max residual 1 vs 2e-6 for
-    independent descents). Scaling each phi_i by a positive number is a per-particle
-    change of time scale: the fixed points (phi_i = 0 for all i), and so the distribution
-    SVGD converges to, are unchanged.
-    """
-
-    def __init__(self, bandwidth_factor: float = 1.0):
-        from ..stein.kernels import RBFKernel
-        self._rbf = RBFKernel(bandwidth_factor=bandwidth_factor)
-
-    def __call__(self, X: np.ndarray):
-        from ..stein.kernels import KernelEvaluation
-        e = self._rbf(X)
-        K = np.asarray(e.matrix, dtype=float)
-        scale = X.shape[0] / K.sum(axis=1)
-        return KernelEvaluation(matrix=K * scale[:, None], repulsion=e.repulsion * scale[:, None],
-                                bandwidth=e.bandwidth)
+def RowNormalizedRBF(bandwidth_factor: float = 1.0):
+    """The RBF kernel with each particle's Stein direction divided by its kernel mass
+    (``RBFKernel(normalization="row")``: see its docstring for why the p method needs it)."""
+    from ..stein.kernels import RBFKernel
+    return RBFKernel(bandwidth_factor=bandwidth_factor, normalization="row")
 
 
 _PER_PARTICLE = {"step_rule": "per_particle_line_search"}

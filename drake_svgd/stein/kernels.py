@@ -176,6 +176,14 @@ class RBFKernel:
     dtype : {"float64", "float32"}
         Precision of the kernel matrix. float32 is about 3x faster for the n^2 exp and
         changes phi by ~1e-7 relative, far below anything an SVGD run notices.
+    normalization : {"n", "row"}
+        ``"n"``: the Stein direction is averaged over n (paper Eq. stein_update). ``"row"``:
+        particle i's direction is divided by its kernel mass sum_j k_ij instead, returned as
+        K and repulsion scaled by n / sum_j k_ij. Why: in higher dimensions with few
+        particles sum_j k_ij ~ 1, so a particle's own gradient enters with weight 1/n and a
+        particle far from the rest crawls; scaling each phi_i by a positive number changes
+        its time scale only, not the fixed points (phi_i = 0 for all i). Measured on the arm
+        IK problem (experiments/arm_ik.py): it is what lets the p method converge there.
     block_size : int
         Tile size of the kernel matrix build (cache-sized tiles; measured in
         ``bench/bench_stein_step.py``).
@@ -185,8 +193,11 @@ class RBFKernel:
     bandwidth: Optional[float] = None
     block_size: int = 192
     dtype: str = "float64"
+    normalization: str = "n"
 
     def __post_init__(self):
+        if self.normalization not in ("n", "row"):
+            raise ValueError(f"`normalization` must be 'n' or 'row', got {self.normalization!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"`dtype` must be 'float64' or 'float32', got {self.dtype!r}")
         if not self.bandwidth_factor > 0:
@@ -205,6 +216,10 @@ class RBFKernel:
         d = X.shape[1]
         # grad_{x_j} k(x_j, x_i) = (2/h) (x_i - x_j) k_ij, summed over j.
         repulsion = (2.0 / h) * (X * KXA[:, d:] - KXA[:, :d])
+        if self.normalization == "row":
+            scale = X.shape[0] / KXA[:, d]
+            K *= scale[:, None].astype(K.dtype)
+            repulsion *= scale[:, None]
         return KernelEvaluation(matrix=K, repulsion=repulsion, bandwidth=float(h))
 
 
