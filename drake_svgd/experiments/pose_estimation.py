@@ -54,14 +54,14 @@ import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..options import SvgdOptions
 from ..stein.se3_kernel import SE3Kernel, rotation_from_axis_angle
-from ..stein.step_size import StepInfo
+from ..stein.step_size import Adam
 
 __all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam", "make_step_rule",
            "default_position_box", "make_options", "TimedKernel",
@@ -106,86 +106,11 @@ TILT_TOLERANCE = 1e-6
 
 
 # --------------------------------------------------------------------------- step rule
-class AnnealedAdamState(NamedTuple):
-    step_size: float
-    m: np.ndarray
-    v: np.ndarray
-    t: int
-
-
-class AnnealedAdam:
-    """Adam with a rate held at ``step_size`` and then annealed geometrically.
-
-    ``rate(t) = step_size * (final_step_size / step_size) ** clip((t - anneal_start) /
-    anneal_steps, 0, 1)`` for step ``t = 1, 2, ...``. Adam's normalised step moves every
-    coordinate by about the rate whatever the gradient's size, so on a stochastic objective
-    a constant rate leaves a jitter of that size (in particular off a penalised constraint);
-    the decaying rate is the Robbins-Monro remedy. Same protocol as
-    :mod:`drake_svgd.stein.step_size` (``init``/``step``, state in a NamedTuple).
-    """
-
-    name = "annealed_adam"
-
-    def __init__(self, step_size: float = 1e-2, final_step_size: float = 1e-7,
-                 anneal_start: int = 100, anneal_steps: int = 200, beta1: float = 0.9,
-                 beta2: float = 0.999, eps: float = 1e-12,
-                 scale: Optional[Sequence[float]] = None, normalisation: str = "coordinate"):
-        for label, value in (("step_size", step_size), ("final_step_size", final_step_size)):
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"`{label}` must be positive and finite; received {value!r}")
-        if final_step_size > step_size:
-            raise ValueError("`final_step_size` must not exceed `step_size`; received "
-                             f"{final_step_size!r} > {step_size!r}")
-        if not (isinstance(anneal_start, (int, np.integer)) and anneal_start >= 0):
-            raise ValueError(f"`anneal_start` must be an int >= 0; received {anneal_start!r}")
-        if not (isinstance(anneal_steps, (int, np.integer)) and anneal_steps >= 1):
-            raise ValueError(f"`anneal_steps` must be an int >= 1; received {anneal_steps!r}")
-        if not (0 <= beta1 < 1 and 0 <= beta2 < 1 and eps > 0):
-            raise ValueError("Adam needs 0 <= beta1, beta2 < 1 and eps > 0; received "
-                             f"beta1={beta1!r}, beta2={beta2!r}, eps={eps!r}")
-        self.step_size, self.final_step_size = float(step_size), float(final_step_size)
-        self.anneal_start, self.anneal_steps = int(anneal_start), int(anneal_steps)
-        if normalisation not in ("coordinate", "particle"):
-            raise ValueError("`normalisation` must be 'coordinate' or 'particle'; received "
-                             f"{normalisation!r}")
-        self.beta1, self.beta2, self.eps = beta1, beta2, eps
-        self.scale = None if scale is None else np.asarray(scale, float)
-        if self.scale is not None and (self.scale.ndim != 1 or np.any(self.scale <= 0)):
-            raise ValueError("`scale` must be a vector of positive per-coordinate factors; "
-                             f"received {scale!r}")
-        self.normalisation = normalisation
-
-    def rate(self, t: int) -> float:
-        """The rate of step ``t`` (1-based)."""
-        s = min(max((t - self.anneal_start) / self.anneal_steps, 0.0), 1.0)
-        return self.step_size * (self.final_step_size / self.step_size) ** s
-
-    def init(self, X: np.ndarray) -> AnnealedAdamState:
-        if self.scale is not None and self.scale.shape != (X.shape[1],):
-            raise ValueError(f"`scale` has {self.scale.size} entries; the particles have "
-                             f"{X.shape[1]} coordinates")
-        v = np.zeros_like(X) if self.normalisation == "coordinate" else np.zeros((X.shape[0], 1))
-        return AnnealedAdamState(self.step_size, np.zeros_like(X), v, 0)
-
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
-             max_displacement=None):
-        t = state.t + 1
-        if self.scale is not None and self.normalisation == "particle":
-            phi = phi * self.scale          # a diagonal preconditioner, then one norm
-        m = self.beta1 * state.m + (1 - self.beta1) * phi
-        square = phi * phi
-        if self.normalisation == "particle":
-            square = square.mean(axis=1, keepdims=True)
-        v = self.beta2 * state.v + (1 - self.beta2) * square
-        m_hat = m / (1 - self.beta1 ** t)
-        v_hat = v / (1 - self.beta2 ** t)
-        rate = self.rate(t)
-        move = rate * m_hat / (np.sqrt(v_hat) + self.eps)
-        if self.scale is not None and self.normalisation == "coordinate":
-            move = move * self.scale        # per-coordinate normalisation cancels a scale of phi
-        X_new = project(X + move)
-        return (X_new, None, AnnealedAdamState(rate, m, v, t),
-                StepInfo(rate, 0, True, float("nan")))
+def AnnealedAdam(**parameters) -> Adam:
+    """The core's Adam with its rate schedule (it grew out of this experiment), with a
+    smaller eps (1e-12) so the first step is exactly rate * sign even for tiny directions."""
+    parameters.setdefault("eps", 1e-12)
+    return Adam(**parameters)
 
 
 # --------------------------------------------------------------------------- timing

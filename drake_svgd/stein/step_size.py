@@ -25,7 +25,7 @@ the target, not by the sign of the repulsion, so it never stalls at tiny steps.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Optional, Tuple
+from typing import Any, Callable, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -197,33 +197,80 @@ class AdamState(NamedTuple):
 
 
 class Adam:
-    """Adam on the ascent direction phi, per particle and coordinate (Heiden et al. use it).
+    """Adam on the ascent direction phi (Heiden et al. use it), with an optional rate schedule.
 
     Suits stochastic objectives (e.g. ICP with a fresh point subset per step) where a line
-    search on a noisy objective is meaningless.
+    search on a noisy objective is meaningless. Adam moves every coordinate by about the
+    rate whatever the gradient's size, so a constant rate leaves a jitter of that size; the
+    schedule ``rate(t) = step_size (final_step_size / step_size) ** clip((t - anneal_start)
+    / anneal_steps, 0, 1)`` is the Robbins-Monro remedy (constant when ``final_step_size``
+    is None). ``normalisation="particle"`` keeps one second moment per particle instead of
+    per coordinate (per-coordinate scaling blows small systematic components up to full
+    steps); ``scale`` is a per-coordinate factor (a diagonal preconditioner).
     """
 
     name = "adam"
 
     def __init__(self, step_size: float = 1e-2, beta1: float = 0.9, beta2: float = 0.999,
-                 eps: float = 1e-8):
-        if not step_size > 0:
-            raise ValueError(f"`step_size` must be positive, got {step_size}")
-        self.step_size, self.beta1, self.beta2, self.eps = step_size, beta1, beta2, eps
+                 eps: float = 1e-8, final_step_size: Optional[float] = None,
+                 anneal_start: int = 0, anneal_steps: int = 1,
+                 normalisation: str = "coordinate", scale: Optional[Sequence[float]] = None):
+        final = step_size if final_step_size is None else final_step_size
+        for label, value in (("step_size", step_size), ("final_step_size", final)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"`{label}` must be positive and finite; received {value!r}")
+        if final > step_size:
+            raise ValueError("`final_step_size` must not exceed `step_size`; received "
+                             f"{final!r} > {step_size!r}")
+        if not (isinstance(anneal_start, (int, np.integer)) and anneal_start >= 0):
+            raise ValueError(f"`anneal_start` must be an int >= 0; received {anneal_start!r}")
+        if not (isinstance(anneal_steps, (int, np.integer)) and anneal_steps >= 1):
+            raise ValueError(f"`anneal_steps` must be an int >= 1; received {anneal_steps!r}")
+        if not (0 <= beta1 < 1 and 0 <= beta2 < 1 and eps > 0):
+            raise ValueError("Adam needs 0 <= beta1, beta2 < 1 and eps > 0; received "
+                             f"beta1={beta1!r}, beta2={beta2!r}, eps={eps!r}")
+        if normalisation not in ("coordinate", "particle"):
+            raise ValueError("`normalisation` must be 'coordinate' or 'particle'; received "
+                             f"{normalisation!r}")
+        self.step_size, self.final_step_size = float(step_size), float(final)
+        self.anneal_start, self.anneal_steps = int(anneal_start), int(anneal_steps)
+        self.beta1, self.beta2, self.eps = beta1, beta2, eps
+        self.normalisation = normalisation
+        self.scale = None if scale is None else np.asarray(scale, float)
+        if self.scale is not None and (self.scale.ndim != 1 or np.any(self.scale <= 0)):
+            raise ValueError("`scale` must be a vector of positive per-coordinate factors; "
+                             f"received {scale!r}")
+
+    def rate(self, t: int) -> float:
+        """The rate of step ``t`` (1-based)."""
+        s = min(max((t - self.anneal_start) / self.anneal_steps, 0.0), 1.0)
+        return self.step_size * (self.final_step_size / self.step_size) ** s
 
     def init(self, X: np.ndarray) -> AdamState:
-        return AdamState(self.step_size, np.zeros_like(X), np.zeros_like(X), 0)
+        if self.scale is not None and self.scale.shape != (X.shape[1],):
+            raise ValueError(f"`scale` has {self.scale.size} entries; the particles have "
+                             f"{X.shape[1]} coordinates")
+        v = np.zeros_like(X) if self.normalisation == "coordinate" else np.zeros((X.shape[0], 1))
+        return AdamState(self.step_size, np.zeros_like(X), v, 0)
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
         t = state.t + 1
+        if self.scale is not None and self.normalisation == "particle":
+            phi = phi * self.scale          # a diagonal preconditioner, then one norm
         m = self.beta1 * state.m + (1 - self.beta1) * phi
-        v = self.beta2 * state.v + (1 - self.beta2) * phi * phi
+        square = phi * phi
+        if self.normalisation == "particle":
+            square = square.mean(axis=1, keepdims=True)
+        v = self.beta2 * state.v + (1 - self.beta2) * square
         m_hat = m / (1 - self.beta1 ** t)
         v_hat = v / (1 - self.beta2 ** t)
-        X_new = project(X + state.step_size * m_hat / (np.sqrt(v_hat) + self.eps))
-        return (X_new, None, AdamState(state.step_size, m, v, t),
-                StepInfo(state.step_size, 0, True, float("nan")))
+        rate = self.rate(t)
+        move = rate * m_hat / (np.sqrt(v_hat) + self.eps)
+        if self.scale is not None and self.normalisation == "coordinate":
+            move = move * self.scale        # per-coordinate normalisation cancels a scale of phi
+        return (project(X + move), None, AdamState(rate, m, v, t),
+                StepInfo(rate, 0, True, float("nan")))
 
 
 STEP_RULES = {"line_search": BacktrackingLineSearch,
