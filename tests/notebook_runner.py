@@ -30,3 +30,9 @@ def run_notebook(path: Path, env: dict, tmp_path: Path):
             else:
                 os.environ[k] = v
     return notebook
+
+
+def notebook_text(notebook) -> str:
+    """All text the notebook's code cells printed, joined (what the tests search in)."""
+    return "\n".join(o.get("text", "") for c in notebook.cells if c.cell_type == "code"
+                     for o in c.get("outputs", []))

@@ -1,5 +1,5 @@
 """Each example notebook runs end to end on a real Jupyter kernel, at a tiny size."""
-from notebook_runner import ROOT, run_notebook
+from notebook_runner import ROOT, notebook_text, run_notebook
 
 
 def test_toy_2d_notebook_runs(tmp_path):
@@ -7,7 +7,6 @@ def test_toy_2d_notebook_runs(tmp_path):
     nb = run_notebook(ROOT / "examples" / "toy_2d" / "toy_2d.ipynb",
                        {"DRAKE_SVGD_EXAMPLE_PARTICLES": "40", "DRAKE_SVGD_EXAMPLE_STEPS": "40",
                         "DRAKE_SVGD_EXAMPLE_OUT": str(out)}, tmp_path)
-    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                     for o in c.get("outputs", []))
+    text = notebook_text(nb)
     assert "| p | quadratic_penalty |" in text
     assert (out / "toy_2d.png").stat().st_size > 10_000

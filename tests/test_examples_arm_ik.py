@@ -1,6 +1,6 @@
 """The arm IK example notebook runs end to end on a real Jupyter kernel, at a tiny size."""
 import pytest
-from notebook_runner import ROOT, run_notebook
+from notebook_runner import ROOT, notebook_text, run_notebook
 
 
 @pytest.mark.slow
@@ -10,8 +10,7 @@ def test_arm_ik_notebook_runs(tmp_path):
                       {"DRAKE_SVGD_EXAMPLE_PARTICLES": "6", "DRAKE_SVGD_EXAMPLE_STEPS": "60",
                        "DRAKE_SVGD_EXAMPLE_ABLATION": "0", "DRAKE_SVGD_EXAMPLE_SNOPT": "3",
                        "DRAKE_SVGD_EXAMPLE_OUT": str(out)}, tmp_path)
-    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                     for o in c.get("outputs", []))
+    text = notebook_text(nb)
     assert "| Q/augmented_lagrangian (ours) | 6 |" in text
     assert "| SNOPT solves |" in text
     assert (out / "arm_ik.png").stat().st_size > 10_000

@@ -1,6 +1,6 @@
 """The Stein ICP example notebook runs end to end on a real Jupyter kernel, at a tiny size."""
 import pytest
-from notebook_runner import ROOT, run_notebook
+from notebook_runner import ROOT, notebook_text, run_notebook
 
 
 @pytest.mark.slow
@@ -9,8 +9,7 @@ def test_pose_estimation_notebook_runs(tmp_path):
     nb = run_notebook(ROOT / "examples" / "pose_estimation" / "pose_estimation.ipynb",
                       {"DRAKE_SVGD_EXAMPLE_PARTICLES": "12", "DRAKE_SVGD_EXAMPLE_STEPS": "30",
                        "DRAKE_SVGD_EXAMPLE_OUT": str(out)}, tmp_path)
-    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                     for o in c.get("outputs", []))
+    text = notebook_text(nb)
     assert "| constrained_qp (quadratic_penalty) | broad |" in text
     assert "| unconstrained_icp | stein_icp |" in text
     for name in ("constrained_qp", "unconstrained_icp"):

@@ -41,6 +41,7 @@ import numpy as np
 
 from ..options import SvgdOptions
 from ..problems.arm_ik import ArmIkProblem, make_arm_ik_problem
+from .figures import save_figure
 
 __all__ = ["PAPER_STEPS", "DESIGNS", "ABLATION", "IkRow", "SnoptReport", "ArmIkReport",
            "initial_particles", "run_cell", "run_snopt", "run_arm_ik", "farthest_points",
@@ -501,10 +502,7 @@ def plot_arm_ik(report: ArmIkReport, problem: ArmIkProblem, path) -> Path:
                          f"({err[0]:.2f} rad, {err[1]:.2f} m)", fontsize=8)
             ax.tick_params(labelsize=6)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=80)
 
 
 # ----------------------------------------------------------------------------------------

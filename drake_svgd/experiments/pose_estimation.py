@@ -62,6 +62,7 @@ from scipy.spatial import cKDTree
 from ..options import SvgdOptions
 from ..stein.se3_kernel import SE3Kernel, rotation_from_axis_angle
 from ..stein.step_size import Adam
+from .figures import save_figure
 
 __all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam", "make_step_rule",
            "default_position_box", "make_options", "TimedKernel",
@@ -625,10 +626,7 @@ def plot_pose_estimation(report: PoseReport, case: str, path) -> Path:
                  f"mean error {1e3 * row.mean_position_error_norm:.1f} mm, "
                  f"max tilt {row.max_tilt_angle:.1e} rad (univariate KDEs below)", fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def plot_scene(report: PoseReport, path) -> Path:
@@ -645,10 +643,7 @@ def plot_scene(report: PoseReport, path) -> Path:
     ax.scatter(Ss[:, 0], Ss[:, 1], Ss[:, 2], s=0.2, c=Ss[:, 2], cmap="viridis")
     ax.set_title(f"rendered partial view: {S.shape[0]} points", fontsize=9)
     ax.set_box_aspect((1, 1, 0.4))
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 # --------------------------------------------------------------------------- CLI

@@ -16,6 +16,7 @@ import numpy as np
 from ..metrics import mean_emd, noise_floor
 from ..options import SvgdOptions
 from ..problems.toy_2d import make_toy_2d_problem, rejection_sample
+from .figures import save_figure
 
 __all__ = ["PAPER_EMD", "DEFAULT_CELLS", "Toy2dRow", "Toy2dReport", "run_toy_2d",
            "format_table", "plot_toy_2d"]
@@ -185,7 +186,4 @@ def plot_toy_2d(report: Toy2dReport, path) -> Path:
                      else f"{key} outer {picks[j]}")
             frame(ax, title)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=80)

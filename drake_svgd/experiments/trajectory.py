@@ -49,6 +49,7 @@ import numpy as np
 
 from ..options import SvgdOptions
 from ..problems.trajectory import TrajectoryProblem, make_trajectory_problem
+from .figures import save_figure
 
 __all__ = ["SVGD_METHODS", "PERMUTATIONS", "START_KINDS", "TrajectoryRow", "TrialStats",
            "TrajectoryReport", "run_trajectory", "check_trajectories", "scaled_preconditioner",
@@ -470,10 +471,7 @@ def plot_outer_iterations(report: TrajectoryReport, problem: TrajectoryProblem, 
                 title += f" ({problem.count_homotopy_classes(X[ok]) if ok.any() else 0} cl.)"
             _draw_scene(ax, problem, problem.path(X), title, ok)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def plot_comparison(report: TrajectoryReport, problem: TrajectoryProblem, start: str,
@@ -498,10 +496,7 @@ def plot_comparison(report: TrajectoryReport, problem: TrajectoryProblem, start:
     for ax in axes.ravel()[len(keys):]:
         ax.axis("off")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def plot_steps(report: TrajectoryReport, path) -> Path:
@@ -531,10 +526,7 @@ def plot_steps(report: TrajectoryReport, path) -> Path:
         ax.set_title(f"gradient steps {title}", fontsize=9)
         ax.tick_params(labelsize=7)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 # --------------------------------------------------------------------------------------------
