@@ -91,6 +91,19 @@ class SvgdOptions:
         point subset of a stochastic objective (Stein ICP); the particles are re-evaluated
         after it. Pair it with ``step_rule="adam"`` or ``"fixed"``: a line search on an
         objective that changes every step compares different functions.
+    executor : concurrent.futures.Executor or None
+        Evaluate the per-particle (AutoDiff / Python-function) bindings in parallel: the
+        particles are split in chunks over ``executor.submit`` (a ``ProcessPoolExecutor``,
+        or ``distributed.Client(...).get_executor()`` for a Dask cluster). The caller owns
+        (and shuts down) the executor. Same seed, same particles as the serial run.
+    program_factory : callable or None
+        Required with ``executor``: a picklable callable (module-level function or a
+        ``functools.partial`` of one) that builds the same ``MathematicalProgram`` (or an
+        object with a ``prog`` attribute) in each worker, because a program cannot be
+        pickled. Checked against the solved program (variables, bindings, order).
+    max_workers : int or None
+        The governor: at most this many chunks in flight per evaluation (default: the
+        executor's worker count, else ``os.cpu_count()``).
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -121,6 +134,9 @@ class SvgdOptions:
     feasibility_phase: bool = False
     preconditioner: Any = None
     before_step: Any = None
+    executor: Any = None
+    program_factory: Any = None
+    max_workers: Optional[int] = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -150,6 +166,23 @@ class SvgdOptions:
                              "is for the p method")
         if self.pooling not in ("min", "max", "mean"):
             raise ValueError(f"`pooling` must be 'min', 'max' or 'mean', got {self.pooling!r}")
+        if self.executor is not None and not callable(getattr(self.executor, "submit", None)):
+            raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
+                             f"submit()), got {type(self.executor).__name__}")
+        if self.executor is not None and self.program_factory is None:
+            raise ValueError("`executor` needs `program_factory`: a MathematicalProgram cannot "
+                             "be pickled, so each worker builds its own copy from a picklable "
+                             "callable that returns it")
+        if self.program_factory is not None and not callable(self.program_factory):
+            raise ValueError(f"`program_factory` must be callable, got "
+                             f"{type(self.program_factory).__name__}")
+        if self.program_factory is not None and self.executor is None:
+            raise ValueError("`program_factory` is only used with `executor`; pass an executor "
+                             "or drop the factory")
+        if self.max_workers is not None and not (
+                isinstance(self.max_workers, int) and self.max_workers >= 1):
+            raise ValueError(f"`max_workers` must be a positive int or None, got "
+                             f"{self.max_workers!r}")
         if self.seed is not None and not isinstance(self.seed, int):
             raise ValueError(f"`seed` must be an int or None, got {self.seed!r}")
 

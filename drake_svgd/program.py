@@ -96,6 +96,9 @@ class ProgramAdapter:
     prog : MathematicalProgram
         Read once at construction. Adding costs/constraints afterwards is not seen: build
         a new adapter.
+    parallel : drake_svgd.parallel.ExecutorEvaluation, optional
+        Evaluates the per-particle (generic) bindings over an executor, particles split in
+        chunks; checked against ``prog`` here. Everything vectorised stays in this process.
 
     Attributes
     ----------
@@ -118,7 +121,7 @@ class ProgramAdapter:
         PSD, LMI, exponential-cone or linear-complementarity constraints.
     """
 
-    def __init__(self, prog: MathematicalProgram):
+    def __init__(self, prog: MathematicalProgram, parallel=None):
         if not isinstance(prog, MathematicalProgram):
             raise TypeError(f"ProgramAdapter expects a MathematicalProgram; got "
                             f"{type(prog).__name__}")
@@ -207,6 +210,9 @@ class ProgramAdapter:
                 f"bounding boxes on variable {self.decision_variables[i].get_name()} "
                 f"(index {i}) intersect to lower={self.lower[i]} > upper={self.upper[i]}; "
                 f"expected lower <= upper (from {', '.join(self._box_bindings)})")
+        self.parallel = parallel
+        if parallel is not None:
+            parallel.attach(self)
 
     # ----------------------------------------------------------------------------------
     def _indices(self, binding) -> np.ndarray:
@@ -242,8 +248,9 @@ class ProgramAdapter:
                              f"variables); received {X.shape}")
         return X
 
-    def _eval_entry(self, e: _Entry, X: np.ndarray, gradients: bool, check: bool):
-        vals, J = e.kernel(X[:, e.idx], gradients)
+    def _eval_entry(self, e: _Entry, X: np.ndarray, gradients: bool, check: bool,
+                    remote=None):
+        vals, J = remote if remote is not None else e.kernel(X[:, e.idx], gradients)
         if check:
             bad_v = ~np.isfinite(vals)
             bad_j = None if J is None or e.kernel.constant_jacobian else ~np.isfinite(J)
@@ -292,13 +299,15 @@ class ProgramAdapter:
             dcost = np.zeros((n, d))
             Jh = np.zeros((n, mh, d))
             Jg = np.zeros((n, mg, d))
-        for e in self._costs:
-            vals, J = self._eval_entry(e, X, gradients, check)
+        remote = (self.parallel.evaluate(X, gradients) if self.parallel is not None
+                  else None) or {}
+        for i, e in enumerate(self._costs):
+            vals, J = self._eval_entry(e, X, gradients, check, remote.get((True, i)))
             cost += vals[:, 0]
             if gradients:
                 dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
-        for e in self._constraints:
-            vals, J = self._eval_entry(e, X, gradients, check)
+        for i, e in enumerate(self._constraints):
+            vals, J = self._eval_entry(e, X, gradients, check, remote.get((False, i)))
             ne, ni = e.eq_sel.size, e.in_sel.size
             if gradients:
                 Ju = e.local_jacobian_to_unique(J)

@@ -118,6 +118,10 @@ def sample(problem: BatchedProblem, initial_guess=None,
            inequality_names=None, decision_variables=None) -> SvgdResult:
     """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed)."""
     options = options or SvgdOptions()
+    if options.executor is not None and getattr(problem, "parallel", None) is None:
+        raise ValueError("`executor` is used by SvgdSolver().Solve on a MathematicalProgram; "
+                         "sample() on a BatchedProblem evaluates in this process (give the "
+                         "problem a vectorised evaluate instead)")
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     X0 = _initial_particles(problem, initial_guess, options, rng, program_guess)
@@ -226,7 +230,12 @@ class SvgdSolver:
         """
         from .program import ProgramAdapter
         options = self._options(solver_options)
-        adapter = ProgramAdapter(prog)
+        parallel = None
+        if options.executor is not None:
+            from .parallel import ExecutorEvaluation
+            parallel = ExecutorEvaluation(options.executor, options.program_factory,
+                                          options.max_workers)
+        adapter = ProgramAdapter(prog, parallel=parallel)
         return sample(adapter, initial_guess, options, program_guess=adapter.initial_guess,
                       inequality_names=getattr(adapter, "inequality_names", None),
                       decision_variables=prog.decision_variables())

@@ -1,0 +1,166 @@
+"""Scale-out over a concurrent.futures.Executor: a real process pool and a real Dask cluster.
+
+The claim pinned here is exactness: chunks are evaluated by the same code on the same
+floats, so a parallel run with the same seed gives bit-for-bit the serial particles
+(``np.array_equal``, no tolerance). Speed is measured in ``bench/bench_parallel.py``.
+"""
+import functools
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+from pydrake.solvers import MathematicalProgram
+
+from drake_svgd import SvgdOptions, SvgdSolver
+from drake_svgd.parallel import ExecutorEvaluation
+from drake_svgd.program import ProgramAdapter
+from drake_svgd.solver import sample
+
+
+def python_function_program(extra_variable: bool = False, extra_constraint: bool = False):
+    """Cost and constraint as Python functions: the per-particle AutoDiff (generic) path."""
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3 if extra_variable else 2, "x")
+    prog.AddCost(lambda z: z[0] + z[1] + 0.1 * (z[0] * z[1]) ** 2, vars=x[:2],
+                 description="f")
+    prog.AddConstraint(lambda z: np.array([z[0] ** 2 + z[1] ** 2]), [-np.inf], [2.0],
+                       vars=x[:2], description="disk")
+    if extra_constraint:
+        prog.AddConstraint(lambda z: np.array([z[0] - z[1]]), [-1.0], [1.0], vars=x[:2],
+                           description="band")
+    prog.AddConstraint(x[0] + x[1] <= 3.0)  # a vectorised (linear) binding stays local
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+def _options(**changes):
+    return SvgdOptions(num_particles=30, max_steps=12, seed=3, **changes)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with ProcessPoolExecutor(max_workers=2) as executor:
+        yield executor
+
+
+@pytest.fixture(scope="module")
+def serial_result():
+    return SvgdSolver().Solve(python_function_program(), None, _options())
+
+
+def test_process_pool_gives_the_serial_particles(pool, serial_result):
+    options = _options(executor=pool, program_factory=python_function_program)
+    result = SvgdSolver().Solve(python_function_program(), None, options)
+    assert result.num_gradient_steps == serial_result.num_gradient_steps
+    assert np.array_equal(result.particles, serial_result.particles)
+
+
+def test_dask_local_cluster_gives_the_serial_particles(serial_result):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        options = _options(executor=client.get_executor(),
+                           program_factory=python_function_program)
+        result = SvgdSolver().Solve(python_function_program(), None, options)
+    assert np.array_equal(result.particles, serial_result.particles)
+
+
+def test_chunks_reassemble_in_particle_order(pool):
+    # 3 chunks of 17 particles (6, 5, 6): uneven splits must still line up row by row.
+    prog = python_function_program(extra_constraint=True)
+    serial = ProgramAdapter(prog)
+    parallel = ExecutorEvaluation(pool, functools.partial(python_function_program,
+                                                          extra_constraint=True),
+                                  max_workers=3)
+    adapter = ProgramAdapter(prog, parallel=parallel)
+    X = np.random.default_rng(0).uniform(-2, 2, size=(17, 2))
+    for gradients in (True, False):
+        a, b = serial.evaluate(X, gradients), adapter.evaluate(X, gradients)
+        for field in ("cost", "equalities", "inequalities", "cost_gradient",
+                      "equality_jacobian", "inequality_jacobian"):
+            ref, got = getattr(a, field), getattr(b, field)
+            assert (ref is None and got is None) or np.array_equal(ref, got), field
+    assert parallel.num_submitted == 6      # 3 chunks per evaluation, two evaluations
+    # Only the two Python-function constraints and the cost travel; the linear row stays.
+    assert parallel.cost_indices == [0] and parallel.constraint_indices == [0, 1]
+
+
+def test_governor_bounds_the_chunks(pool):
+    prog = python_function_program()
+    one = ExecutorEvaluation(pool, python_function_program, max_workers=1)
+    ProgramAdapter(prog, parallel=one).evaluate(np.zeros((10, 2)))
+    assert one.num_submitted == 0           # one worker allowed: evaluated in this process
+    # Never more chunks than particles allow (min_chunk = 2 particles per chunk).
+    many = ExecutorEvaluation(pool, python_function_program, max_workers=8)
+    ProgramAdapter(prog, parallel=many).evaluate(np.zeros((6, 2)))
+    assert many.num_submitted == 3
+
+
+def test_arm_problem_factory_with_prog_attribute(pool):
+    from drake_svgd.problems.arm_ik import make_arm_ik_problem
+    factory = functools.partial(make_arm_ik_problem, vectorized=False)
+    problem = factory()
+    serial = ProgramAdapter(problem.prog)
+    adapter = ProgramAdapter(problem.prog, parallel=ExecutorEvaluation(pool, factory))
+    Q = problem.random_q(6, seed=1)
+    a, b = serial.evaluate(Q), adapter.evaluate(Q)
+    assert np.array_equal(a.inequalities, b.inequalities)
+    assert np.array_equal(a.inequality_jacobian, b.inequality_jacobian)
+    assert np.array_equal(a.cost_gradient, b.cost_gradient)
+
+
+def test_executor_without_factory_raises(pool):
+    with pytest.raises(ValueError, match="`executor` needs `program_factory`"):
+        SvgdOptions(executor=pool)
+
+
+def test_factory_without_executor_raises():
+    with pytest.raises(ValueError, match="`program_factory` is only used with `executor`"):
+        SvgdOptions(program_factory=python_function_program)
+
+
+def test_non_executor_raises():
+    with pytest.raises(ValueError, match=r"`executor` must be a concurrent.futures.Executor"):
+        SvgdOptions(executor=object(), program_factory=python_function_program)
+
+
+def test_bad_max_workers_raises(pool):
+    with pytest.raises(ValueError, match="`max_workers` must be a positive int"):
+        SvgdOptions(executor=pool, program_factory=python_function_program, max_workers=0)
+
+
+def test_factory_with_other_variables_raises(pool):
+    options = _options(executor=pool, program_factory=functools.partial(
+        python_function_program, extra_variable=True))
+    with pytest.raises(ValueError, match="does not match.*number of decision variables: "
+                                         "the program has 2, the factory's has 3"):
+        SvgdSolver().Solve(python_function_program(), None, options)
+
+
+def test_factory_with_other_bindings_raises(pool):
+    options = _options(executor=pool, program_factory=functools.partial(
+        python_function_program, extra_constraint=True))
+    with pytest.raises(ValueError, match="does not match.*constraint bindings: the program "
+                                         "has 2, the factory's has 3"):
+        SvgdSolver().Solve(python_function_program(), None, options)
+
+
+def test_factory_returning_something_else_raises(pool):
+    options = _options(executor=pool, program_factory=dict)
+    with pytest.raises(TypeError, match="must return a MathematicalProgram.*returned dict"):
+        SvgdSolver().Solve(python_function_program(), None, options)
+
+
+def test_unpicklable_factory_raises(pool):
+    local_factory = lambda: python_function_program()  # noqa: E731  pickle cannot send it
+    options = _options(executor=pool, program_factory=local_factory)
+    with pytest.raises(TypeError, match="could not be sent to the executor's workers"):
+        SvgdSolver().Solve(python_function_program(), None, options)
+
+
+def test_sample_on_a_batched_problem_rejects_an_executor(pool):
+    adapter = ProgramAdapter(python_function_program())
+    with pytest.raises(ValueError, match="sample\\(\\) on a BatchedProblem evaluates in this "
+                                         "process"):
+        sample(adapter, None, _options(executor=pool, program_factory=python_function_program))
