@@ -221,9 +221,13 @@ def _analytic_link_distances(prob, q):
 
 def test_clearance_clear_configuration(prob):
     q = np.zeros(7)  # straight up: every link well away from the table
-    g, _ = prob.clearance_batch(q[None])
+    g, G = prob.clearance_batch(q[None])
     d = prob.clearance_margin - g[0]
-    np.testing.assert_allclose(d, _analytic_link_distances(prob, q), atol=1e-12)
+    exact = _analytic_link_distances(prob, q)
+    # Links farther than the influence distance are not queried and read as the cap.
+    assert exact.max() > prob.clearance_influence
+    np.testing.assert_allclose(d, np.minimum(exact, prob.clearance_influence), atol=1e-12)
+    assert np.all(G[0][exact > prob.clearance_influence] == 0)
     assert d.min() > 0.1
     chk = prob.check_particles(q[None])
     assert chk["clear"][0] and chk["within_limits"][0]
@@ -238,13 +242,41 @@ def test_clearance_penetrating_configuration(prob):
     assert p[2] < prob.table_height and TABLE_CENTER_X - 0.35 < p[0] < TABLE_CENTER_X + 0.35
     g, G = prob.clearance_batch(q[None])
     d = prob.clearance_margin - g[0]
-    np.testing.assert_allclose(d, _analytic_link_distances(prob, q), atol=1e-12)
+    np.testing.assert_allclose(d, np.minimum(_analytic_link_distances(prob, q),
+                                             prob.clearance_influence), atol=1e-12)
     assert d[-1] < 0 and d[0] > 0  # link 7 penetrates, link 1 does not
     assert np.all(G[0, 0, 1:] == 0)  # link 1 depends on joint 1 only
     J, Jn = _fd(prob.clearance_batch, q[None] + 1e-3)
     _assert_close(J, Jn)
     chk = prob.check_particles(q[None])
     assert not chk["satisfied"][0] and not chk["clear"][0]
+
+
+def test_clearance_queries_agree_checker_vs_per_pair(prob):
+    """CalcRobotClearance (C++ distances and Jacobians) against the per-pair Python query.
+
+    Particles from the whole joint box, so some links penetrate the table and some are
+    beyond the influence distance; both paths must give the same function.
+    """
+    pairs = make_arm_ik_problem(clearance_query="pairs")
+    Q = np.vstack([prob.random_q(40, seed=21), [[0, 2.0, 0, 0, 0, 0, 0.0]]])
+    g1, G1 = prob.clearance_batch(Q)
+    g2, G2 = pairs.clearance_batch(Q)
+    assert (g1 > 0).any() and (g1 == prob.clearance_margin - prob.clearance_influence).any()
+    np.testing.assert_allclose(g1, g2, atol=1e-12)
+    # Same Jacobian wherever the minimising sphere is unique (ties only at measure zero).
+    np.testing.assert_allclose(G1, G2, atol=1e-9)
+    J, Jn = _fd(pairs.clearance_batch, Q[:6])
+    _assert_close(J, Jn)
+
+
+def test_clearance_query_options_raise():
+    with pytest.raises(ValueError, match="clearance_query must be one of"):
+        make_arm_ik_problem(clearance_query="fcl")
+    with pytest.raises(ValueError, match="clearance_influence must be finite and > "):
+        make_arm_ik_problem(clearance_influence=float("inf"))
+    with pytest.raises(ValueError, match="clearance_influence must be finite and > "):
+        make_arm_ik_problem(clearance_margin=0.05, clearance_influence=0.04)
 
 
 # ---------------------------------------------------------------------------- helpers

@@ -52,6 +52,8 @@ __all__ = [
     "fk_timing",
     "se3_log",
     "se3_left_jacobian",
+    "make_collision_checker",
+    "CLEARANCE_QUERIES",
     "MODELS_DIR",
     "IIWA_URDF",
     "TABLE_SDF",
@@ -160,11 +162,35 @@ def se3_log(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     return xi[0] if single else xi
 
 
+def _jl_series(num_terms: int = 9) -> np.ndarray:
+    """Taylor coefficients (in powers of θ²) of a1..a4 of the SE(3) left Jacobian.
+
+    ``J_l = Σ_m ad^m / (m + 1)!``; reducing ``ad^m`` with ``ad⁵ = −2θ² ad³ − θ⁴ ad`` keeps
+    the coefficients polynomials in θ², computed once here so a batch evaluation is a
+    Horner sum instead of a per-call power loop.
+    """
+    # coef[k] is a polynomial in t2 (index = power) multiplying ad^(k+1).
+    coef = np.zeros((4, num_terms + 2))
+    coef[0, 0] = 1.0
+    acc = np.zeros_like(coef)
+    fact = 1.0
+    for m in range(1, 4 * num_terms + 8):
+        fact *= m + 1
+        acc += coef / fact
+        c1, c2, c3, c4 = coef
+        shift = lambda c, k: np.concatenate([np.zeros(k), c[:c.size - k]])  # noqa: E731
+        coef = np.stack([-shift(c4, 2), c1, c2 - 2.0 * shift(c4, 1), c3])
+    return acc[:, :num_terms]
+
+
+_JL_SERIES = _jl_series()
+
+
 def _se3_jl_coefficients(th: np.ndarray) -> np.ndarray:
     """Coefficients a1..a4 of ``J_l = I + Σ a_k ad^k`` (ad's minimal polynomial is
-    x(x² + θ²)²), closed form for θ ≥ 0.6 and a reduced power series below."""
-    n = th.shape[0]
-    a = np.zeros((n, 4))
+    x(x² + θ²)²), closed form for θ ≥ 0.6 and a Taylor series in θ² below (terms to θ¹⁶:
+    the first one left out is below 1e-17 there)."""
+    a = np.empty((th.shape[0], 4))
     big = th >= 0.6
     if np.any(big):
         t = th[big]
@@ -175,17 +201,10 @@ def _se3_jl_coefficients(th: np.ndarray) -> np.ndarray:
         a[big, 3] = (2.0 * t - 3.0 * s + t * c) / (2.0 * t**5)
     sm = ~big
     if np.any(sm):
-        t2 = th[sm] ** 2
-        t4 = t2**2
-        coef = np.zeros((t2.shape[0], 4))
-        coef[:, 0] = 1.0  # ad^1 in basis {ad, ad², ad³, ad⁴}
-        acc = np.zeros_like(coef)
-        fact = 1.0
-        for m in range(1, 30):
-            fact *= m + 1  # (m + 1)!
-            acc += coef / fact
-            c1, c2, c3, c4 = coef.T
-            coef = np.stack([-t4 * c4, c1, c2 - 2.0 * t2 * c4, c3], axis=1)
+        t2 = th[sm, None] ** 2
+        acc = np.zeros((t2.shape[0], 4))
+        for k in range(_JL_SERIES.shape[1] - 1, -1, -1):
+            acc = acc * t2 + _JL_SERIES[:, k]
         a[sm] = acc
     return a
 
@@ -218,19 +237,11 @@ def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------
 # Scene
 # ----------------------------------------------------------------------------------------
-def build_arm_scene(builder: DiagramBuilder, table_height: float = DEFAULT_TABLE_HEIGHT,
-                    arm_self_collisions: bool = True) -> Tuple[MultibodyPlant, SceneGraph]:
-    """Add the iiwa14 (world-welded base) and the table (top at ``table_height``) to ``builder``.
-
-    Plain file paths are used (no ``package://``), so nothing is fetched. Collisions between
-    the base ``iiwa_link_0`` and the table are filtered explicitly (both are welded to the
-    world, which Drake filters as well); adjacent arm links are filtered by the plant.
-    ``arm_self_collisions=False`` also filters every arm-arm pair (the IK problem only
-    constrains arm-table clearance, and this makes the pairwise distance query ~4x cheaper).
-    """
+def _add_scene_models(plant: MultibodyPlant, scene_graph: SceneGraph, table_height: float,
+                      arm_self_collisions: bool) -> None:
+    """Load the arm and the table into ``plant`` (not yet finalized), weld and filter."""
     from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 
-    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
     parser = Parser(plant)
     parser.AddModels(IIWA_URDF)
     parser.AddModels(TABLE_SDF)
@@ -248,44 +259,207 @@ def build_arm_scene(builder: DiagramBuilder, table_height: float = DEFAULT_TABLE
                for g in plant.GetCollisionGeometriesForBody(plant.GetBodyByName(nm))]
         scene_graph.collision_filter_manager().Apply(
             CollisionFilterDeclaration().ExcludeWithin(GeometrySet(arm)))
+
+
+def build_arm_scene(builder: DiagramBuilder, table_height: float = DEFAULT_TABLE_HEIGHT,
+                    arm_self_collisions: bool = True) -> Tuple[MultibodyPlant, SceneGraph]:
+    """Add the iiwa14 (world-welded base) and the table (top at ``table_height``) to ``builder``.
+
+    Plain file paths are used (no ``package://``), so nothing is fetched. Collisions between
+    the base ``iiwa_link_0`` and the table are filtered explicitly (both are welded to the
+    world, which Drake filters as well); adjacent arm links are filtered by the plant.
+    ``arm_self_collisions=False`` also filters every arm-arm pair (the IK problem only
+    constrains arm-table clearance, and this makes the pairwise distance query ~4x cheaper).
+    """
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
+    _add_scene_models(plant, scene_graph, table_height, arm_self_collisions)
     return plant, scene_graph
 
 
-# ----------------------------------------------------------------------------------------
-# Kinematics with a one-entry cache (cost, tilt and height are evaluated at the same Z)
-# ----------------------------------------------------------------------------------------
-class _ArmKinematics:
-    """Per-particle loop over the double plant: X_WE and the spatial Jacobian in world."""
+def make_collision_checker(table_height: float = DEFAULT_TABLE_HEIGHT):
+    """A ``SceneGraphCollisionChecker`` on the arm scene that sees only arm-table pairs.
 
-    def __init__(self, plant: MultibodyPlant, plant_context, ee_frame):
+    The robot is the iiwa14 model instance, the table the environment; every arm-arm body
+    pair is filtered in the checker (the problem has no self-collision constraint, and
+    each extra pair costs a distance query). Its ``plant()``/``model()`` are the scene.
+    """
+    from pydrake.planning import RobotDiagramBuilder, SceneGraphCollisionChecker
+
+    rb = RobotDiagramBuilder(time_step=0.0)
+    _add_scene_models(rb.plant(), rb.scene_graph(), table_height, arm_self_collisions=True)
+    plant = rb.plant()
+    robot = plant.GetBodyByName(ARM_LINKS[0]).model_instance()
+    checker = SceneGraphCollisionChecker(model=rb.Build(), robot_model_instances=[robot],
+                                         edge_step_size=0.05, env_collision_padding=0.0,
+                                         self_collision_padding=0.0)
+    arm = [plant.GetBodyByName(nm).index() for nm in ("iiwa_link_0",) + ARM_LINKS]
+    for i, bi in enumerate(arm):
+        for bj in arm[i + 1:]:
+            checker.SetCollisionFilteredBetween(bi, bj, True)
+    return checker
+
+
+# ----------------------------------------------------------------------------------------
+# Kinematics and clearance, one pass per particle set with a one-entry cache (cost,
+# residuals and clearance are evaluated at the same Z)
+# ----------------------------------------------------------------------------------------
+#: Clearance queries. "checker": one ``SceneGraphCollisionChecker.CalcRobotClearance`` per
+#: particle (distances *and* their q-Jacobians computed in C++; the EE pose is then read
+#: from the checker's context, whose kinematics that call has already updated). "pairs":
+#: one ``ComputeSignedDistancePairClosestPoints`` per (sphere, table) pair from Python, with
+#: the Jacobian shifted from the EE's (the first implementation; ~3x slower, kept to check
+#: the checker against).
+CLEARANCE_QUERIES = ("checker", "pairs")
+
+
+class _ArmEvaluation:
+    """Per particle: X_WE, its spatial Jacobian in world, and the per-link table clearance.
+
+    Returns ``R_WE (n, 3, 3), p_WE (n, 3), J_W (n, 6, 7)`` (rows [ω_WE_W; v_WE_W]) and
+    ``d (n, L)``, ``dd (n, L, 7)``: per link the smallest signed distance to the table,
+    capped at ``influence`` (pairs farther than it are not queried; their row is the cap
+    with zero gradient), and its derivative.
+    """
+
+    def __init__(self, plant: MultibodyPlant, plant_context, scene_graph: SceneGraph,
+                 checker, query: str, influence: float):
         self.plant = plant
         self.context = plant_context
-        self.ee = ee_frame
+        self.ee = plant.GetFrameByName(EE_FRAME)
         self.world = plant.world_frame()
+        self.checker = checker
+        self.query = query
+        self.influence = float(influence)
+        self.nq = plant.num_positions()
+        self.num_links = len(ARM_LINKS)
         self._zero = np.zeros(3)
         self._last_Q: Optional[np.ndarray] = None
-        self._last: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+        self._last: Optional[Tuple[np.ndarray, ...]] = None
+        self._link_of_body = {int(plant.GetBodyByName(nm).index()): li
+                              for li, nm in enumerate(ARM_LINKS)}
+        for li, nm in enumerate(ARM_LINKS):
+            joint = plant.GetJointByName(f"iiwa_joint_{li + 1}")
+            if joint.position_start() != li or joint.child_body().name() != nm:
+                raise RuntimeError(f"unexpected kinematic chain at {nm}; the clearance "
+                                   "Jacobian assumes joint i moves iiwa_link_i and all later "
+                                   "links")
+        self._setup_pairs(scene_graph)
 
-    def __call__(self, Q: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Returns R_WE (n, 3, 3), p_WE (n, 3), J_W (n, 6, 7) with rows [ω_WE_W; v_WE_W]."""
+    def _setup_pairs(self, scene_graph: SceneGraph) -> None:
+        # Per pair, which side (A or B) is the arm is fixed here, once: reading GeometryIds
+        # from a result costs ~5 µs each in pybind.
+        plant, ctx = self.plant, self.context
+        table_body = plant.GetBodyByName("table_top")
+        table_ids = list(plant.GetCollisionGeometriesForBody(table_body))
+        inspector = scene_graph.model_inspector()
+        X_WB_table = table_body.EvalPoseInWorld(ctx)  # welded: constant
+        self.pairs = []  # (link index, arm id, table id, arm_is_A, R_WG_table, p_WG_table)
+        qo0 = plant.get_geometry_query_input_port().Eval(ctx)
+        for li, nm in enumerate(ARM_LINKS):
+            for gid in plant.GetCollisionGeometriesForBody(plant.GetBodyByName(nm)):
+                for tid in table_ids:
+                    X = X_WB_table @ inspector.GetPoseInFrame(tid)
+                    arm_is_A = qo0.ComputeSignedDistancePairClosestPoints(gid, tid).id_A == gid
+                    self.pairs.append((li, gid, tid, arm_is_A, X.rotation().matrix().copy(),
+                                       X.translation().copy()))
+        self.col_mask = np.tril(np.ones((self.num_links, self.nq), dtype=bool))
+
+    def __call__(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
         if self._last_Q is not None and self._last_Q.shape == Q.shape and np.array_equal(
                 self._last_Q, Q):
             return self._last
-        n = Q.shape[0]
+        out = self._checker(Q) if self.query == "checker" else self._pairs(Q)
+        self._last_Q = Q.copy()
+        self._last = out
+        return out
+
+    def _checker(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
+        n, nq, L = Q.shape[0], Q.shape[1], self.num_links
         R = np.empty((n, 3, 3))
         p = np.empty((n, 3))
-        J = np.empty((n, 6, Q.shape[1]))
+        J = np.empty((n, 6, nq))
+        checker, ee, world, zero, infl = self.checker, self.ee, self.world, self._zero, \
+            self.influence
+        ctx = checker.plant_context()
+        calc_jac = self.plant.CalcJacobianSpatialVelocity
+        kV = JacobianWrtVariable.kV
+        dist, jac, body, owner = [], [], [], []
+        for i in range(n):
+            rc = checker.CalcRobotClearance(Q[i], infl)
+            X = ee.CalcPoseInWorld(ctx)  # kinematics already updated by the query
+            R[i] = X.rotation().matrix()
+            p[i] = X.translation()
+            J[i] = calc_jac(ctx, kV, ee, zero, world, world)
+            k = rc.size()
+            if k:
+                dist.append(rc.distances())
+                jac.append(rc.jacobians())
+                body += rc.robot_indices()
+                owner.append(np.full(k, i))
+        d = np.full((n, L), infl)
+        dd = np.zeros((n, L, nq))
+        if dist:
+            dist = np.concatenate(dist)
+            jac = np.concatenate(jac, axis=0)
+            owner = np.concatenate(owner)
+            link = np.array([self._link_of_body[int(b)] for b in body])
+            # Per (particle, link) the row of the smallest distance: sort by distance, keep
+            # the first of each group.
+            order = np.lexsort((dist, link, owner))
+            key = owner[order] * L + link[order]
+            first = order[np.r_[True, key[1:] != key[:-1]]]
+            keep = first[dist[first] < infl]
+            d[owner[keep], link[keep]] = dist[keep]
+            dd[owner[keep], link[keep]] = jac[keep]
+        return R, p, J, d, dd
+
+    def _pairs(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
+        n, nq, L = Q.shape[0], Q.shape[1], self.num_links
+        R = np.empty((n, 3, 3))
+        p_WE = np.empty((n, 3))
+        J = np.empty((n, 6, nq))
         plant, ctx, ee, world, zero = self.plant, self.context, self.ee, self.world, self._zero
         kV = JacobianWrtVariable.kV
+        query_port = plant.get_geometry_query_input_port()
+        d = np.full((n, L), np.inf)
+        nC = np.zeros((n, L, 3))  # normal pointing from the table to the arm
+        pC = np.zeros((n, L, 3))  # arm witness point in world
         for i in range(n):
             plant.SetPositions(ctx, Q[i])
             X = ee.CalcPoseInWorld(ctx)
             R[i] = X.rotation().matrix()
-            p[i] = X.translation()
+            p_WE[i] = X.translation()
             J[i] = plant.CalcJacobianSpatialVelocity(ctx, kV, ee, zero, world, world)
-        self._last_Q = Q.copy()
-        self._last = (R, p, J)
-        return self._last
+            qo = query_port.Eval(ctx)
+            di = d[i]
+            best = [None] * L
+            for pr in self.pairs:
+                sd = qo.ComputeSignedDistancePairClosestPoints(pr[1], pr[2])
+                dist = sd.distance
+                li = pr[0]
+                if dist < di[li]:
+                    di[li] = dist
+                    best[li] = (sd, pr)
+            for li, (sd, pr) in enumerate(best):
+                nh = sd.nhat_BA_W
+                if pr[3]:  # arm is A: C_A = C_B + d n̂_BA
+                    pC[i, li] = pr[4] @ sd.p_BCb + pr[5] + sd.distance * nh
+                    nC[i, li] = nh
+                else:  # arm is B: C_B = C_A − d n̂_BA
+                    pC[i, li] = pr[4] @ sd.p_ACa + pr[5] - sd.distance * nh
+                    nC[i, li] = -nh
+        # ∂d/∂q = n̂_arm · J_v_WC(q) at the arm witness C, J_v_WC shifted from the EE spatial
+        # Jacobian (serial revolute chain: column j of link i is a_j × (p_WC − o_j) for
+        # j ≤ i, 0 otherwise): J_v_WC[:, :, j] = J_vE[:, j] + a_j × (p_WC − p_WE).
+        r = pC - p_WE[:, None, :]  # (n, L, 3)
+        a = np.transpose(J[:, :3, :], (0, 2, 1))  # (n, nq, 3) joint axes in world
+        shift = np.cross(a[:, None, :, :], r[:, :, None, :])  # (n, L, nq, 3)
+        Jv = np.transpose(J[:, 3:, :], (0, 2, 1))[:, None] + shift
+        dd = np.einsum("nlk,nljk->nlj", nC, Jv) * self.col_mask[None]
+        far = d >= self.influence
+        d[far] = self.influence
+        dd[far] = 0.0
+        return R, p_WE, J, d, dd
 
 
 def _as_batch(Z: np.ndarray, k: int) -> np.ndarray:
@@ -333,6 +507,8 @@ class ArmIkProblem:
         ``tilt_batch``/``height_batch`` follow ``constraint_form``; the residual versions
         are always available as ``tilt_residual_batch``/``height_residual_batch``.
     bindings : name -> Binding for "cost", "tilt", "height", "joint_limits", "clearance".
+    checker : the ``SceneGraphCollisionChecker`` whose model is this scene (``plant`` is
+        its plant).
     """
 
     prog: MathematicalProgram
@@ -346,6 +522,8 @@ class ArmIkProblem:
     table_height: float
     height_offset: float
     clearance_margin: float
+    clearance_influence: float
+    clearance_query: str
     weights: np.ndarray
     constraint_form: str
     q_lower: np.ndarray
@@ -357,7 +535,8 @@ class ArmIkProblem:
     tilt_residual_batch: Callable
     height_residual_batch: Callable
     bindings: Dict[str, Any]
-    _kin: _ArmKinematics = field(repr=False)
+    checker: Any = field(repr=False)
+    _kin: _ArmEvaluation = field(repr=False)
 
     @property
     def place_height(self) -> float:
@@ -384,7 +563,7 @@ class ArmIkProblem:
         The two axes of the paper's Fig. (particles' distance to the mode).
         """
         Q = _as_batch(Q, self.num_q)
-        R, p, _ = self._kin(Q)
+        R, p = self._kin(Q)[:2]
         R_TE = np.einsum("ji,njk->nik", self.X_WT.rotation().matrix(), R)
         ang = np.linalg.norm(_so3_log(R_TE), axis=1)
         dist = np.linalg.norm(p - self.X_WT.translation()[None], axis=1)
@@ -482,6 +661,8 @@ def make_arm_ik_problem(
     weights: Union[Sequence[float], np.ndarray] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
     constraint_form: str = "residual",
     vectorized: bool = True,
+    clearance_query: str = "checker",
+    clearance_influence: float = 0.3,
 ) -> ArmIkProblem:
     """Build the SE(3)-Gaussian arm IK program with placement constraints (paper Sec. V-B).
 
@@ -496,6 +677,10 @@ def make_arm_ik_problem(
     constraint_form : "residual" (vector residuals, full rank) or "squared" (paper's form).
     vectorized : attach batch evaluators via ``drake_svgd.evaluators`` (True) or plain Drake
         per-point costs/constraints built from the same batch functions (False).
+    clearance_query : one of :data:`CLEARANCE_QUERIES` (same values, different speed).
+    clearance_influence : distances are queried up to this [m] (finite: an infinite
+        influence distance aborts this Drake version); a link farther away reads as this
+        value, so it must exceed ``clearance_margin``.
     """
     for name, val in (("table_height", table_height), ("height_offset", height_offset),
                       ("clearance_margin", clearance_margin)):
@@ -503,6 +688,13 @@ def make_arm_ik_problem(
             raise ValueError(f"{name} must be a finite number, got {val!r}")
     if clearance_margin < 0:
         raise ValueError(f"clearance_margin must be >= 0, got {clearance_margin}")
+    if clearance_query not in CLEARANCE_QUERIES:
+        raise ValueError(f"clearance_query must be one of {CLEARANCE_QUERIES}, got "
+                         f"{clearance_query!r}")
+    if not (isinstance(clearance_influence, (int, float)) and math.isfinite(clearance_influence)
+            and clearance_influence > clearance_margin):
+        raise ValueError(f"clearance_influence must be finite and > clearance_margin "
+                         f"({clearance_margin}), got {clearance_influence!r}")
     if constraint_form not in ("residual", "squared"):
         raise ValueError(f"constraint_form must be 'residual' or 'squared', got {constraint_form!r}")
     if target is not None and not isinstance(target, RigidTransform):
@@ -514,14 +706,14 @@ def make_arm_ik_problem(
     X_WT = target if target is not None else RigidTransform(
         RotationMatrix.MakeXRotation(np.pi), [*_DEFAULT_TARGET_XY, z_place])
 
-    builder = DiagramBuilder()
-    plant, scene_graph = build_arm_scene(builder, table_height)
-    diagram = builder.Build()
+    checker = make_collision_checker(table_height)
+    diagram = checker.model()
+    plant, scene_graph = diagram.plant(), diagram.scene_graph()
     diagram_context = diagram.CreateDefaultContext()
     plant_context = plant.GetMyContextFromRoot(diagram_context)
     nq = plant.num_positions()
-    ee = plant.GetFrameByName(EE_FRAME)
-    kin = _ArmKinematics(plant, plant_context, ee)
+    kin = _ArmEvaluation(plant, plant_context, scene_graph, checker, clearance_query,
+                         clearance_influence)
 
     R_WT = X_WT.rotation().matrix().copy()
     p_WT = X_WT.translation().copy()
@@ -530,7 +722,7 @@ def make_arm_ik_problem(
     def cost_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """f = ξᵀWξ with ξ = log(X_WE⁻¹ X_WT); ∂ξ/∂q = −J_l(ξ)⁻¹ J_E^E."""
         Z = _as_batch(Z, nq)
-        R, p, J = kin(Z)
+        R, p, J = kin(Z)[:3]
         R_EW = np.transpose(R, (0, 2, 1))
         R_ET = R_EW @ R_WT
         p_ET = np.einsum("nij,nj->ni", R_EW, p_WT[None] - p)
@@ -544,7 +736,7 @@ def make_arm_ik_problem(
     def tilt_residual_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """h = 2 (c_x, c_y)/(1 + c_z), c = R_TW z_E: zero only when z_E = z_T."""
         Z = _as_batch(Z, nq)
-        R, _, J = kin(Z)
+        R, _, J = kin(Z)[:3]
         zE = R[:, :, 2]
         c = zE @ R_WT  # rows: R_TW z_E
         dc = -np.einsum("ji,njk,nkl->nil", R_WT, _hat(zE), J[:, :3])  # R_TW (ω × z_E)
@@ -567,7 +759,7 @@ def make_arm_ik_problem(
     def height_residual_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """h = p_WE_z − (table_height + height_offset)."""
         Z = _as_batch(Z, nq)
-        _, p, J = kin(Z)
+        _, p, J = kin(Z)[:3]
         return (p[:, 2] - z_place)[:, None], J[:, 5:6, :].copy()
 
     def _squared(res: Callable) -> Callable:
@@ -584,68 +776,10 @@ def make_arm_ik_problem(
                                             _squared(height_residual_batch), 1)
 
     # ---- clearance -------------------------------------------------------------------------
-    # Exact per-pair signed distances arm-sphere vs table (ComputeSignedDistancePairClosestPoints
-    # has no influence distance at all, so nothing can be clipped or infinite; sphere-box is
-    # analytic in SceneGraph). Per link the minimum over its spheres. Gradient:
-    # ∂d/∂q = n̂_arm · J_v_WC(q) at the arm witness C, with J_v_WC shifted from the EE spatial
-    # Jacobian (serial revolute chain: column j of link i is a_j × (p_WC − o_j) for j ≤ i,
-    # 0 otherwise). Per pair, which side (A or B) is the arm is fixed at build time — reading
-    # GeometryIds from a result costs ~5 µs each in pybind.
-    table_body = plant.GetBodyByName("table_top")
-    table_ids = list(plant.GetCollisionGeometriesForBody(table_body))
-    inspector = scene_graph.model_inspector()
-    X_WB_table = table_body.EvalPoseInWorld(plant_context)  # welded: constant
-    n_links = len(ARM_LINKS)
-    pairs = []  # (link index, arm id, table id, arm_is_A, R_WG_table, p_WG_table)
-    qo0 = plant.get_geometry_query_input_port().Eval(plant_context)
-    for li, nm in enumerate(ARM_LINKS):
-        joint = plant.GetJointByName(f"iiwa_joint_{li + 1}")
-        if joint.position_start() != li or joint.child_body().name() != nm:
-            raise RuntimeError(f"unexpected kinematic chain at {nm}; the clearance Jacobian "
-                               "assumes joint i moves iiwa_link_i and all later links")
-        for gid in plant.GetCollisionGeometriesForBody(plant.GetBodyByName(nm)):
-            for tid in table_ids:
-                X = X_WB_table @ inspector.GetPoseInFrame(tid)
-                arm_is_A = qo0.ComputeSignedDistancePairClosestPoints(gid, tid).id_A == gid
-                pairs.append((li, gid, tid, arm_is_A, X.rotation().matrix().copy(),
-                              X.translation().copy()))
-    query_port = plant.get_geometry_query_input_port()
-    col_mask = np.tril(np.ones((n_links, nq), dtype=bool))  # link i moved by joints 0..i
-
     def clearance_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """g_i = margin − min signed distance(link i, table), one row per link 1..7."""
+        """g_i = margin − min(signed distance(link i, table), influence), links 1..7."""
         Z = _as_batch(Z, nq)
-        n = Z.shape[0]
-        _, p_WE, J = kin(Z)
-        d = np.full((n, n_links), np.inf)
-        nC = np.zeros((n, n_links, 3))  # normal pointing from the table to the arm
-        pC = np.zeros((n, n_links, 3))  # arm witness point in world
-        for i in range(n):
-            plant.SetPositions(plant_context, Z[i])
-            qo = query_port.Eval(plant_context)
-            di = d[i]
-            best = [None] * n_links
-            for pr in pairs:
-                sd = qo.ComputeSignedDistancePairClosestPoints(pr[1], pr[2])
-                dist = sd.distance
-                li = pr[0]
-                if dist < di[li]:
-                    di[li] = dist
-                    best[li] = (sd, pr)
-            for li, (sd, pr) in enumerate(best):
-                nh = sd.nhat_BA_W
-                if pr[3]:  # arm is A: C_A = C_B + d n̂_BA
-                    pC[i, li] = pr[4] @ sd.p_BCb + pr[5] + sd.distance * nh
-                    nC[i, li] = nh
-                else:  # arm is B: C_B = C_A − d n̂_BA
-                    pC[i, li] = pr[4] @ sd.p_ACa + pr[5] - sd.distance * nh
-                    nC[i, li] = -nh
-        # J_v_WC[:, :, j] = J_vE[:, j] + a_j × (p_WC − p_WE), masked to the joints moving link.
-        r = pC - p_WE[:, None, :]  # (n, L, 3)
-        a = np.transpose(J[:, :3, :], (0, 2, 1))  # (n, nq, 3) joint axes in world
-        shift = np.cross(a[:, None, :, :], r[:, :, None, :])  # (n, L, nq, 3)
-        Jv = np.transpose(J[:, 3:, :], (0, 2, 1))[:, None] + shift
-        dd = np.einsum("nlk,nljk->nlj", nC, Jv) * col_mask[None]
+        d, dd = kin(Z)[3:]
         return clearance_margin - d, -dd
 
     # ---- program ---------------------------------------------------------------------------
@@ -656,6 +790,7 @@ def make_arm_ik_problem(
     bindings: Dict[str, Any] = {}
     bindings["joint_limits"] = prog.AddBoundingBoxConstraint(lower, upper, q)
     bindings["joint_limits"].evaluator().set_description("joint_limits")
+    n_links = len(ARM_LINKS)
     z2, inf7 = np.zeros, np.full(n_links, np.inf)
     specs = [("tilt", tilt_batch, z2(m_tilt), z2(m_tilt)),
              ("height", height_batch, z2(1), z2(1)),
@@ -677,11 +812,12 @@ def make_arm_ik_problem(
         prog=prog, q=q, plant=plant, plant_context=plant_context, diagram=diagram,
         diagram_context=diagram_context, scene_graph=scene_graph, X_WT=X_WT,
         table_height=table_height, height_offset=height_offset,
-        clearance_margin=clearance_margin, weights=W, constraint_form=constraint_form,
+        clearance_margin=clearance_margin, clearance_influence=float(clearance_influence),
+        clearance_query=clearance_query, weights=W, constraint_form=constraint_form,
         q_lower=lower, q_upper=upper, cost_batch=cost_batch, tilt_batch=tilt_batch,
         height_batch=height_batch, clearance_batch=clearance_batch,
         tilt_residual_batch=tilt_residual_batch, height_residual_batch=height_residual_batch,
-        bindings=bindings, _kin=kin)
+        bindings=bindings, checker=checker, _kin=kin)
 
 
 # ----------------------------------------------------------------------------------------
