@@ -270,6 +270,23 @@ def test_clearance_queries_agree_checker_vs_per_pair(prob):
     _assert_close(J, Jn)
 
 
+def test_row_cache_recomputes_only_new_rows_and_changes_nothing():
+    """Rows seen before come from the cache; results equal a fresh problem's."""
+    cached, fresh = make_arm_ik_problem(), make_arm_ik_problem()
+    Q1 = cached.random_q(10, seed=4)
+    Q2 = np.vstack([Q1[3:7], cached.random_q(3, seed=5), Q1[3:5]])  # 4 seen, 3 new, 2 dups
+    computed = []
+    inner = cached._kin._checker
+    cached._kin._checker = lambda Z: (computed.append(Z.shape[0]), inner(Z))[1]
+    cached.cost_batch(Q1)
+    out = [cached.cost_batch(Q2), cached.clearance_batch(Q2), cached.tilt_batch(Q2)]
+    assert computed == [10, 3]
+    ref = [fresh.cost_batch(Q2), fresh.clearance_batch(Q2), fresh.tilt_batch(Q2)]
+    for (v, J), (v0, J0) in zip(out, ref):
+        np.testing.assert_array_equal(v, v0)
+        np.testing.assert_array_equal(J, J0)
+
+
 def test_clearance_query_options_raise():
     with pytest.raises(ValueError, match="clearance_query must be one of"):
         make_arm_ik_problem(clearance_query="fcl")

@@ -335,7 +335,8 @@ class _ArmEvaluation:
         self._zero = np.zeros(3)
         self._last_Q: Optional[np.ndarray] = None
         self._last: Optional[Tuple[np.ndarray, ...]] = None
-        self._link_of_body = {int(plant.GetBodyByName(nm).index()): li
+        self._buffers = None
+        self._link_of_body = {plant.GetBodyByName(nm).index(): li
                               for li, nm in enumerate(ARM_LINKS)}
         for li, nm in enumerate(ARM_LINKS):
             joint = plant.GetJointByName(f"iiwa_joint_{li + 1}")
@@ -365,13 +366,64 @@ class _ArmEvaluation:
         self.col_mask = np.tril(np.ones((self.num_links, self.nq), dtype=bool))
 
     def __call__(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
+        """All five arrays at the rows of ``Q``; rows seen recently are not recomputed.
+
+        Why per row: the line search evaluates trial points of the particles still pending,
+        and the next gradient evaluation is at the accepted trial points, so every one of
+        its rows was computed already (this halves the clearance queries of a Q step).
+        """
         if self._last_Q is not None and self._last_Q.shape == Q.shape and np.array_equal(
                 self._last_Q, Q):
             return self._last
-        out = self._checker(Q) if self.query == "checker" else self._pairs(Q)
+        n = Q.shape[0]
+        self._reserve(2 * n)
+        keys = [row.tobytes() for row in Q]
+        slots = self._slot_of
+        idx = np.array([slots.get(k, -1) for k in keys], dtype=int)
+        hit = idx >= 0
+        out = tuple(np.empty((n,) + buf.shape[1:]) for buf in self._buffers)
+        for o, buf in zip(out, self._buffers):
+            o[hit] = buf[idx[hit]]
+        if not hit.all():
+            position: Dict[bytes, int] = {}  # duplicate rows inside Q are computed once
+            miss = np.flatnonzero(~hit)
+            for i in miss:
+                position.setdefault(keys[i], len(position))
+            todo = np.empty(len(position), dtype=int)
+            for i in miss[::-1]:
+                todo[position[keys[i]]] = i
+            fresh = (self._checker if self.query == "checker" else self._pairs)(Q[todo])
+            where = np.array([position[keys[i]] for i in miss], dtype=int)
+            for o, arr in zip(out, fresh):
+                o[miss] = arr[where]
+            self._store([keys[i] for i in todo], fresh)
         self._last_Q = Q.copy()
         self._last = out
         return out
+
+    def _store(self, keys: list, fresh: Tuple[np.ndarray, ...]) -> None:
+        cap = self._buffers[0].shape[0]
+        put = (self._next + np.arange(len(keys))) % cap
+        self._next = int((self._next + len(keys)) % cap)
+        for slot, key in zip(put, keys):
+            old = self._key_in_slot[slot]
+            if old is not None:
+                self._slot_of.pop(old, None)
+            self._key_in_slot[slot] = key
+            self._slot_of[key] = int(slot)
+        for buf, arr in zip(self._buffers, fresh):
+            buf[put] = arr
+
+    def _reserve(self, capacity: int) -> None:
+        """(Re)allocate the row cache so one call's rows never evict each other."""
+        if getattr(self, "_buffers", None) is not None and self._buffers[0].shape[0] >= capacity:
+            return
+        cap, nq, L = max(int(capacity), 1024), self.nq, self.num_links
+        self._buffers = (np.empty((cap, 3, 3)), np.empty((cap, 3)), np.empty((cap, 6, nq)),
+                         np.empty((cap, L)), np.empty((cap, L, nq)))
+        self._key_in_slot: list = [None] * cap
+        self._slot_of: Dict[bytes, int] = {}
+        self._next = 0
 
     def _checker(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
         n, nq, L = Q.shape[0], Q.shape[1], self.num_links
@@ -383,26 +435,27 @@ class _ArmEvaluation:
         ctx = checker.plant_context()
         calc_jac = self.plant.CalcJacobianSpatialVelocity
         kV = JacobianWrtVariable.kV
-        dist, jac, body, owner = [], [], [], []
+        dist, jac, body, count = [], [], [], np.zeros(n, dtype=int)
         for i in range(n):
             rc = checker.CalcRobotClearance(Q[i], infl)
-            X = ee.CalcPoseInWorld(ctx)  # kinematics already updated by the query
-            R[i] = X.rotation().matrix()
-            p[i] = X.translation()
+            M = ee.CalcPoseInWorld(ctx).GetAsMatrix34()  # kinematics updated by the query
+            R[i] = M[:, :3]
+            p[i] = M[:, 3]
             J[i] = calc_jac(ctx, kV, ee, zero, world, world)
             k = rc.size()
             if k:
+                count[i] = k
                 dist.append(rc.distances())
                 jac.append(rc.jacobians())
                 body += rc.robot_indices()
-                owner.append(np.full(k, i))
         d = np.full((n, L), infl)
         dd = np.zeros((n, L, nq))
         if dist:
             dist = np.concatenate(dist)
             jac = np.concatenate(jac, axis=0)
-            owner = np.concatenate(owner)
-            link = np.array([self._link_of_body[int(b)] for b in body])
+            owner = np.repeat(np.arange(n), count)
+            link_of = self._link_of_body
+            link = np.array([link_of[b] for b in body])
             # Per (particle, link) the row of the smallest distance: sort by distance, keep
             # the first of each group.
             order = np.lexsort((dist, link, owner))
