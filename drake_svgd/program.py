@@ -99,6 +99,15 @@ class ProgramAdapter:
     parallel : drake_svgd.parallel.ExecutorEvaluation, optional
         Evaluates the per-particle (generic) bindings over an executor, particles split in
         chunks; checked against ``prog`` here. Everything vectorised stays in this process.
+    reuse_trial_gradients : bool
+        Line-search trials ask for values only, and the accepted trial is then evaluated
+        again with gradients. For the per-particle AutoDiff (generic) bindings a value costs
+        about as much as value and gradient (measured: 0.9-1.4x, ``bench/bench_parallel.py``), so
+        trials evaluate them with gradients and keep the last result; the next gradient
+        evaluation at the very same particles reuses it. Measured on a run with two trials
+        per step: 3 evaluations of the opaque bindings per step become 2. Call
+        :meth:`clear_evaluation_cache` when the evaluators' own state changes (the solver
+        does, before ``before_step``).
 
     Attributes
     ----------
@@ -121,7 +130,8 @@ class ProgramAdapter:
         PSD, LMI, exponential-cone or linear-complementarity constraints.
     """
 
-    def __init__(self, prog: MathematicalProgram, parallel=None):
+    def __init__(self, prog: MathematicalProgram, parallel=None,
+                 reuse_trial_gradients: bool = True):
         if not isinstance(prog, MathematicalProgram):
             raise TypeError(f"ProgramAdapter expects a MathematicalProgram; got "
                             f"{type(prog).__name__}")
@@ -213,6 +223,17 @@ class ProgramAdapter:
         self.parallel = parallel
         if parallel is not None:
             parallel.attach(self)
+        self.reuse_trial_gradients = bool(reuse_trial_gradients)
+        self._opaque = ([(True, i) for i, e in enumerate(self._costs)
+                         if e.kernel.kind == "generic"]
+                        + [(False, i) for i, e in enumerate(self._constraints)
+                           if e.kernel.kind == "generic"])
+        self._trial_cache = None   # (X, {key: (values, jacobian)}) of the last trial
+        self.num_cache_hits = 0
+
+    def clear_evaluation_cache(self) -> None:
+        """Forget the last trial's opaque-binding results (the evaluators changed)."""
+        self._trial_cache = None
 
     # ----------------------------------------------------------------------------------
     def _indices(self, binding) -> np.ndarray:
@@ -251,6 +272,8 @@ class ProgramAdapter:
     def _eval_entry(self, e: _Entry, X: np.ndarray, gradients: bool, check: bool,
                     remote=None):
         vals, J = remote if remote is not None else e.kernel(X[:, e.idx], gradients)
+        if not gradients:
+            J = None
         if check:
             bad_v = ~np.isfinite(vals)
             bad_j = None if J is None or e.kernel.constant_jacobian else ~np.isfinite(J)
@@ -286,9 +309,32 @@ class ProgramAdapter:
             raise ValueError(f"X[{p}, {j}] (particle {p}, variable "
                              f"{self.decision_variables[j].get_name()}) is {X[p, j]}; "
                              f"expected finite particles")
-        return self._evaluate(X, gradients, check=True)
+        return self._evaluate(X, gradients, check=True, use_cache=True)
 
-    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:
+    def _opaque_outputs(self, X: np.ndarray, gradients: bool, use_cache: bool) -> dict:
+        """Raw outputs of the generic bindings: from the trial cache, the executor, or here."""
+        if not self._opaque:
+            return {}
+        cache = self._trial_cache
+        if (use_cache and gradients and cache is not None and cache[0].shape == X.shape
+                and np.array_equal(cache[0], X)):
+            self.num_cache_hits += 1
+            return cache[1]
+        with_gradients = gradients or (use_cache and self.reuse_trial_gradients)
+        out = None
+        if self.parallel is not None:
+            out = self.parallel.evaluate(X, with_gradients)
+        if out is None:
+            out = {}
+            for key in self._opaque:
+                e = (self._costs if key[0] else self._constraints)[key[1]]
+                out[key] = e.kernel(X[:, e.idx], with_gradients)
+        if use_cache and with_gradients and not gradients:
+            self._trial_cache = (X.copy(), out)
+        return out
+
+    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
+                  use_cache: bool = False) -> Evaluation:
         n, d = X.shape
         mh, mg = self.num_equalities, self.num_inequalities
         cost = np.zeros(n)
@@ -299,8 +345,7 @@ class ProgramAdapter:
             dcost = np.zeros((n, d))
             Jh = np.zeros((n, mh, d))
             Jg = np.zeros((n, mg, d))
-        remote = (self.parallel.evaluate(X, gradients) if self.parallel is not None
-                  else None) or {}
+        remote = self._opaque_outputs(X, gradients, use_cache)
         for i, e in enumerate(self._costs):
             vals, J = self._eval_entry(e, X, gradients, check, remote.get((True, i)))
             cost += vals[:, 0]

@@ -113,6 +113,19 @@ def _check_interior(problem, X, formulation, options, names):
         "`feasibility_phase=True`, or use formulation='relaxed_log_barrier'")
 
 
+def _clearing_cache(problem, before_step):
+    """``before_step`` changes the objective: the adapter's trial cache must not outlive it."""
+    clear = getattr(problem, "clear_evaluation_cache", None)
+    if before_step is None or clear is None:
+        return before_step
+
+    def wrapped(step_index):
+        clear()
+        before_step(step_index)
+        clear()
+    return wrapped
+
+
 def sample(problem: BatchedProblem, initial_guess=None,
            options: Optional[SvgdOptions] = None, *, program_guess=None,
            inequality_names=None, decision_variables=None) -> SvgdResult:
@@ -144,8 +157,10 @@ def sample(problem: BatchedProblem, initial_guess=None,
         inner_max_steps=options.inner_max_steps, inner_tolerance=options.inner_tolerance,
         pooling=options.pooling, box=options.resolved_box,
         include_log_det=options.include_log_det, record_particles=options.record_particles,
-        preconditioner=options.preconditioner,
-        stop_when_saturated=options.method == "hybrid", before_step=options.before_step)
+        preconditioner=options.preconditioner, cost_hessian=options.cost_hessian,
+        stationarity_tolerance=options.stationarity_tolerance,
+        stop_when_saturated=options.method == "hybrid",
+        before_step=_clearing_cache(problem, options.before_step))
 
     bar = None
     progress = None

@@ -351,3 +351,77 @@ def test_adapter_ignores_visualization_callbacks():
     prog.AddQuadraticCost(x[0] ** 2 + x[1] ** 2)
     adapter = ProgramAdapter(prog)
     np.testing.assert_allclose(adapter.evaluate(np.ones((1, 2))).cost, [2.0])
+
+
+# ---- trial cache: a line-search trial's AutoDiff result serves the accepted point --------
+def counting_program():
+    """A Python-function cost (generic path) that counts its AutoDiff calls, and a linear
+    (vectorised) constraint that must be recomputed every time."""
+    calls = {"autodiff": 0, "double": 0, "scale": 1.0}
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+
+    def cost(z):
+        calls["autodiff" if z.dtype == object else "double"] += 1
+        return calls["scale"] * (z[0] ** 2 + 3.0 * z[1])
+
+    prog.AddCost(cost, vars=x)
+    prog.AddConstraint(x[0] + 2.0 * x[1] <= 1.0)
+    return prog, calls
+
+
+def test_trial_then_gradient_evaluation_at_the_same_particles_reuses_autodiff():
+    prog, calls = counting_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(2)
+    trial = adapter.evaluate(X, gradients=False)        # AutoDiff once per particle
+    assert calls == {"autodiff": N, "double": 0, "scale": 1.0}
+    full = adapter.evaluate(X.copy(), gradients=True)   # equal values, not the same array
+    assert calls["autodiff"] == N and adapter.num_cache_hits == 1
+    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(X, gradients=True)
+    for field in ("cost", "inequalities", "cost_gradient", "inequality_jacobian"):
+        np.testing.assert_array_equal(getattr(full, field), getattr(fresh, field))
+    np.testing.assert_array_equal(trial.cost, fresh.cost)
+
+
+def test_trial_cache_misses_on_other_particles_and_after_clearing():
+    prog, calls = counting_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(2)
+    adapter.evaluate(X, gradients=False)
+    moved = X.copy()
+    moved[3, 1] += 1e-12                                 # one coordinate, one ulp-ish away
+    adapter.evaluate(moved, gradients=True)
+    assert adapter.num_cache_hits == 0 and calls["autodiff"] == 2 * N
+    adapter.evaluate(X, gradients=False)
+    adapter.clear_evaluation_cache()
+    calls["scale"] = 2.0                                 # the evaluator's state changed
+    E = adapter.evaluate(X, gradients=True)
+    assert adapter.num_cache_hits == 0
+    np.testing.assert_allclose(E.cost, 2.0 * (X[:, 0] ** 2 + 3.0 * X[:, 1]), rtol=1e-15)
+
+
+def test_without_reuse_trials_evaluate_doubles():
+    prog, calls = counting_program()
+    ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(particles(2), gradients=False)
+    assert calls["double"] == N and calls["autodiff"] == 0
+
+
+def test_solver_clears_the_trial_cache_before_each_before_step():
+    # A before_step that changes the evaluator's state: a stale trial result would give
+    # the accepted point the old cost's gradient. The cached and uncached runs must agree.
+    from drake_svgd import SvgdOptions
+    from drake_svgd.solver import sample
+
+    results = []
+    for reuse in (True, False):
+        prog, calls = counting_program()
+
+        def before_step(i, calls=calls):
+            calls["scale"] = 1.0 + 0.1 * (i % 3)
+
+        options = SvgdOptions(num_particles=8, max_steps=6, seed=0, method="Q",
+                              before_step=before_step)
+        results.append(sample(ProgramAdapter(prog, reuse_trial_gradients=reuse), None,
+                              options).particles)
+    np.testing.assert_array_equal(results[0], results[1])
