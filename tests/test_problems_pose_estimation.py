@@ -7,10 +7,12 @@ from drake_svgd.problems.pose_estimation import (
     CAN_RADIUS,
     TABLE_HEIGHT,
     TABLE_RADIUS,
+    capture_cost_batch,
     euler_to_axis_angle,
     icp_cost_batch,
     make_pose_problem,
     render_scene_cloud,
+    restore_table_constraints,
     sample_model_cloud,
     tilt_angle,
     upright_residual_batch,
@@ -110,6 +112,19 @@ def test_model_cloud_lies_on_a_mismatched_cylinder(model):
     assert model[:, 2].min() >= 0.0 and 0.1 < top.mean() < 0.3   # top area fraction ~0.18
 
 
+def test_model_cloud_with_base_adds_a_disc_at_z0_and_keeps_the_default_draw():
+    rng = np.random.default_rng(1)
+    with_base = sample_model_cloud(4000, np.random.default_rng(1), base=True)
+    base = np.abs(with_base[:, 2]) < 1e-15
+    assert np.hypot(with_base[base, 0], with_base[base, 1]).max() <= 1.03 * CAN_RADIUS
+    # Area fraction of one disc: r / (2 h + 2 r) = 0.114 here; 4000 draws: sd 0.005.
+    r, h = 1.03 * CAN_RADIUS, 0.95 * CAN_HEIGHT
+    assert base.mean() == pytest.approx(r / (2 * h + 2 * r), abs=0.02)
+    # base=False draws the same numbers in the same order as before the option existed.
+    np.testing.assert_array_equal(sample_model_cloud(50, rng),
+                                  sample_model_cloud(50, np.random.default_rng(1), base=False))
+
+
 def _poses_near(md, rng, n, tilt_scale=0.05):
     return np.hstack([md.p_WO + rng.normal(scale=0.01, size=(n, 3)),
                       rng.normal(scale=tilt_scale, size=(n, 3))])
@@ -178,6 +193,132 @@ def test_cost_prefers_the_true_pose_and_resampling_changes_the_subset(scene, mod
     assert after.shape == before.shape and not np.array_equal(before, after)
     problem.resample(np.random.default_rng(5))
     np.testing.assert_array_equal(problem.model_subset, after)   # seeded: same draw
+
+
+def test_capture_cost_equals_brute_force_and_its_gradient_fd(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, subset_size=30, rng=np.random.default_rng(12))
+    obj = problem.capture_cloud
+    # The object's points: everything more than 1 cm above the table top, i.e. the can.
+    assert obj[:, 2].min() > TABLE_HEIGHT + 0.01 and 200 < obj.shape[0] < 5000
+    o, s = problem.model_subset, problem._subset.object_points
+    assert s.shape == (30, 3)
+    rng = np.random.default_rng(13)
+    Z = np.vstack([_poses_near(md, rng, 2), [[-0.3, 0.2, TABLE_HEIGHT + 0.1, 0.3, 1.0, 0.2]]])
+    problem.set_cost_stage("capture")
+    assert problem.cost_stage == "capture"
+    values, grad = problem.cost_batch(Z)
+    for k, z in enumerate(Z):
+        R = rotation_from_axis_angle(z[3:])
+        q = o @ R.T + z[:3]
+        forward = np.sqrt(((q[:, None] - obj[None]) ** 2).sum(-1)).min(axis=1).sum() / 31
+        whole = model @ R.T + z[:3]
+        backward = np.sqrt(((s[:, None] - whole[None]) ** 2).sum(-1)).min(axis=1).sum() / 31
+        assert values[k] == pytest.approx(forward + backward, rel=1e-12)
+    # Finite differences: correspondences do not change within a 1e-7 step here.
+    eps = 1e-7
+    for k in range(3):
+        fd = np.array([(problem.cost_batch(Z[k] + eps * e)[0][0]
+                        - problem.cost_batch(Z[k] - eps * e)[0][0]) / (2 * eps)
+                       for e in np.eye(6)])
+        np.testing.assert_allclose(grad[k], fd, rtol=1e-5, atol=1e-7)
+    problem.set_cost_stage("paper")
+    np.testing.assert_array_equal(problem.cost_batch(Z)[0],
+                                  icp_cost_batch(Z, problem.kdtree, S, o, problem.d_max,
+                                                 "zero")[0])
+
+
+def test_capture_cost_pulls_across_the_table_where_the_paper_cost_does_not(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, subset_size=200, rng=np.random.default_rng(14),
+                                outlier_cost="d_max")
+    # Upright on the table, 25 cm from the can (on the far side of the table from it).
+    far = np.concatenate([md.p_WO + [-0.25, -0.05, 0.0], [0.0, 0.0, 0.3]])
+    _, g_paper = problem.cost_batch(far)
+    problem.set_cost_stage("capture")
+    _, g_capture = problem.cost_batch(far)
+    towards = (md.p_WO - far[:3])[:2]
+    # The paper's cost sees only the flat table there: it pulls down, hardly sideways (the
+    # voxel grid's offsets: measured |g_xy| / |g_z| = 0.012); the capture cost pulls
+    # sideways ~480x harder (we require 50x).
+    assert np.linalg.norm(g_paper[0, :2]) < 0.05 * abs(g_paper[0, 2])
+    assert np.linalg.norm(g_capture[0, :2]) > 50 * np.linalg.norm(g_paper[0, :2])
+    # The capture cost's descent direction points at the can (cosine > 0.9).
+    descent = -g_capture[0, :2]
+    assert descent @ towards / np.linalg.norm(descent) / np.linalg.norm(towards) > 0.9
+    # It ranks the true pose below a can stacked on the real one or hovering above it
+    # (the object's lower points are far from those models).
+    x = _true_x(md)
+    v, _ = problem.cost_batch(np.vstack([x, x + [0, 0, CAN_HEIGHT, 0, 0, 0],
+                                         x + [0, 0, 0.04, 0, 0, 0]]))
+    assert v[0] < 0.5 * v[1] and v[0] < v[2]
+    with pytest.raises(ValueError, match="cost stage must be 'paper' or 'capture'"):
+        problem.set_cost_stage("coarse")
+
+
+def test_nearest_neighbours_are_injectable(scene, model):
+    from scipy.spatial import cKDTree
+
+    S, md = scene
+    built = []
+
+    class Counting(cKDTree):
+        def __init__(self, data):
+            super().__init__(data)
+            self.queries = 0
+            built.append(self)
+
+        def query(self, x, *args, **kwargs):
+            self.queries += np.asarray(x).size // 3
+            return super().query(x, *args, **kwargs)
+
+    problem = make_pose_problem(S, model, subset_size=20, rng=np.random.default_rng(15),
+                                nearest_neighbours=Counting)
+    # One tree per cloud: the scene, the object's points, the model.
+    assert [t.n for t in built] == [S.shape[0], problem.capture_cloud.shape[0],
+                                    model.shape[0]]
+    assert problem.trees["paper"] is built[0] and problem.kdtree is built[0]
+    problem.cost_batch(np.tile(_true_x(md), (4, 1)))
+    assert [t.queries for t in built] == [80, 0, 0]
+    problem.set_cost_stage("capture")
+    problem.cost_batch(np.tile(_true_x(md), (4, 1)))
+    assert [t.queries for t in built] == [80, 80, 80]
+
+
+def test_restoration_projects_exactly_and_keeps_yaw_and_feasible_particles(scene, model):
+    S, md = scene
+    problem = make_pose_problem(S, model, rng=np.random.default_rng(16))
+    prog, b = problem.prog, problem.bindings
+    rng = np.random.default_rng(17)
+    n = 40
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    X = np.column_stack([rng.uniform(-0.3, 0.3, (n, 2)), TABLE_HEIGHT + rng.uniform(0, 0.02, n),
+                         np.zeros((n, 2)), yaw])
+    upright = X.copy()
+    # Small tilts (as a penalty leaves), one particle off the table, one below it, one at
+    # the rotation box's corner (where Gauss-Newton's frozen-bound steps get stuck).
+    X[:30] = np.column_stack([X[:30, :3], euler_to_axis_angle(
+        rng.normal(scale=1e-5, size=30), rng.normal(scale=1e-5, size=30), yaw[:30])])
+    X[30, :2] = [0.5, 0.1]
+    X[31, 2] = TABLE_HEIGHT - 0.01
+    X[32, 3:] = [np.pi, -np.pi, np.pi]
+    Y, report = restore_table_constraints(problem, X)
+    assert np.all(Y[:, 3:5] == 0.0) and tilt_angle(Y).max() == 0.0
+    for y in Y:
+        assert np.abs(prog.EvalBinding(b["upright"], y)).max() <= 1e-15
+        assert prog.EvalBinding(b["on_table"], y)[0] <= TABLE_RADIUS**2 * (1 + 1e-15)
+        assert y[2] >= TABLE_HEIGHT and np.abs(y[3:]).max() <= np.pi
+    # The nearest rotation about z of a slightly tilted pose keeps its yaw to ~tilt^2.
+    np.testing.assert_allclose(np.angle(np.exp(1j * (Y[:30, 5] - yaw[:30]))), 0.0, atol=1e-9)
+    np.testing.assert_allclose(Y[33:], upright[33:], atol=1e-15)     # already feasible
+    np.testing.assert_allclose(Y[30, :2], TABLE_RADIUS * np.array([0.5, 0.1])
+                               / np.hypot(0.5, 0.1), rtol=1e-15)
+    assert Y[31, 2] == TABLE_HEIGHT
+    # The corner (pi, -pi, pi) is a rotation by 5.44 rad whose axis is 0.68 rad off vertical.
+    assert report.max_tilt_before == pytest.approx(tilt_angle(X[32])[0])
+    assert report.max_tilt_before > 0.6
+    assert report.max_tilt_after == 0.0
+    assert report.max_violation <= 1e-15 and report.num_moved >= 33
 
 
 def _autodiff_upright(r):
@@ -326,3 +467,10 @@ def test_bad_input_raises(scene, model):
         sample_model_cloud(0, rng)
     with pytest.raises(ValueError, match="`outlier_cost`"):
         icp_cost_batch(np.zeros((1, 6)), problem.kdtree, S, model[:3], 0.05, "none")
+    with pytest.raises(ValueError, match="no scene point lies more than capture_margin"):
+        make_pose_problem(S, model, rng=rng, capture_margin=1.0)
+    with pytest.raises(ValueError, match="`capture_margin` must be >= 0"):
+        make_pose_problem(S, model, rng=rng, capture_margin=-0.1)
+    with pytest.raises(ValueError, match=r"`Z` must have shape \(n, 6\)"):
+        capture_cost_batch(np.zeros((1, 5)), problem.kdtree, S, model[:3], problem.kdtree,
+                           model, S[:3])

@@ -40,18 +40,26 @@ Choices the paper leaves open, and why:
   distribution is millimetres wide in position but spans all yaws; with the kernel's default
   weight (100) the median bandwidth is set by the yaw spread alone, the position kernel is
   ~7 cm wide and the position repulsion too weak to keep a spread.
-* Initial positions: uniform within +-10 cm of the true x, y and 10 cm above the table
-  (:func:`default_position_box`, the cost's capture range); initial rotations as the paper.
 * The penalty schedule: x4 every 15 steps up to 1e8 (:func:`make_options`).
 
+* Initial positions uniform over the table's extent (the square around its disc, up to
+  25 cm above the top), as the issue asks; reaching the object from there needs the
+  **capture stage**: for the first ``capture_steps`` steps the cost is the untruncated mean
+  distance to the scene points above the table (``PoseProblem.set_cost_stage``), then the
+  paper's cost. Without it most particles sit on empty table, where the paper's cost is flat
+  (``constrained_qp_no_capture`` measures this).
+* A final restoration (:func:`~drake_svgd.problems.pose_estimation.restore_table_constraints`,
+  the core's Gauss-Newton restoration) moves every constrained particle exactly onto the
+  constraint set; the table reports the tilt before it (what SVGD itself reached) and after.
+
 Wall time per gradient step is split into the nearest-neighbour queries (a timing subclass
-of the cKDTree the cost uses), the kernel (a timing wrapper) and the rest.
+of cKDTree handed to ``make_pose_problem(nearest_neighbours=...)``), the kernel (a timing
+wrapper) and the rest.
 """
 from __future__ import annotations
 
 import json
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -64,8 +72,10 @@ from ..stein.se3_kernel import SE3Kernel, rotation_from_axis_angle
 from ..stein.step_size import Adam
 from .figures import save_figure
 
-__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam", "make_step_rule",
-           "default_position_box", "make_options", "TimedKernel",
+__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam", "BlockAdam",
+           "make_step_rule",
+           "table_position_box", "near_position_box", "make_options",
+           "restoration_violations", "EXTRA_CASES", "TimedKernel",
            "TimedKDTree", "PoseRow", "PoseReport", "run_pose_estimation", "count_modes",
            "kde_mode", "yaw_uniformity", "format_table", "plot_pose_estimation",
            "add_arguments", "run_cli"]
@@ -80,6 +90,8 @@ class PoseCase:
     formulation: str
     initial: str          # "broad" or "stein_icp" (PoseProblem.initial_particles kinds)
     description: str
+    capture: bool = True  # capture cost first (see run_pose_estimation)
+    positions: str = "table"   # "table" (the table's extent) or "near" (+-10 cm of the truth)
 
 
 DEFAULT_CASES: Tuple[PoseCase, ...] = (
@@ -92,7 +104,19 @@ DEFAULT_CASES: Tuple[PoseCase, ...] = (
     PoseCase("unconstrained_broad", False, "quadratic_penalty", "broad",
              "no constraints, broad start"),
 )
-CASES_BY_NAME = {c.name: c for c in DEFAULT_CASES}
+#: Ablations (not run by default): the paper's cost alone from the table-wide start, and
+#: from positions within +-10 cm of the truth (session 1's start).
+EXTRA_CASES: Tuple[PoseCase, ...] = (
+    PoseCase("constrained_qp_no_capture", True, "quadratic_penalty", "broad",
+             "Q + quadratic penalty, broad start, the paper's cost from step 1", capture=False),
+    PoseCase("constrained_qp_near", True, "quadratic_penalty", "broad",
+             "Q + quadratic penalty, positions +-10 cm of the truth, paper's cost only",
+             capture=False, positions="near"),
+    PoseCase("unconstrained_icp_near", False, "quadratic_penalty", "stein_icp",
+             "no constraints, Stein ICP's start, positions +-10 cm, paper's cost only",
+             capture=False, positions="near"),
+)
+CASES_BY_NAME = {c.name: c for c in DEFAULT_CASES + EXTRA_CASES}
 
 #: The paper's description of its results (Sec. V-C), beside which we print ours.
 PAPER_CLAIMS = {
@@ -112,6 +136,52 @@ def AnnealedAdam(**parameters) -> Adam:
     smaller eps (1e-12) so the first step is exactly rate * sign even for tiny directions."""
     parameters.setdefault("eps", 1e-12)
     return Adam(**parameters)
+
+
+class BlockAdam(Adam):
+    """The core's Adam with one second moment per particle *and block* of coordinates.
+
+    ``blocks = (3, 3)``: position and rotation each get their own normalisation. With one
+    norm per particle (``normalisation="particle"``) the upright penalty's pull on the
+    rotation, which grows with the penalty (x4 every 15 steps), takes the whole step: the
+    positions froze after ~140 steps (measured at 60 particles from the table-wide start,
+    median x-y error stuck at 17 mm, z at 23 mm). Within a block the ratios between
+    coordinates survive, which keeps what per-particle normalisation was chosen for (per
+    coordinate, small systematic yaw components were blown up to full steps).
+    A core change would be ``Adam(normalisation="block", blocks=...)``.
+    """
+
+    def __init__(self, blocks: Sequence[int] = (3, 3), **parameters):
+        parameters["normalisation"] = "particle"
+        super().__init__(**parameters)
+        self.blocks = tuple(int(b) for b in blocks)
+        if not self.blocks or min(self.blocks) < 1:
+            raise ValueError(f"`blocks` must be positive sizes; received {blocks!r}")
+        self._columns = np.repeat(np.arange(len(self.blocks)), self.blocks)
+
+    def init(self, X: np.ndarray):
+        if sum(self.blocks) != X.shape[1]:
+            raise ValueError(f"`blocks` {self.blocks} cover {sum(self.blocks)} coordinates; "
+                             f"the particles have {X.shape[1]}")
+        state = super().init(X)
+        return state._replace(v=np.zeros((X.shape[0], len(self.blocks))))
+
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
+             max_displacement=None):
+        from ..stein.step_size import AdamState, StepInfo
+        t = state.t + 1
+        if self.scale is not None:
+            phi = phi * self.scale
+        m = self.beta1 * state.m + (1 - self.beta1) * phi
+        square = np.stack([np.mean(phi[:, self._columns == b] ** 2, axis=1)
+                           for b in range(len(self.blocks))], axis=1)
+        v = self.beta2 * state.v + (1 - self.beta2) * square
+        m_hat = m / (1 - self.beta1 ** t)
+        v_hat = (v / (1 - self.beta2 ** t))[:, self._columns]
+        rate = self.rate(t)
+        move = rate * m_hat / (np.sqrt(v_hat) + self.eps)
+        return (project(X + move), None, AdamState(rate, m, v, t),
+                StepInfo(rate, 0, True, float("nan")))
 
 
 # --------------------------------------------------------------------------- timing
@@ -139,31 +209,20 @@ class TimedKDTree(cKDTree):
         self.seconds = 0.0
         self.calls = 0
         self.points = 0
+        self.paused = False
 
     def query(self, x, *args, **kwargs):
         start = time.perf_counter()
         out = super().query(x, *args, **kwargs)
-        self.seconds += time.perf_counter() - start
-        self.calls += 1
-        self.points += int(np.asarray(x).size // 3)
+        if not self.paused:
+            self.seconds += time.perf_counter() - start
+            self.calls += 1
+            self.points += int(np.asarray(x).size // 3)
         return out
 
-
-@contextmanager
-def _timed_kdtree():
-    """Make ``make_pose_problem`` build its tree as a :class:`TimedKDTree`.
-
-    The problem builder creates its cKDTree internally (``cKDTree(S)``); swapping the name
-    for the duration of the build is the one way to time the queries inside the cost
-    without changing the builder. The tree is the builder's and behaves identically.
-    """
-    from ..problems import pose_estimation as module
-    original = module.cKDTree
-    module.cKDTree = TimedKDTree
-    try:
-        yield
-    finally:
-        module.cKDTree = original
+    def pause(self) -> None:
+        """Stop counting (later queries still work)."""
+        self.paused = True
 
 
 # --------------------------------------------------------------------------- statistics
@@ -249,6 +308,13 @@ class PoseRow:
     max_tilt_angle: float           # max angle of the can's axis from vertical (rad)
     tilt_exact_fraction: float      # share of particles with tilt angle <= 1e-6
     below_table_fraction: float     # share with the base below the table top by > 1e-6
+    off_table_fraction: float       # share with x^2 + y^2 > r^2 (by more than 1e-6 m^2)
+    svgd_max_tilt_angle: float      # before the final restoration (= max_tilt_angle if none)
+    svgd_tilt_exact_fraction: float
+    svgd_feasible_fraction: float
+    restoration_moved: int          # particles the restoration moved (0 without constraints)
+    restoration_max_rotation: float
+    restoration_max_position: float
     mode_position_error: List[float]
     mode_position_error_norm: float
     mean_position_error: List[float]
@@ -267,6 +333,8 @@ class PoseRow:
     kernel_seconds_per_step: float
     rest_seconds_per_step: float
     nn_points_per_step: float
+    capture_steps: int = 0
+    positions: str = "table"        # initial positions: the table's extent or near the truth
 
 
 @dataclass
@@ -282,14 +350,20 @@ class PoseReport:
     render_seconds: float
     p_WO_true: List[float]
     rows: List[PoseRow]
+    capture_steps: int = 0
+    model_radius: float = 0.0
+    model_height: float = 0.0
+    model_base: bool = False
     particles: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    svgd_particles: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
     initial_particles: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
     scene_cloud: Optional[np.ndarray] = field(repr=False, default=None)
     figures: Dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         out = {k: v for k, v in asdict(self).items()
-               if k not in ("particles", "initial_particles", "scene_cloud", "rows")}
+               if k not in ("particles", "svgd_particles", "initial_particles", "scene_cloud",
+                            "rows")}
         out["rows"] = [asdict(r) for r in self.rows]
         out["particles"] = {k: v.tolist() for k, v in self.particles.items()}
         out["paper_claims"] = PAPER_CLAIMS
@@ -308,30 +382,41 @@ def _z_peaks(z: np.ndarray, grid: int = 512) -> List[float]:
     return [float(xs[i]) for i in idx]
 
 
-def _row(case: PoseCase, problem, result, wall, kernel: TimedKernel, tree: TimedKDTree,
-         tree_before: Tuple[float, int]) -> PoseRow:
-    P = result.particles
+def _row(case: PoseCase, problem, result, P: np.ndarray, restoration, wall: float,
+         kernel: TimedKernel, trees: Sequence["TimedKDTree"], capture_steps: int) -> PoseRow:
+    """Score the final particles ``P`` (after the restoration, if any) of one case."""
     p_true = problem.X_WO_true[:3, 3]
     errors = problem.pose_errors(P)
     tilt = problem.tilt(P)
+    svgd_tilt = problem.tilt(result.particles)
     mode = kde_mode(P[:, :3])
     mean = P[:, :3].mean(axis=0)
     yaw_r, yaw_sector = yaw_uniformity(problem.yaw(P))
     steps = max(result.num_gradient_steps, 1)
-    nn = tree.seconds - tree_before[0]
-    points = tree.points - tree_before[1]
+    nn = sum(t.seconds for t in trees)
+    points = sum(t.points for t in trees)
     rest = wall - nn - kernel.seconds
+    r2 = problem.table_radius ** 2
     return PoseRow(
         case=case.name, description=case.description, constrained=case.constrained,
         formulation=case.formulation if case.constrained else "-", initial=case.initial,
         num_particles=P.shape[0], gradient_steps=result.num_gradient_steps,
         outer_iterations=result.num_outer_iterations, status=result.status.value,
-        feasible_fraction=float(result.feasible.mean()),
-        max_violation=float(result.violations.max(initial=0.0)),
+        feasible_fraction=(float(np.mean(restoration_violations(problem, P) <= TILT_TOLERANCE))
+                           if case.constrained else 1.0),
+        max_violation=(float(restoration_violations(problem, P).max())
+                       if case.constrained else 0.0),
         max_tilt_component=float(np.abs(P[:, 3:5]).max()),
         max_tilt_angle=float(tilt.max()),
         tilt_exact_fraction=float(np.mean(tilt <= TILT_TOLERANCE)),
         below_table_fraction=float(np.mean(P[:, 2] < problem.table_height - 1e-6)),
+        off_table_fraction=float(np.mean(P[:, 0] ** 2 + P[:, 1] ** 2 > r2 + 1e-6)),
+        svgd_max_tilt_angle=float(svgd_tilt.max()),
+        svgd_tilt_exact_fraction=float(np.mean(svgd_tilt <= TILT_TOLERANCE)),
+        svgd_feasible_fraction=float(result.feasible.mean()),
+        restoration_moved=0 if restoration is None else restoration.num_moved,
+        restoration_max_rotation=0.0 if restoration is None else restoration.max_rotation_change,
+        restoration_max_position=0.0 if restoration is None else restoration.max_position_change,
         mode_position_error=(mode - p_true).tolist(),
         mode_position_error_norm=float(np.linalg.norm(mode - p_true)),
         mean_position_error=(mean - p_true).tolist(),
@@ -343,7 +428,23 @@ def _row(case: PoseCase, problem, result, wall, kernel: TimedKernel, tree: Timed
         yaw_resultant=yaw_r, yaw_max_sector_ratio=yaw_sector, wall_time=wall,
         seconds_per_step=wall / steps, nn_seconds_per_step=nn / steps,
         kernel_seconds_per_step=kernel.seconds / steps, rest_seconds_per_step=rest / steps,
-        nn_points_per_step=points / steps)
+        nn_points_per_step=points / steps,
+        capture_steps=int(capture_steps) if case.capture else 0, positions=case.positions)
+
+
+def restoration_violations(problem, X: np.ndarray) -> np.ndarray:
+    """Per-particle violation of the constrained program, by Drake's own evaluation
+    (``prog.EvalBinding`` per particle and constraint, independent of the batched adapter)."""
+    prog = problem.prog
+    out = np.zeros(X.shape[0])
+    for binding in prog.GetAllConstraints():
+        lb = binding.evaluator().lower_bound()
+        ub = binding.evaluator().upper_bound()
+        for i, x in enumerate(X):
+            value = np.atleast_1d(prog.EvalBinding(binding, x))
+            excess = np.maximum(np.maximum(lb - value, value - ub), 0.0)
+            out[i] = max(out[i], float(excess.max(initial=0.0)))
+    return out
 
 
 #: Adam's preconditioner (positions in m, rotations in rad): the Stein direction's position
@@ -353,7 +454,7 @@ ADAM_SCALE = (0.5, 0.5, 0.5, 3.0, 3.0, 3.0)
 
 
 def make_step_rule(max_steps: int, step_size: float = 1e-2,
-                   final_step_size: float = 1e-7) -> AnnealedAdam:
+                   final_step_size: float = 1e-7) -> "BlockAdam":
     """The experiment's step rule: rate held for 40 % of the budget, annealed to 90 %.
 
     Per-particle normalisation (one second moment per particle, not per coordinate): with
@@ -363,21 +464,26 @@ def make_step_rule(max_steps: int, step_size: float = 1e-2,
     start to 0.57 (concentrated), against 0.13 (uniform) with one norm per particle.
     """
     anneal_start = int(0.4 * max_steps)
-    return AnnealedAdam(step_size=step_size, final_step_size=final_step_size,
-                        anneal_start=anneal_start,
-                        anneal_steps=max(1, int(0.9 * max_steps) - anneal_start),
-                        scale=ADAM_SCALE, normalisation="particle")
+    return BlockAdam(blocks=(3, 3), step_size=step_size, final_step_size=final_step_size,
+                     anneal_start=anneal_start,
+                     anneal_steps=max(1, int(0.9 * max_steps) - anneal_start),
+                     scale=ADAM_SCALE, eps=1e-12)
 
 
-def default_position_box(p_WO: Sequence[float], table_height: float,
-                         half_width: float = 0.1) -> Tuple[np.ndarray, np.ndarray]:
-    """Initial positions: +-``half_width`` around the true x, y; z from the table top up.
+def table_position_box(table_radius: float, table_height: float,
+                       height: float = 0.25) -> Tuple[np.ndarray, np.ndarray]:
+    """The broad start: the square around the table's disc, from its top up to ``height``."""
+    return (np.array([-table_radius, -table_radius, table_height]),
+            np.array([table_radius, table_radius, table_height + height]))
 
-    The ICP cost sees a scene point only within ``d_max`` (5 cm) of a model point, so a can
-    placed more than ~d_max + its radius from the real one feels only the table top, which
-    pulls down but not sideways. The box is the capture range of the cost, like the initial
-    guess an ICP is given; the table-wide box of ``make_pose_problem`` leaves most particles
-    on empty table (measured: 55 % within 2 cm after 400 steps at 100 particles).
+
+def near_position_box(p_WO: Sequence[float], table_height: float,
+                      half_width: float = 0.1) -> Tuple[np.ndarray, np.ndarray]:
+    """The narrow start (ablation): +-``half_width`` around the true x, y; z from the top up.
+
+    About the paper cost's capture range: it sees a scene point only within ``d_max`` of a
+    model point, so a can more than ~d_max + its radius from the real one feels only the
+    flat table top, which pulls down but not sideways.
     """
     p = np.asarray(p_WO, float)
     return (np.array([p[0] - half_width, p[1] - half_width, table_height]),
@@ -395,7 +501,8 @@ MAX_PENALTY = {"quadratic_penalty": 1e8, "augmented_lagrangian": 1e8}
 def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, max_steps: int,
                  alpha: float = 1000.0, translation_weight: float = 1e4,
                  inner_max_steps: int = 15, step_rule=None, kernel=None, seed: int = 0,
-                 max_penalty: Optional[float] = None, verbose: bool = False) -> SvgdOptions:
+                 max_penalty: Optional[float] = None, capture_steps: int = 0,
+                 verbose: bool = False) -> SvgdOptions:
     """SvgdOptions of the experiment: Q method, SE(3) kernel, a fresh subset every step.
 
     ``inner_max_steps = 15``: the stochastic inner loop rarely meets the displacement test,
@@ -415,76 +522,115 @@ def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, 
         step_rule=step_rule if step_rule is not None else make_step_rule(max_steps),
         max_steps=int(max_steps), max_outer_iterations=10_000,
         inner_max_steps=int(inner_max_steps),
-        before_step=lambda _step: problem.resample_subset(subset_rng), verbose=verbose)
+        before_step=_before_step(problem, subset_rng, capture_steps), verbose=verbose)
+
+
+def _before_step(problem, subset_rng: np.random.Generator, capture_steps: int):
+    """Before gradient step ``k`` (0-based): the capture cost while ``k < capture_steps``,
+    then the paper's; a fresh model subset every step."""
+    def hook(step: int) -> None:
+        problem.set_cost_stage("capture" if step < capture_steps else "paper")
+        problem.resample_subset(subset_rng)
+    return hook
 
 
 def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: float = 1000.0,
                         subset_size: int = 100, seed: int = 0, d_max: float = 0.05,
                         translation_weight: float = 1e4, step_size: float = 1e-2,
                         final_step_size: float = 1e-7, inner_max_steps: int = 15,
-                        position_half_width: float = 0.1,
+                        capture_steps: Optional[int] = None, restore: bool = True,
                         cases: Sequence[PoseCase] = DEFAULT_CASES,
-                        model_points: int = 2000,
+                        model_points: int = 2000, model_radius_ratio: float = 1.03,
+                        model_height_ratio: float = 0.95, model_base: bool = False,
                         out_dir: Optional[str] = "results/pose_estimation",
                         make_figure: bool = True, verbose: bool = False,
                         log=print) -> PoseReport:
     """Render the scene once, then run every case from the same seeds and score it.
 
     The rate of :class:`AnnealedAdam` falls from ``step_size`` to ``final_step_size``
-    between 40 % and 90 % of ``max_steps`` (:func:`make_step_rule`). Initial positions are
-    uniform in :func:`default_position_box`. Every case draws its initial particles and its model subsets from generators seeded by
-    ``seed``, so the constrained and unconstrained runs see the same subsets.
+    between 40 % and 90 % of ``max_steps`` (:func:`make_step_rule`). Cases with
+    ``capture=True`` use the capture cost for the first ``capture_steps`` steps (default
+    ``max_steps // 5``), then the paper's. With ``restore`` every constrained case ends with
+    :func:`~drake_svgd.problems.pose_estimation.restore_table_constraints`. The model is a
+    cylinder ``model_radius_ratio`` x ``model_height_ratio`` the rendered can's size (with its
+    base disc if ``model_base``). Every case draws its initial particles and its model
+    subsets from generators seeded by ``seed``, so all cases see the same subsets.
     """
-    from ..problems.pose_estimation import (make_pose_problem, render_scene_cloud,
-                                            sample_model_cloud)
+    from ..problems.pose_estimation import (CAN_HEIGHT, CAN_RADIUS, TABLE_HEIGHT,
+                                            TABLE_RADIUS, make_pose_problem,
+                                            render_scene_cloud, sample_model_cloud)
     from ..solver import SvgdSolver
 
     if not isinstance(num_particles, (int, np.integer)) or num_particles < 2:
         raise ValueError(f"`num_particles` must be an int >= 2; received {num_particles!r}")
     if not isinstance(max_steps, (int, np.integer)) or max_steps < 2:
         raise ValueError(f"`max_steps` must be an int >= 2; received {max_steps!r}")
+    if capture_steps is None:
+        capture_steps = max_steps // 5
+    if not (isinstance(capture_steps, (int, np.integer)) and 0 <= capture_steps < max_steps):
+        raise ValueError(f"`capture_steps` must be an int in [0, max_steps); received "
+                         f"{capture_steps!r}")
     if not cases:
         raise ValueError("`cases` must name at least one case")
     start_all = time.perf_counter()
     scene, metadata = render_scene_cloud(seed)
-    model = sample_model_cloud(model_points, np.random.default_rng(seed + 1))
-    from ..problems.pose_estimation import TABLE_HEIGHT
-    position_box = default_position_box(metadata.p_WO, TABLE_HEIGHT, position_half_width)
+    radius, height = model_radius_ratio * CAN_RADIUS, model_height_ratio * CAN_HEIGHT
+    model = sample_model_cloud(model_points, np.random.default_rng(seed + 1), radius=radius,
+                               height=height, base=model_base)
+    boxes = {"table": table_position_box(TABLE_RADIUS, TABLE_HEIGHT),
+             "near": near_position_box(metadata.p_WO, TABLE_HEIGHT)}
     rows: List[PoseRow] = []
     report = PoseReport(num_particles=int(num_particles), alpha=float(alpha),
                         subset_size=int(subset_size), max_steps=int(max_steps),
                         d_max=float(d_max), translation_weight=float(translation_weight),
                         seed=int(seed), scene_points=int(scene.shape[0]),
                         render_seconds=time.perf_counter() - start_all,
-                        p_WO_true=metadata.p_WO.tolist(), rows=rows, scene_cloud=scene)
+                        p_WO_true=metadata.p_WO.tolist(), rows=rows,
+                        capture_steps=int(capture_steps), model_radius=float(radius),
+                        model_height=float(height), model_base=bool(model_base),
+                        scene_cloud=scene)
     for case in cases:
         subset_rng = np.random.default_rng(seed + 2)
-        with _timed_kdtree():
-            problem = make_pose_problem(scene, model, subset_size=subset_size, d_max=d_max,
-                                        rng=subset_rng, constrained=case.constrained,
-                                        outlier_cost="d_max", X_WO_true=metadata.X_WO,
-                                        position_box=position_box)
-        tree = problem.kdtree
+        trees: List[TimedKDTree] = []
+
+        def timed_tree(points, trees=trees):
+            trees.append(TimedKDTree(points))
+            return trees[-1]
+
+        problem = make_pose_problem(scene, model, subset_size=subset_size, d_max=d_max,
+                                    rng=subset_rng, constrained=case.constrained,
+                                    outlier_cost="d_max", X_WO_true=metadata.X_WO,
+                                    position_box=boxes[case.positions],
+                                    nearest_neighbours=timed_tree)
         X0 = problem.initial_particles(int(num_particles), np.random.default_rng(seed + 3),
                                        kind=case.initial)
         kernel = TimedKernel(SE3Kernel(translation_weight=translation_weight))
         options = make_options(problem, subset_rng, formulation=case.formulation,
                                max_steps=max_steps, alpha=alpha, inner_max_steps=inner_max_steps,
                                step_rule=make_step_rule(max_steps, step_size, final_step_size),
-                               kernel=kernel, seed=seed, verbose=verbose)
-        before = (tree.seconds, tree.points)
+                               kernel=kernel, seed=seed,
+                               capture_steps=capture_steps if case.capture else 0,
+                               verbose=verbose)
         start = time.perf_counter()
         result = SvgdSolver().Solve(problem.prog, X0, options)
         wall = time.perf_counter() - start
-        row = _row(case, problem, result, wall, kernel, tree, before)
+        for tree in trees:        # the restoration's queries are not part of the SVGD steps
+            tree.pause()
+        problem.set_cost_stage("paper")
+        P, restoration = result.particles, None
+        if restore and case.constrained:
+            P, restoration = problem.restore(result.particles)
+        row = _row(case, problem, result, P, restoration, wall, kernel, trees, capture_steps)
         rows.append(row)
-        report.particles[case.name] = result.particles
+        report.particles[case.name] = P
+        report.svgd_particles[case.name] = result.particles
         report.initial_particles[case.name] = X0
         if log is not None:
-            log(f"  {case.name:20s} mode err {1e3 * row.mode_position_error_norm:6.1f} mm, "
+            log(f"  {case.name:26s} mode err {1e3 * row.mode_position_error_norm:6.1f} mm, "
                 f"mean err {1e3 * row.mean_position_error_norm:6.1f} mm, max tilt "
-                f"{row.max_tilt_angle:.1e}, feasible {row.feasible_fraction:.2f}, "
-                f"{row.gradient_steps} steps, {wall:.0f} s")
+                f"{row.max_tilt_angle:.1e} (SVGD {row.svgd_max_tilt_angle:.1e}), "
+                f"< 2 cm {row.within_2cm_fraction:.2f}, {row.gradient_steps} steps, "
+                f"{wall:.0f} s")
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -493,6 +639,9 @@ def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: f
                 report.figures[case.name] = str(plot_pose_estimation(
                     report, case.name, out / f"pose_estimation_{case.name}.png"))
             report.figures["scene"] = str(plot_scene(report, out / "scene_cloud.png"))
+            if len(cases) > 1:
+                report.figures["comparison"] = str(plot_comparison(
+                    report, out / "pose_estimation_comparison.png"))
         (out / "pose_estimation.json").write_text(json.dumps(report.to_json(), indent=2))
         (out / "pose_estimation.md").write_text(format_table(report))
     return report
@@ -501,17 +650,23 @@ def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: f
 # --------------------------------------------------------------------------- table
 def format_table(report: PoseReport) -> str:
     """Markdown: per case the pose errors, the constraint numbers, the marginals, the time."""
+    base = " with its base disc" if report.model_base else ""
     lines = [
         f"Constrained Stein ICP (paper Sec. V-C): {report.num_particles} particles, "
         f"alpha = {report.alpha:g}, {report.subset_size} model points per step (a fresh "
         f"subset every step), d_max = {report.d_max:g} m (outliers cost d_max), SE(3) kernel "
-        f"translation weight {report.translation_weight:g}, <= {report.max_steps} steps, "
-        f"Q method, annealed Adam. Scene: {report.scene_points} points rendered by Drake; "
-        f"true p_WO = ({', '.join(f'{v:.3f}' for v in report.p_WO_true)}).",
+        f"translation weight {report.translation_weight:g}, {report.max_steps} steps "
+        f"(capture cost for the first {report.capture_steps} where 'capture' says so), "
+        f"Q method, annealed Adam; constrained cases end with the Gauss-Newton restoration. "
+        f"Scene: {report.scene_points} points rendered by Drake; true p_WO = "
+        f"({', '.join(f'{v:.3f}' for v in report.p_WO_true)}); model cylinder r = "
+        f"{1e3 * report.model_radius:.1f} mm, h = {1e3 * report.model_height:.1f} mm{base} "
+        "(rendered can: 33.0, 122.0 mm).",
         "",
-        "| case | start | mode err [mm] (x, y, z) | mean err [mm] (x, y, z) | median err [mm] "
-        "| < 2 cm | max tilt [rad] | tilt <= 1e-6 | below table | feasible | modes x/y/z "
-        "| z peaks - z_true [mm] | yaw R | steps | s/step (NN, kernel, rest) | status |",
+        "| case | start | capture | mode err [mm] (x, y, z) | mean err [mm] (x, y, z) "
+        "| median err [mm] | < 2 cm | max tilt SVGD / final [rad] | tilt <= 1e-6 SVGD / final "
+        "| below table | off table | feasible | modes x/y/z | z peaks - z_true [mm] | yaw R "
+        "| s/step (NN, kernel, rest) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report.rows:
@@ -519,22 +674,32 @@ def format_table(report: PoseReport) -> str:
         mean = ", ".join(f"{1e3 * v:.1f}" for v in r.mean_position_error)
         peaks = ", ".join(f"{1e3 * v:.1f}" for v in r.z_mode_values)
         name = r.case if not r.constrained else f"{r.case} ({r.formulation})"
+        start = f"{r.initial}, {r.positions}"
         lines.append(
-            f"| {name} | {r.initial} | {1e3 * r.mode_position_error_norm:.1f} ({mode}) | "
-            f"{1e3 * r.mean_position_error_norm:.1f} ({mean}) | "
+            f"| {name} | {start} | {r.capture_steps} | {1e3 * r.mode_position_error_norm:.1f} "
+            f"({mode}) | {1e3 * r.mean_position_error_norm:.1f} ({mean}) | "
             f"{1e3 * r.median_position_error:.1f} | {r.within_2cm_fraction:.2f} | "
-            f"{r.max_tilt_angle:.1e} | {r.tilt_exact_fraction:.2f} | "
-            f"{r.below_table_fraction:.2f} | {r.feasible_fraction:.2f} | "
+            f"{r.svgd_max_tilt_angle:.1e} / {r.max_tilt_angle:.1e} | "
+            f"{r.svgd_tilt_exact_fraction:.2f} / {r.tilt_exact_fraction:.2f} | "
+            f"{r.below_table_fraction:.2f} | {r.off_table_fraction:.2f} | "
+            f"{r.feasible_fraction:.2f} | "
             f"{r.modes_x}/{r.modes_y}/{r.modes_z} | {peaks} | {r.yaw_resultant:.2f} | "
-            f"{r.gradient_steps} | {r.seconds_per_step:.3f} ({r.nn_seconds_per_step:.3f}, "
-            f"{r.kernel_seconds_per_step:.3f}, {r.rest_seconds_per_step:.3f}) | {r.status} |")
+            f"{r.seconds_per_step:.3f} ({r.nn_seconds_per_step:.3f}, "
+            f"{r.kernel_seconds_per_step:.3f}, {r.rest_seconds_per_step:.3f}) |")
     n = report.num_particles
     lines += [
         "",
-        f"yaw R = |mean exp(i yaw)|: 0 for a uniform yaw; n = {n} uniform samples give about "
-        f"{np.sqrt(np.pi / (4 * n)):.2f}. Modes: local maxima of the univariate KDE above 10 % "
-        "of its peak. NN = nearest-neighbour queries of the ICP cost (all evaluations, "
-        f"{report.rows[0].nn_points_per_step:.0f} points per step), kernel = SE(3) kernel.",
+        f"Errors against the true pose. 'SVGD' = the particles as SVGD left them, 'final' = "
+        "after the restoration (constrained cases; it moved at most "
+        + ", ".join(f"{r.case}: {r.restoration_moved} particles by <= "
+                    f"{r.restoration_max_rotation:.1e} rad, {1e3 * r.restoration_max_position:.1e} mm"
+                    for r in report.rows if r.constrained)
+        + "). feasible = every constraint (Drake's EvalBinding) within 1e-6 (1 for the "
+        f"unconstrained). yaw R = |mean exp(i yaw)|: 0 for a uniform yaw; n = {n} uniform "
+        f"samples give about {np.sqrt(np.pi / (4 * n)):.2f}. Modes: local maxima of the "
+        "univariate KDE above 10 % of its peak. NN = nearest-neighbour queries of the ICP "
+        f"cost ({report.rows[0].nn_points_per_step:.0f} points per step), kernel = SE(3) "
+        "kernel, rest = everything else in the solver's loop.",
         "",
         "Paper (Sec. V-C): " + "; ".join(f"{k}: {v}" for k, v in PAPER_CLAIMS.items()) + ".",
     ]
@@ -576,7 +741,8 @@ def plot_pose_estimation(report: PoseReport, case: str, path) -> Path:
     grid = fig.add_gridspec(2, 6, height_ratios=[1.25, 1.0])
     top = fig.add_subplot(grid[0, :3])
     side = fig.add_subplot(grid[0, 3:])
-    outlines = _outline_points(P, CAN_RADIUS * 1.03, CAN_HEIGHT * 0.95)
+    outlines = _outline_points(P, report.model_radius or 1.03 * CAN_RADIUS,
+                               report.model_height or 0.95 * CAN_HEIGHT)
     stride = max(1, S.shape[0] // 15000)
     Ss = S[::stride]
     top.scatter(Ss[:, 0], Ss[:, 1], s=0.3, c=Ss[:, 2], cmap="Blues_r", alpha=0.6)
@@ -629,6 +795,65 @@ def plot_pose_estimation(report: PoseReport, case: str, path) -> Path:
     return save_figure(fig, path, dpi=90)
 
 
+def plot_comparison(report: PoseReport, path) -> Path:
+    """What the constraints buy: every case's final positions on the table (top view), and
+    the distributions of position error, tilt and height over the particles."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..problems.pose_estimation import TABLE_HEIGHT, TABLE_RADIUS, tilt_angle
+
+    names = [r.case for r in report.rows]
+    p_true = np.asarray(report.p_WO_true)
+    S = report.scene_cloud
+    Ss = S[::max(1, S.shape[0] // 8000)]
+    fig, axes = plt.subplots(2, max(3, len(names)), figsize=(3.2 * max(3, len(names)), 6.4))
+    circle = np.linspace(0, 2 * np.pi, 200)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j in range(axes.shape[1]):
+        ax = axes[0, j]
+        if j >= len(names):
+            ax.axis("off")
+            continue
+        P, X0 = report.particles[names[j]], report.initial_particles[names[j]]
+        ax.scatter(Ss[:, 0], Ss[:, 1], s=0.2, c="0.8")
+        ax.plot(TABLE_RADIUS * np.cos(circle), TABLE_RADIUS * np.sin(circle), "b-", lw=0.6)
+        ax.scatter(X0[:, 0], X0[:, 1], s=2, c="0.5", label="start")
+        ax.scatter(P[:, 0], P[:, 1], s=3, c=colors[j % len(colors)], label="final")
+        ax.plot(*p_true[:2], "k+", ms=10)
+        ax.set_aspect("equal")
+        ax.set_title(names[j], fontsize=8)
+        ax.tick_params(labelsize=6)
+    ax_err, ax_tilt, ax_z = axes[1, 0], axes[1, 1], axes[1, 2]
+    for j, name in enumerate(names):
+        P = report.particles[name]
+        c = colors[j % len(colors)]
+        err = np.sort(np.linalg.norm(P[:, :3] - p_true, axis=1))
+        q = np.arange(1, err.size + 1) / err.size
+        ax_err.plot(1e3 * err, q, color=c, label=name)
+        tilt = np.sort(np.maximum(tilt_angle(P), 1e-16))
+        ax_tilt.plot(tilt, q, color=c, label=name)
+        ax_z.plot(1e3 * np.sort(P[:, 2] - TABLE_HEIGHT), q, color=c, label=name)
+    ax_err.set_xscale("log")
+    ax_err.set_xlabel("|p - p_true| [mm]", fontsize=7)
+    ax_tilt.set_xscale("log")
+    ax_tilt.axvline(TILT_TOLERANCE, color="k", lw=0.5, ls="--")
+    ax_tilt.set_xlabel("tilt of the can's axis [rad] (dashed: 1e-6)", fontsize=7)
+    ax_z.axvline(0.0, color="k", lw=0.5, ls="--")
+    ax_z.set_xlabel("z - table top [mm] (dashed: the table)", fontsize=7)
+    for ax in (ax_err, ax_tilt, ax_z):
+        ax.set_ylabel("fraction of particles", fontsize=7)
+        ax.tick_params(labelsize=6)
+    ax_err.legend(fontsize=6)
+    for ax in axes[1, 3:]:
+        ax.axis("off")
+    fig.suptitle("With and without the table constraints: final particles (top), "
+                 "cumulative distributions (bottom)", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=90)
+
+
 def plot_scene(report: PoseReport, path) -> Path:
     """The rendered cloud alone, in 3D (the input of every case)."""
     import matplotlib
@@ -656,7 +881,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--subset-size", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cases", nargs="+", default=[c.name for c in DEFAULT_CASES],
-                        choices=[c.name for c in DEFAULT_CASES])
+                        choices=list(CASES_BY_NAME),
+                        help="default: the four cases of the issue; ablations: "
+                        + ", ".join(c.name for c in EXTRA_CASES))
+    parser.add_argument("--capture-steps", type=int, default=None,
+                        help="steps on the capture cost (default max_steps // 5)")
+    parser.add_argument("--no-restore", action="store_true",
+                        help="skip the final Gauss-Newton restoration")
+    parser.add_argument("--model-height-ratio", type=float, default=0.95)
+    parser.add_argument("--model-radius-ratio", type=float, default=1.03)
+    parser.add_argument("--model-base", action="store_true",
+                        help="sample the model's base disc too")
     parser.add_argument("--out", default="results/pose_estimation")
     parser.add_argument("--verbose", action="store_true", help="progress bars")
 
@@ -670,7 +905,12 @@ def run_cli(args) -> int:
     start = time.perf_counter()
     report = run_pose_estimation(num_particles=n, max_steps=steps, alpha=args.alpha,
                                  subset_size=args.subset_size, seed=args.seed, cases=cases,
-                                 out_dir=args.out, verbose=args.verbose)
+                                 capture_steps=args.capture_steps,
+                                 restore=not args.no_restore,
+                                 model_height_ratio=args.model_height_ratio,
+                                 model_radius_ratio=args.model_radius_ratio,
+                                 model_base=args.model_base, out_dir=args.out,
+                                 verbose=args.verbose)
     print()
     print(format_table(report))
     for name, figure in report.figures.items():

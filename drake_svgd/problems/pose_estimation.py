@@ -80,10 +80,13 @@ __all__ = [
     "sample_model_cloud",
     "make_pose_problem",
     "icp_cost_batch",
+    "capture_cost_batch",
     "upright_residual_batch",
     "tilt_angle",
     "yaw_angle",
     "euler_to_axis_angle",
+    "RestorationReport",
+    "restore_table_constraints",
 ]
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "pose_scene"
@@ -268,12 +271,13 @@ def render_scene_cloud(seed: int, noise_std: float = 0.001,
 
 def sample_model_cloud(num_points: int, rng: np.random.Generator,
                        radius: float = 1.03 * CAN_RADIUS,
-                       height: float = 0.95 * CAN_HEIGHT) -> np.ndarray:
+                       height: float = 0.95 * CAN_HEIGHT, base: bool = False) -> np.ndarray:
     """Object model O: points uniform by area on a cylinder's side and top, in frame O.
 
     Frame O has its origin at the base centre and +z along the axis. The base disc is left
-    out (it rests on the table, never visible). The default size differs from the rendered can
-    (+3 % radius, -5 % height) on purpose: the paper's bimodal z comes from such a mismatch.
+    out by default (it rests on the table, never visible); ``base=True`` samples it too (a
+    whole cylinder's surface). The default size differs from the rendered can (+3 % radius,
+    -5 % height) on purpose: the paper's bimodal z comes from such a mismatch.
     """
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"`rng` must be a numpy.random.Generator; received {type(rng).__name__}")
@@ -281,11 +285,15 @@ def sample_model_cloud(num_points: int, rng: np.random.Generator,
         raise ValueError(f"`num_points` must be >= 1; received {num_points}")
     if radius <= 0.0 or height <= 0.0:
         raise ValueError(f"`radius` and `height` must be positive; received {radius}, {height}")
-    side_area, top_area = 2 * np.pi * radius * height, np.pi * radius**2
-    on_side = rng.uniform(size=num_points) < side_area / (side_area + top_area)
+    side_area, disc_area = 2 * np.pi * radius * height, np.pi * radius**2
+    total = side_area + disc_area * (2 if base else 1)
+    u = rng.uniform(size=num_points)
+    on_side = u < side_area / total
+    on_base = u >= (side_area + disc_area) / total     # empty unless base
     phi = rng.uniform(0.0, 2 * np.pi, size=num_points)
     rho = np.where(on_side, radius, radius * np.sqrt(rng.uniform(size=num_points)))
-    z = np.where(on_side, rng.uniform(0.0, height, size=num_points), height)
+    z = np.where(on_side, rng.uniform(0.0, height, size=num_points),
+                 np.where(on_base, 0.0, height))
     return np.column_stack([rho * np.cos(phi), rho * np.sin(phi), z])
 
 
@@ -337,7 +345,7 @@ def icp_cost_batch(Z: np.ndarray, kdtree: cKDTree, scene_cloud: np.ndarray,
     scale = 1.0 / (1.0 + N)
     d_in = np.where(inlier, d, 0.0)
     values = scale * d_in.sum(axis=1)
-    if outlier_cost == "d_max":
+    if outlier_cost == "d_max" and np.isfinite(d_max):   # no outliers without a truncation
         values = values + scale * d_max * (~inlier).sum(axis=1)
     s = scene_cloud[np.where(inlier.ravel(), idx, 0)].reshape(n, N, 3)
     positive = inlier & (d > 0.0)
@@ -346,6 +354,40 @@ def icp_cost_batch(Z: np.ndarray, kdtree: cKDTree, scene_cloud: np.ndarray,
     grad_r = scale * np.einsum("kba,kb->ka", left_jacobian(Z[:, 3:]),
                                np.cross(a, u).sum(axis=1))
     return values, np.hstack([grad_p, grad_r])
+
+
+def capture_cost_batch(Z: np.ndarray, object_tree: cKDTree, object_cloud: np.ndarray,
+                       model_subset: np.ndarray, model_tree: cKDTree, model_cloud: np.ndarray,
+                       object_subset: np.ndarray, workers: int = 1
+                       ) -> Tuple[np.ndarray, np.ndarray]:
+    """Symmetric, untruncated distance between the model and the object's points.
+
+    ``f = 1/(1+N) sum_i d(X o_i, S_obj) + 1/(1+M) sum_j d(s_j, X O)``: the model subset to
+    the object's scene points, plus a subset ``s`` of those points to the transformed model
+    (queried in frame O: ``X^-1 s_j`` against a tree on O, all n * M in one query). The
+    second term is what stops a model from resting on top of the real can or hovering above
+    it (the object's lower points pull it down); the first alone lets it. Gradients with
+    correspondences fixed: both terms are ``|q - s|`` with ``q = R o + p`` for the matched
+    pair, so they share :func:`icp_cost_batch`'s formulas.
+    """
+    Z = _check_particles(Z, 6, "Z")
+    values, grad = icp_cost_batch(Z, object_tree, object_cloud, model_subset, np.inf,
+                                  "d_max", workers)
+    s = np.asarray(object_subset, float)
+    n, M = Z.shape[0], s.shape[0]
+    R = rotation_from_axis_angle(Z[:, 3:])
+    local = np.einsum("kba,kmb->kma", R, s[None, :, :] - Z[:, None, :3])    # R^T (s - p)
+    d, idx = model_tree.query(local.reshape(-1, 3), k=1, workers=workers)
+    d = d.reshape(n, M)
+    a = np.einsum("kab,kmb->kma", R, model_cloud[idx].reshape(n, M, 3))       # R o*
+    q = a + Z[:, None, :3]
+    positive = d > 0.0
+    u = np.where(positive[..., None], (q - s[None]) / np.where(positive, d, 1.0)[..., None],
+                 0.0)
+    scale = 1.0 / (1.0 + M)
+    grad_r = scale * np.einsum("kba,kb->ka", left_jacobian(Z[:, 3:]), np.cross(a, u).sum(axis=1))
+    return (values + scale * d.sum(axis=1),
+            grad + np.hstack([scale * u.sum(axis=1), grad_r]))
 
 
 def _swing_factors(theta: np.ndarray):
@@ -413,14 +455,89 @@ def euler_to_axis_angle(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) ->
     return log_rotation(R)
 
 
+# --------------------------------------------------------------------------- restoration
+@dataclass(frozen=True)
+class RestorationReport:
+    """What the final restoration did (see :func:`restore_table_constraints`).
+
+    ``max_tilt_before`` / ``max_tilt_after``: the largest tilt angle (rad) of the particles'
+    axes from vertical; ``max_rotation_change`` / ``max_position_change``: how far the
+    restoration moved any particle (geodesic angle in rad, metres); ``max_violation``: the
+    largest upright residual or disc excess afterwards.
+    """
+
+    num_moved: int
+    iterations: int
+    max_tilt_before: float
+    max_tilt_after: float
+    max_rotation_change: float
+    max_position_change: float
+    max_violation: float
+
+
+def restore_table_constraints(problem: "PoseProblem", X: np.ndarray
+                              ) -> Tuple[np.ndarray, RestorationReport]:
+    """Exact projection of every particle onto the constraint set (the method's last step).
+
+    The three constraints act on separate coordinates, and each has a closed-form nearest
+    point: the rotation becomes the nearest rotation about the vertical in the chordal
+    (Frobenius) metric, ``R -> Rz(psi)`` with ``psi = atan2(R_10 - R_01, R_00 + R_11)``,
+    written ``r = (0, 0, psi)``, so the tilt components are exactly 0; ``(x, y)`` is scaled
+    back into the table's disc if outside; ``z`` is raised to the table top if below.
+    Particles already feasible move by rounding only (their rotation is re-expressed).
+
+    Why not the core's Gauss-Newton restoration (``stein/restoration.py``)? Measured: it
+    leaves a particle stuck at a corner of the rotation box (``|r_i| = pi``) infeasible,
+    because its steps freeze coordinates on a bound; the projection has no such case.
+    """
+    X = _check_particles(X, 6, "X")
+    R = rotation_from_axis_angle(X[:, 3:])
+    psi = np.arctan2(R[:, 1, 0] - R[:, 0, 1], R[:, 0, 0] + R[:, 1, 1])
+    Y = X.copy()
+    Y[:, 3:5] = 0.0
+    Y[:, 5] = psi
+    rho = np.hypot(X[:, 0], X[:, 1])
+    outside = rho > problem.table_radius
+    Y[outside, :2] *= (problem.table_radius / rho[outside])[:, None]
+    Y[:, 2] = np.maximum(X[:, 2], problem.table_height)
+    R_new = rotation_from_axis_angle(Y[:, 3:])
+    dR = np.linalg.norm(log_rotation(np.einsum("kba,kbc->kac", R, R_new)), axis=1)
+    dp = np.linalg.norm(Y[:, :3] - X[:, :3], axis=1)
+    return Y, RestorationReport(
+        num_moved=int(np.sum((dR > 1e-12) | (dp > 0.0))), iterations=1,
+        max_tilt_before=float(tilt_angle(X).max()),
+        max_tilt_after=float(tilt_angle(Y).max()),
+        max_rotation_change=float(dR.max()), max_position_change=float(dp.max()),
+        max_violation=float(max(np.abs(upright_residual_batch(Y[:, 3:])[0]).max(),
+                                np.max(Y[:, 0] ** 2 + Y[:, 1] ** 2 - problem.table_radius**2,
+                                       initial=0.0))))
+
+
 # --------------------------------------------------------------------------- the program
+class _CostStage:
+    """Which cost the program's binding evaluates now: the paper's, or the capture cost of
+    the broad start; and the nearest-neighbour trees both use."""
+
+    def __init__(self, trees: dict):
+        self.trees = trees
+        self.name = "paper"
+
+    def set(self, name: str) -> None:
+        if name not in ("paper", "capture"):
+            raise ValueError(f"cost stage must be 'paper' or 'capture'; received {name!r}")
+        self.name = name
+
+
 class _Subset:
     """The current random model subset: the one piece of state a stochastic cost needs."""
 
-    def __init__(self, model_cloud: np.ndarray, subset_size: int, rng: np.random.Generator):
+    def __init__(self, model_cloud: np.ndarray, subset_size: int, rng: np.random.Generator,
+                 object_cloud: Optional[np.ndarray] = None):
         self.model_cloud = model_cloud
+        self.object_cloud = object_cloud
         self.subset_size = subset_size
         self.points = np.empty((0, 3))
+        self.object_points = np.empty((0, 3))
         self.resample(rng)
 
     def resample(self, rng: np.random.Generator) -> None:
@@ -429,6 +546,10 @@ class _Subset:
                             f"{type(rng).__name__}")
         idx = rng.choice(self.model_cloud.shape[0], size=self.subset_size, replace=False)
         self.points = self.model_cloud[idx]
+        if self.object_cloud is not None:   # the capture cost's subset of the object's points
+            m = min(self.subset_size, self.object_cloud.shape[0])
+            self.object_points = self.object_cloud[
+                rng.choice(self.object_cloud.shape[0], size=m, replace=False)]
 
 
 @dataclass(frozen=True)
@@ -476,7 +597,28 @@ class PoseProblem:
     position_low: np.ndarray
     position_high: np.ndarray
     X_WO_true: Optional[np.ndarray] = None
+    capture_cloud: Optional[np.ndarray] = None
     _subset: _Subset = field(default=None, repr=False)
+    _stage: _CostStage = field(default=None, repr=False)
+
+    @property
+    def cost_stage(self) -> str:
+        """``"paper"`` (truncated distance to the whole cloud) or ``"capture"``."""
+        return self._stage.name
+
+    def set_cost_stage(self, name: str) -> None:
+        """Switch the cost between ``"paper"`` and ``"capture"`` (see :func:`make_pose_problem`);
+        the program's cost binding follows, as for :meth:`resample`."""
+        self._stage.set(name)
+
+    @property
+    def trees(self) -> dict:
+        """The nearest-neighbour structures by stage (built by ``nearest_neighbours``)."""
+        return dict(self._stage.trees)
+
+    def restore(self, X: np.ndarray) -> Tuple[np.ndarray, "RestorationReport"]:
+        """Exact restoration onto the constraint set: see :func:`restore_table_constraints`."""
+        return restore_table_constraints(self, X)
 
     @property
     def position_variables(self) -> np.ndarray:
@@ -551,7 +693,9 @@ def make_pose_problem(scene_cloud: np.ndarray, model_cloud: np.ndarray, subset_s
                       outlier_cost: str = "zero", rotation_bound: Optional[float] = np.pi,
                       X_WO_true: Optional[np.ndarray] = None,
                       position_box: Optional[Tuple[Sequence[float], Sequence[float]]] = None,
-                      workers: int = 1) -> PoseProblem:
+                      workers: int = 1, capture_margin: float = 0.01,
+                      nearest_neighbours: Callable[[np.ndarray], cKDTree] = cKDTree
+                      ) -> PoseProblem:
     """Build the Stein ICP program over ``x = [p_WO, r]`` (paper Sec. V-C).
 
     Cost: the truncated ICP cost (module docstring), attached with
@@ -575,6 +719,17 @@ def make_pose_problem(scene_cloud: np.ndarray, model_cloud: np.ndarray, subset_s
         True pose for :meth:`PoseProblem.pose_errors`.
     position_box : (low, high), optional
         Box for initial positions; default the table's square, z up to 0.25 m above the top.
+    capture_margin
+        The capture cost (``problem.set_cost_stage("capture")``,
+        :func:`capture_cost_batch`) compares the model with the scene points more than
+        ``capture_margin`` above the table top (the object's points: the table's plane is
+        known, it is a constraint), both ways and untruncated. The paper's cost has no pull
+        across the table: a can farther than ~d_max from the real one sees only the flat
+        table top, so from a table-wide start most particles never feel the object; the
+        capture cost pulls every particle towards the object's points from anywhere.
+    nearest_neighbours : callable
+        ``nearest_neighbours(points) -> tree`` with cKDTree's ``query``; default cKDTree.
+        Inject e.g. a timing subclass.
     """
     from pydrake.solvers import MathematicalProgram
 
@@ -615,10 +770,21 @@ def make_pose_problem(scene_cloud: np.ndarray, model_cloud: np.ndarray, subset_s
 
     from drake_svgd import evaluators
 
-    kdtree = cKDTree(S)
-    subset = _Subset(O, int(subset_size), rng)
+    if not capture_margin >= 0.0:
+        raise ValueError(f"`capture_margin` must be >= 0; received {capture_margin!r}")
+    capture_cloud = S[S[:, 2] > table_height + capture_margin]
+    if capture_cloud.shape[0] < 1:
+        raise ValueError(f"no scene point lies more than capture_margin={capture_margin} above "
+                         f"the table top z={table_height}: nothing for the capture cost")
+    kdtree = nearest_neighbours(S)
+    stage = _CostStage({"paper": kdtree, "capture": nearest_neighbours(capture_cloud),
+                        "model": nearest_neighbours(O)})
+    subset = _Subset(O, int(subset_size), rng, object_cloud=capture_cloud)
 
     def cost_batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        if stage.name == "capture":
+            return capture_cost_batch(Z, stage.trees["capture"], capture_cloud, subset.points,
+                                      stage.trees["model"], O, subset.object_points, workers)
         return icp_cost_batch(Z, kdtree, S, subset.points, d_max, outlier_cost, workers)
 
     prog = MathematicalProgram()
@@ -648,4 +814,5 @@ def make_pose_problem(scene_cloud: np.ndarray, model_cloud: np.ndarray, subset_s
         table_radius=float(table_radius), constrained=bool(constrained),
         outlier_cost=outlier_cost, cost_batch=cost_batch, upright_batch=upright,
         resample_subset=subset.resample, bindings=bindings, position_low=low,
-        position_high=high, X_WO_true=X_WO_true, _subset=subset)
+        position_high=high, X_WO_true=X_WO_true, capture_cloud=capture_cloud,
+        _subset=subset, _stage=stage)

@@ -32,6 +32,8 @@ __all__ = [
     "left_jacobian",
     "right_jacobian",
     "log_rotation",
+    "quaternion_from_axis_angle",
+    "pair_logs",
     "median_bandwidth",
 ]
 
@@ -148,6 +150,47 @@ def log_rotation(R: np.ndarray) -> np.ndarray:
     return omega
 
 
+def quaternion_from_axis_angle(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(w, x, y, z)`` of scaled axis-angles, (..., 3) -> (..., 4)."""
+    r = _check_vectors(r, "r")
+    theta = np.linalg.norm(r, axis=-1)
+    small = theta < _SMALL_ANGLE
+    t2 = theta * theta
+    safe = np.where(small, 1.0, theta)
+    # sin(t/2)/t: Taylor terms to t^6 below the threshold (error < 1e-16 relative).
+    factor = np.where(small, 0.5 - t2 / 48 + t2**2 / 3840 - t2**3 / 645120,
+                      np.sin(0.5 * safe) / safe)
+    return np.concatenate([np.cos(0.5 * theta)[..., None], factor[..., None] * r], axis=-1)
+
+
+def pair_logs(r: np.ndarray) -> np.ndarray:
+    """``Log(R_i^T R_j)`` for all pairs of scaled axis-angles ``r`` (n, 3) -> (n, n, 3).
+
+    Through unit quaternions: ``q_i^* q_j = (w_i w_j + v_i . v_j, w_i v_j - w_j v_i - v_i x
+    v_j)`` is an (n, 4) x (4, n) product and a few outer products, instead of n^2 3x3
+    products and the SO(3) log's branches (measured ~3x faster at n = 300, see
+    ``bench/bench_pose_estimation.py``). The sign of the pair quaternion is chosen so the
+    angle is in [0, pi]; at exactly pi either of the two equal-norm logs is returned.
+    """
+    r = _check_vectors(r, "r")
+    if r.ndim != 2:
+        raise ValueError(f"`r` must have shape (n, 3); received shape {r.shape}")
+    q = quaternion_from_axis_angle(r)
+    w, v = q[:, 0], q[:, 1:]
+    scalar = np.outer(w, w) + v @ v.T
+    vec = (w[:, None, None] * v[None, :, :] - w[None, :, None] * v[:, None, :]
+           - np.cross(v[:, None, :], v[None, :, :]))
+    sign = np.where(scalar < 0.0, -1.0, 1.0)
+    scalar = scalar * sign
+    vec *= sign[..., None]
+    s = np.linalg.norm(vec, axis=-1)
+    theta = 2.0 * np.arctan2(s, scalar)
+    # theta / s -> 2 / scalar as s -> 0 (scalar -> 1 there: it is cos(theta / 2) >= 0).
+    small = s < 1e-8
+    ratio = np.where(small, 2.0 / np.maximum(scalar, 1e-300), theta / np.where(small, 1.0, s))
+    return ratio[..., None] * vec
+
+
 def median_bandwidth(squared_distances: np.ndarray, factor: float = 1.0) -> float:
     """Median heuristic ``h = factor * median_{i<j} D^2_ij / log(n + 1)``.
 
@@ -199,8 +242,8 @@ class SE3Kernel:
     def squared_distances(self, X: np.ndarray):
         """Pairwise ``D^2`` (n, n), plus the pair logs ``Log(R_i^T R_j)`` (n, n, 3)."""
         X = self._check(X)
-        p, R = X[:, :3], rotation_from_axis_angle(X[:, 3:])
-        omega = log_rotation(np.einsum("iba,jbc->ijac", R, R))
+        p = X[:, :3]
+        omega = pair_logs(X[:, 3:])
         dp = p[None, :, :] - p[:, None, :]
         D2 = (self.rotation_weight * np.einsum("ija,ija->ij", omega, omega)
               + self.translation_weight * np.einsum("ija,ija->ij", dp, dp))
