@@ -232,3 +232,64 @@ def test_row_normalization_divides_each_direction_by_its_kernel_mass():
     np.testing.assert_allclose(stein_direction(row, G), expected, rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="`normalization` must be 'n' or 'row'"):
         RBFKernel(normalization="rows")
+
+
+# ---- the fused step: one pass over the tiles, K never stored -----------------------------
+def _direct_phi(X, G, h, normalization="n"):
+    """phi from the (n, n, d) difference tensor: the definition, no tiling."""
+    diff = X[:, None, :] - X[None, :, :]                  # x_i - x_j
+    K = np.exp(-np.sum(diff ** 2, axis=2) / h)
+    rep = np.sum((2.0 / h) * diff * K[:, :, None], axis=1)
+    denom = X.shape[0] if normalization == "n" else K.sum(axis=1)[:, None]
+    return (K @ G + rep) / denom, K, rep
+
+
+@pytest.mark.parametrize("normalization", ["n", "row"])
+@pytest.mark.parametrize("n, block", [(1, 4), (5, 4), (23, 4), (23, 192), (64, 16)])
+def test_fused_direction_matches_the_definition(n, block, normalization):
+    # Uneven last blocks (23 = 5 * 4 + 3) and a single block both go through the
+    # upper-triangle/mirror logic; the fused pass must equal the tensor formula.
+    rng = np.random.default_rng(n)
+    X, G = rng.normal(size=(n, 3)) + 4.0, rng.normal(size=(n, 3))
+    kernel = RBFKernel(bandwidth=1.7, block_size=block, normalization=normalization)
+    ev = kernel(X)
+    expected, K, rep = _direct_phi(X, G, 1.7, normalization)
+    np.testing.assert_allclose(stein_direction(ev, G), expected, rtol=1e-11, atol=1e-13)
+    # The deferred matrix/repulsion agree with the eager kernel's.
+    eager = RBFKernel(bandwidth=1.7, block_size=block, normalization=normalization,
+                      fused=False)(X)
+    np.testing.assert_allclose(ev.matrix, eager.matrix, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(ev.repulsion, eager.repulsion, rtol=1e-11, atol=1e-13)
+    assert isinstance(ev, KernelEvaluation) and ev.bandwidth == 1.7
+
+
+def test_fused_float32_direction_is_close_to_float64():
+    # float32 exp and tiles, double accumulation: relative error ~1e-7 (eps32 = 6e-8 per
+    # entry, sums in double); 1e-5 leaves two orders of margin.
+    rng = np.random.default_rng(1)
+    X, G = rng.normal(size=(500, 7)), rng.normal(size=(500, 7))
+    a = stein_direction(RBFKernel()(X), G)
+    b = stein_direction(RBFKernel(dtype="float32")(X), G)
+    assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(a))
+
+
+def test_fused_step_memory_is_far_below_n_squared():
+    # n = 3000: an n x n float64 matrix alone is 72 MB. The fused step holds one 192 x 192
+    # tile, the (n, 2d + 1) accumulators and the bandwidth's 1e5 sampled pairs (about
+    # 1e5 * d * 8 B = 1.6 MB at d = 2): 8 MB is generous for all that and 9x below K.
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    n, d = 3000, 2
+    X, G = rng.normal(size=(n, d)), rng.normal(size=(n, d))
+    tracemalloc.start()
+    phi = stein_direction(RBFKernel()(X), G)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert phi.shape == (n, d)
+    assert peak < 8e6 < n * n * 8
+
+
+def test_bad_block_size_raises():
+    with pytest.raises(ValueError, match="`block_size` must be a positive int"):
+        RBFKernel(block_size=0)

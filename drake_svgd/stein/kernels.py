@@ -27,6 +27,7 @@ __all__ = [
     "KernelEvaluation",
     "Kernel",
     "RBFKernel",
+    "FusedRBFEvaluation",
     "IndependentKernel",
     "median_heuristic",
     "median_heuristic_from_particles",
@@ -163,6 +164,146 @@ def _rbf_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
     return K, KXA
 
 
+_BLAS_CONTROLLER = []
+
+
+def _single_threaded_blas():
+    """Context limiting BLAS to one thread (threadpoolctl), or a no-op if it is missing.
+
+    Why: the tiles' products are small (block x block x (2d + 1)); OpenBLAS threads them
+    once they pass its size threshold, and on this shared 2-core machine that made a
+    192 x 192 x 15 product 8-40x slower than one thread (measured: 1.0-6.8 ms vs 0.17 ms),
+    which turned d = 7 steps slower than d = 2. One thread per tile is also what the other
+    core's work (a second process, an evaluation worker) wants.
+    """
+    if not _BLAS_CONTROLLER:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _BLAS_CONTROLLER.append(ThreadpoolController())
+        except ImportError:  # optional dependency: behave as before
+            _BLAS_CONTROLLER.append(None)
+    controller = _BLAS_CONTROLLER[0]
+    if controller is None:
+        import contextlib
+        return contextlib.nullcontext()
+    return controller.limit(limits=1, user_api="blas")
+
+
+def _fused_rbf_pass(X: np.ndarray, h: float, B: np.ndarray, block: int, dtype=np.float64):
+    with _single_threaded_blas():
+        return _fused_rbf_pass_tiles(X, h, B, block, dtype)
+
+
+def _fused_rbf_pass_tiles(X: np.ndarray, h: float, B: np.ndarray, block: int,
+                          dtype=np.float64):
+    """``K @ B`` in one pass over the upper-triangle tiles of K, K never stored (X centred).
+
+    Each tile's exponent is formed and exponentiated once (as in :func:`_rbf_tiles`) and
+    used twice, ``T @ B_j`` and ``T.T @ B_i``; the memory is one tile plus (n, B's width),
+    so a step needs O(n * block) memory, not O(n^2) (let alone the n^2 d of a difference
+    tensor). Sums over tiles accumulate in double precision.
+    """
+    n, d = X.shape
+    a = 2.0 / h
+    Xt = X.astype(dtype, copy=False)
+    s = (np.einsum("ij,ij->i", X, X) * (-1.0 / h)).astype(dtype)
+    Bt = np.ascontiguousarray(B, dtype=dtype)
+    out = np.zeros((n, B.shape[1]))
+    buf = np.empty(block * block, dtype=dtype)
+    for i0 in range(0, n, block):
+        i1 = min(i0 + block, n)
+        for j0 in range(i0, n, block):
+            j1 = min(j0 + block, n)
+            T = buf[:(i1 - i0) * (j1 - j0)].reshape(i1 - i0, j1 - j0)
+            np.dot(Xt[i0:i1], Xt[j0:j1].T, out=T)
+            T *= a
+            T += s[i0:i1, None]
+            T += s[None, j0:j1]
+            np.minimum(T, 0.0, out=T)
+            if i0 == j0:
+                np.fill_diagonal(T, 0.0)
+            np.exp(T, out=T)
+            out[i0:i1] += T @ Bt[j0:j1]
+            if j0 != i0:
+                out[j0:j1] += T.T @ Bt[i0:i1]
+    return out
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class FusedRBFEvaluation(KernelEvaluation):
+    """An RBF kernel evaluation that defers the n^2 work until the gradients are known.
+
+    :func:`stein_direction` calls :meth:`direction`, which computes K @ [G, X, 1] (the
+    attraction, and the two sums the repulsion is made of) in one pass over the tiles, so
+    the kernel matrix is never stored. ``matrix`` and ``repulsion`` are still available
+    (computed on first access, ``matrix`` at n^2 memory) for inspection and for code that
+    needs them.
+    """
+
+    def __init__(self, X: np.ndarray, bandwidth: float, block_size: int, dtype,
+                 normalization: str):
+        object.__setattr__(self, "bandwidth", float(bandwidth))
+        object.__setattr__(self, "_X", X)            # centred particles
+        object.__setattr__(self, "_block", int(block_size))
+        object.__setattr__(self, "_dtype", np.dtype(dtype))
+        object.__setattr__(self, "_normalization", normalization)
+        object.__setattr__(self, "_cache", {})
+
+    def _scale(self, mass: np.ndarray) -> Optional[np.ndarray]:
+        return None if self._normalization == "n" else self._X.shape[0] / mass
+
+    def direction(self, grad_log_p: np.ndarray) -> np.ndarray:
+        """``phi = (K @ grad_log_p + repulsion) / n``, one fused pass."""
+        X, h = self._X, self.bandwidth
+        n, d = X.shape
+        G = np.asarray(grad_log_p, dtype=float)
+        k = G.shape[1]
+        B = np.empty((n, k + d + 1))
+        B[:, :k] = G
+        B[:, k:k + d] = X
+        B[:, k + d] = 1.0
+        R = _fused_rbf_pass(X, h, B, self._block, self._dtype)
+        mass = R[:, k + d]
+        # grad_{x_j} k(x_j, x_i) = (2/h) (x_i - x_j) k_ij, summed over j.
+        phi = R[:, :k] + (2.0 / h) * (X * mass[:, None] - R[:, k:k + d])
+        scale = self._scale(mass)
+        if scale is not None:
+            phi *= scale[:, None]
+        phi /= n
+        return phi
+
+    @property
+    def repulsion(self) -> np.ndarray:
+        rep = self._cache.get("repulsion")
+        if rep is None:
+            X, h = self._X, self.bandwidth
+            n, d = X.shape
+            R = _fused_rbf_pass(X, h, np.hstack([X, np.ones((n, 1))]), self._block,
+                                self._dtype)
+            rep = (2.0 / h) * (X * R[:, d:] - R[:, :d])
+            scale = self._scale(R[:, d])
+            if scale is not None:
+                rep *= scale[:, None]
+            self._cache["repulsion"] = rep
+        return rep
+
+    @property
+    def matrix(self) -> np.ndarray:
+        K = self._cache.get("matrix")
+        if K is None:
+            K, KXA = _rbf_tiles(self._X, self.bandwidth, self._block, self._dtype)
+            scale = self._scale(KXA[:, self._X.shape[1]])
+            if scale is not None:
+                K *= scale[:, None].astype(K.dtype)
+            self._cache["matrix"] = K
+        return K
+
+    def __repr__(self) -> str:
+        n, d = self._X.shape
+        return (f"FusedRBFEvaluation(n={n}, d={d}, bandwidth={self.bandwidth:.6g}, "
+                f"dtype={self._dtype.name}, normalization={self._normalization!r})")
+
+
 @dataclass(frozen=True)
 class RBFKernel:
     """Gaussian (RBF) kernel with the median-heuristic bandwidth.
@@ -187,6 +328,11 @@ class RBFKernel:
     block_size : int
         Tile size of the kernel matrix build (cache-sized tiles; measured in
         ``bench/bench_stein_step.py``).
+    fused : bool
+        True (default): return a :class:`FusedRBFEvaluation`, so :func:`stein_direction`
+        makes one pass over the kernel's tiles and never stores the n x n matrix (memory
+        O(n * block_size); measured 1.3-1.8x faster than building K at n = 2000,
+        ``python -m bench``). False: build K and the repulsion eagerly.
     """
 
     bandwidth_factor: float = 1.0
@@ -194,6 +340,7 @@ class RBFKernel:
     block_size: int = 192
     dtype: str = "float64"
     normalization: str = "n"
+    fused: bool = True
 
     def __post_init__(self):
         if self.normalization not in ("n", "row"):
@@ -204,6 +351,8 @@ class RBFKernel:
             raise ValueError(f"`bandwidth_factor` must be positive, got {self.bandwidth_factor}")
         if self.bandwidth is not None and not self.bandwidth > 0:
             raise ValueError(f"`bandwidth` must be positive, got {self.bandwidth}")
+        if not (isinstance(self.block_size, int) and self.block_size >= 1):
+            raise ValueError(f"`block_size` must be a positive int, got {self.block_size!r}")
 
     def __call__(self, X: np.ndarray) -> KernelEvaluation:
         X = np.ascontiguousarray(X, dtype=float)
@@ -212,6 +361,8 @@ class RBFKernel:
         # Distances are translation invariant; centring keeps |x|^2 small so the expansion
         # in the tiles does not cancel away the distances of a tight cluster far from 0.
         X = X - X.mean(axis=0)
+        if self.fused:
+            return FusedRBFEvaluation(X, h, self.block_size, self.dtype, self.normalization)
         K, KXA = _rbf_tiles(X, h, self.block_size, np.dtype(self.dtype))
         d = X.shape[1]
         # grad_{x_j} k(x_j, x_i) = (2/h) (x_i - x_j) k_ij, summed over j.
@@ -239,6 +390,9 @@ class IndependentKernel:
 
 def stein_direction(kernel_eval: KernelEvaluation, grad_log_p: np.ndarray) -> np.ndarray:
     """``phi = (K @ grad_log_p + repulsion) / n`` (paper Eq. stein_update)."""
+    direction = getattr(kernel_eval, "direction", None)
+    if direction is not None:
+        return direction(grad_log_p)
     n = grad_log_p.shape[0]
     K = kernel_eval.matrix
     dtype = getattr(K, "dtype", np.float64)
