@@ -125,3 +125,44 @@ def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, 
         assert snopt.num_checked <= snopt.num_success <= snopt.num_solves
         assert 1 <= snopt.num_distinct <= snopt.num_checked
         assert f"| {snopt.num_solves} | {snopt.num_success} |" in format_snopt(snopt)
+
+
+def test_manifold_random_walk_samples_von_mises_on_the_circle():
+    """exp(-alpha x_1) on the unit circle w.r.t. arc length is a von Mises law in the angle:
+    E[cos theta] = -I1(alpha) / I0(alpha) (= -0.698 at alpha = 2)."""
+    from scipy.special import i0, i1
+    from drake_svgd.experiments.arm_ik import manifold_random_walk
+
+    def circle(Z):
+        return (np.sum(Z**2, axis=1, keepdims=True) - 1.0), 2.0 * Z[:, None, :]
+
+    alpha = 2.0
+    angles = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    X0 = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    samples, acceptance = manifold_random_walk(
+        circle, lambda Z: Z[:, 0], lambda Z: np.ones(Z.shape[0], bool), X0, alpha, 400,
+        step_size=0.8, seed=3, thin=5)
+    assert 0.2 < acceptance < 0.9
+    S = samples[samples.shape[0] // 4:].reshape(-1, 2)
+    np.testing.assert_allclose(np.linalg.norm(S, axis=1), 1.0, atol=1e-9)
+    # 100 chains x 60 kept draws, thinned by 5 at ~50% acceptance: >= ~2000 effective
+    # draws of cos(theta) (sd 0.55 under this law), so the standard error is <= 0.013;
+    # 0.05 is ~4 of them.
+    assert abs(S[:, 0].mean() + i1(alpha) / i0(alpha)) < 0.05
+    # An `allowed` region is respected: the upper half circle only.
+    upper = X0[X0[:, 1] > 0.05]
+    samples, _ = manifold_random_walk(circle, lambda Z: Z[:, 0], lambda Z: Z[:, 1] > 0,
+                                      upper, alpha, 50, step_size=0.8, seed=4)
+    assert np.all(samples[..., 1] > 0)
+    with pytest.raises(ValueError, match="every start row must satisfy h"):
+        manifold_random_walk(circle, lambda Z: Z[:, 0], lambda Z: np.ones(len(Z), bool),
+                             2 * X0, alpha, 5)
+
+
+def test_pairwise_pose_distances_of_a_pure_joint_7_rotation(arm):
+    """Rotating only the last joint turns the flange about its own z axis: the pose distance
+    between q and q + t e_7 is |t| (unit weights: ‖ξ‖ = |ω| = |t|, no translation)."""
+    from drake_svgd.experiments.arm_ik import pairwise_pose_distances
+    q = initial_particles(arm, 1, seed=2, box_fraction=0.5)[0]
+    Q = np.stack([q, q + [0, 0, 0, 0, 0, 0, 0.3], q + [0, 0, 0, 0, 0, 0, -0.2]])
+    np.testing.assert_allclose(pairwise_pose_distances(arm, Q), [0.3, 0.2, 0.5], atol=1e-9)

@@ -551,3 +551,227 @@ def run_cli(args) -> int:
           f"tables: {args.out}/arm_ik.md, json: {args.out}/arm_ik.json\n"
           f"total {time.perf_counter() - start:.0f} s")
     return 0
+
+
+# ----------------------------------------------------------------------------------------
+# Gauss-Newton correction after every step (an option of the Q method)
+# ----------------------------------------------------------------------------------------
+class GaussNewtonProjection:
+    """Step rule: the inner rule's Stein step, then damped Gauss-Newton steps that bring every
+    particle back onto the constraint set (``stein.restoration.restore_feasibility``: the
+    minimum-norm correction, so the tangential part of the step is kept), as CSVTO does.
+
+    Why: with penalties alone, a particle is only exactly feasible once its penalty is huge,
+    and then its own line search shrinks the step to ~1/penalty, so it freezes wherever it
+    became feasible (measured here: the mean of alpha f stayed at 17.4 from step 140 to
+    1000, where a Gaussian in the three free twist coordinates predicts 1.5). Projected
+    after every step, particles stay feasible at a moderate penalty and keep moving along
+    the manifold.
+
+    Only for runs whose particles live in the problem's coordinates (the Q method's box
+    projection, or ``box="inequalities"``), since the correction is computed there.
+    """
+
+    def __init__(self, prog, inner: str = "per_particle_line_search",
+                 tolerance: float = 0.1 * TOLERANCE, max_iterations: int = 20):
+        from ..program import ProgramAdapter
+        from ..stein.step_size import make_step_rule
+        if not 0 < tolerance:
+            raise ValueError(f"`tolerance` must be positive, got {tolerance!r}")
+        self.problem = ProgramAdapter(prog)
+        self.inner = make_step_rule(inner)
+        self.name = f"{self.inner.name}+gauss_newton"
+        self.needs_subset_objective = getattr(self.inner, "needs_subset_objective", False)
+        self.tolerance = float(tolerance)
+        self.max_iterations = int(max_iterations)
+
+    def init(self, X: np.ndarray):
+        return self.inner.init(X)
+
+    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
+             max_displacement=None):
+        from ..stein.restoration import restore_feasibility
+        X_new, payload, state, info = self.inner.step(
+            state, X, phi, objective, base, slope, phi_norm_sq, project,
+            max_displacement=max_displacement)
+        X_new, _ = restore_feasibility(self.problem, X_new, tolerance=self.tolerance,
+                                       max_iterations=self.max_iterations)
+        return project(X_new), payload, state, info
+
+
+# ----------------------------------------------------------------------------------------
+# The distribution: an independent reference sampler and spread measures
+# ----------------------------------------------------------------------------------------
+def _tangent_part(J: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """V minus its component in the row space of J (batched): the tangent-space part."""
+    G = J @ np.transpose(J, (0, 2, 1))
+    c = np.linalg.solve(G, np.einsum("nmd,nd->nm", J, V)[..., None])[..., 0]
+    return V - np.einsum("nmd,nm->nd", J, c)
+
+
+def _project_along(equalities, Y0, N, tolerance, max_iterations):
+    """Newton on h(Y0 + a N) = 0 over a (n, m), the normal basis N (n, m, d) held fixed."""
+    n = Y0.shape[0]
+    a = np.zeros((n, N.shape[1]))
+    Y = Y0.copy()
+    ok = np.zeros(n, dtype=bool)
+    active = np.arange(n)
+    for _ in range(max_iterations):
+        Ya = Y0[active] + np.einsum("nm,nmd->nd", a[active], N[active])
+        h, J = equalities(Ya)
+        Y[active] = Ya
+        size = np.max(np.abs(h), axis=1)
+        done = size <= tolerance
+        ok[active[done]] = True
+        keep = ~done & np.isfinite(size) & (size < 1e3)
+        active, h, J = active[keep], h[keep], J[keep]
+        if not active.size:
+            break
+        A = J @ np.transpose(N[active], (0, 2, 1))
+        a[active] -= np.linalg.solve(A, h[..., None])[..., 0]
+    return Y, ok
+
+
+def manifold_random_walk(equalities, cost, allowed, X0: np.ndarray, alpha: float,
+                         num_steps: int, step_size: float = 0.2, seed: int = 0,
+                         thin: int = 10, tolerance: float = 1e-10, max_newton: int = 30
+                         ) -> Tuple[np.ndarray, float]:
+    """Metropolis random walk on ``{h(x) = 0, allowed(x)}`` targeting ``exp(-alpha f)``
+    w.r.t. the surface measure (Zappa, Holmes-Cerfon & Goodman 2018), one chain per row
+    of ``X0`` (rows must lie on the manifold), all chains batched.
+
+    A Gaussian tangent step is projected back along the normal space at the start point
+    by Newton; the move is accepted with the Metropolis ratio including the reverse
+    tangent step, and only if projecting the reverse step returns to the start (this
+    keeps the chain reversible where the projection has several solutions).
+    Why here: an independent sampler of the same target, to judge the particles' spread.
+
+    ``equalities(Z) -> (h (n, m), J (n, m, d))``, ``cost(Z) -> f (n,)``,
+    ``allowed(Z) -> bool (n,)`` (inequalities and bounds). Returns the samples
+    ``(num_steps // thin + 1, n, d)`` (the start first) and the acceptance rate.
+    """
+    if not (isinstance(num_steps, int) and num_steps >= 0):
+        raise ValueError(f"`num_steps` must be an int >= 0, got {num_steps!r}")
+    if not step_size > 0:
+        raise ValueError(f"`step_size` must be positive, got {step_size!r}")
+    rng = np.random.default_rng(seed)
+    X = np.array(X0, dtype=float)
+    n, d = X.shape
+    h, Jx = equalities(X)
+    if np.max(np.abs(h)) > 1e3 * tolerance or not np.all(allowed(X)):
+        raise ValueError("manifold_random_walk: every start row must satisfy h(x) = 0 "
+                         f"(max |h| = {np.max(np.abs(h)):.1e}) and `allowed`")
+    fx = np.asarray(cost(X), dtype=float)
+    samples = [X.copy()]
+    accepted_total = 0.0
+    for t in range(1, num_steps + 1):
+        V = _tangent_part(Jx, step_size * rng.standard_normal((n, d)))
+        Y, ok = _project_along(equalities, X + V, Jx, tolerance, max_newton)
+        ok &= allowed(Y)
+        _, Jy = equalities(Y)
+        W = _tangent_part(Jy, X - Y)
+        fy = np.asarray(cost(Y), dtype=float)
+        log_ratio = -alpha * (fy - fx) - (np.sum(W**2, 1) - np.sum(V**2, 1)) / (
+            2.0 * step_size**2)
+        accept = ok & (np.log(rng.uniform(size=n)) < log_ratio)
+        idx = np.flatnonzero(accept)
+        if idx.size:
+            back, ok_back = _project_along(equalities, Y[idx] + W[idx], Jy[idx], tolerance,
+                                           max_newton)
+            returned = ok_back & (np.max(np.abs(back - X[idx]), axis=1) < 1e-6)
+            accept[idx[~returned]] = False
+        X[accept], fx[accept], Jx[accept] = Y[accept], fy[accept], Jy[accept]
+        accepted_total += float(accept.mean())
+        if t % thin == 0:
+            samples.append(X.copy())
+    return np.array(samples), accepted_total / max(num_steps, 1)
+
+
+def reference_samples(problem: ArmIkProblem, starts: np.ndarray, alpha: float,
+                      num_steps: int, seed: int = 0, step_size: float = 0.2,
+                      burn_in: float = 0.5) -> Tuple[np.ndarray, float]:
+    """Samples of the arm target by :func:`manifold_random_walk` from feasible ``starts``
+    (e.g. the SNOPT solutions), the first ``burn_in`` fraction of each chain dropped."""
+    def equalities(Z):
+        ht, Jt = problem.tilt_residual_batch(Z)
+        hz, Jz = problem.height_residual_batch(Z)
+        return np.concatenate([ht, hz], axis=1), np.concatenate([Jt, Jz], axis=1)
+
+    def allowed(Z):
+        g, _ = problem.clearance_batch(Z)
+        return (np.all((Z >= problem.q_lower) & (Z <= problem.q_upper), axis=1)
+                & np.all(g <= 0, axis=1))
+
+    samples, acceptance = manifold_random_walk(
+        equalities, lambda Z: problem.cost_batch(Z)[0], allowed, starts, alpha, num_steps,
+        step_size=step_size, seed=seed)
+    keep = samples[int(burn_in * (samples.shape[0] - 1)) + 1:] if num_steps else samples
+    return keep.reshape(-1, problem.num_q), acceptance
+
+
+def pairwise_pose_distances(problem: ArmIkProblem, Q: np.ndarray) -> np.ndarray:
+    """‖log(X_WE_i⁻¹ X_WE_j)‖_W over the pairs i < j: the spread of the end-effector poses
+    on SE(3) in the cost's own metric."""
+    from ..problems.arm_ik import se3_log
+    Q = np.asarray(Q, float)
+    n = Q.shape[0]
+    if n < 2:
+        return np.zeros(0)
+    R, p = problem._kin(Q)[:2]
+    i, j = np.triu_indices(n, 1)
+    R_ij = np.einsum("nki,nkj->nij", R[i], R[j])
+    p_ij = np.einsum("nki,nk->ni", R[i], p[j] - p[i])
+    xi = se3_log(R_ij, p_ij)
+    return np.sqrt(np.einsum("ni,ij,nj->n", xi, problem.weights, xi))
+
+
+@dataclass
+class SpreadRow:
+    """How the particles are spread, beside the reference sampler's."""
+    label: str
+    num_samples: int
+    alpha_f_mean: float
+    alpha_f_quantiles: Tuple[float, float, float]
+    ks_vs_reference: Optional[float]
+    median_pose_distance: float
+    median_rotation_error: float
+    median_position_error: float
+
+
+def spread_row(problem: ArmIkProblem, label: str, Q: np.ndarray, alpha: float,
+               reference_alpha_f: Optional[np.ndarray] = None,
+               max_pairs_samples: int = 400) -> SpreadRow:
+    """alpha f quantiles, KS distance of alpha f to the reference, median pairwise pose
+    distance (on at most ``max_pairs_samples`` rows), median distance to the target."""
+    from scipy.stats import ks_2samp
+    Q = np.asarray(Q, float)
+    af = alpha * problem.cost_batch(Q)[0]
+    E = problem.pose_errors(Q)
+    sub = Q[np.linspace(0, Q.shape[0] - 1, min(Q.shape[0], max_pairs_samples)).astype(int)]
+    dist = pairwise_pose_distances(problem, sub)
+    ks = (None if reference_alpha_f is None
+          else float(ks_2samp(af, reference_alpha_f).statistic))
+    q10, q50, q90 = (float(v) for v in np.quantile(af, [0.1, 0.5, 0.9]))
+    return SpreadRow(label, int(Q.shape[0]), float(af.mean()), (q10, q50, q90), ks,
+                     float(np.median(dist)) if dist.size else 0.0,
+                     float(np.median(E[:, 0])), float(np.median(E[:, 1])))
+
+
+def format_spread(rows: Sequence[SpreadRow], alpha: float) -> str:
+    """Markdown table of the spread measures (the reference row first)."""
+    if not rows:
+        return ""
+    lines = [f"Spread of the final particles (alpha = {alpha:g}). Reference: a Metropolis "
+             "random walk on the constraint manifold (independent of SVGD). A Gaussian in the "
+             "three free twist coordinates would give alpha f ~ chi2_3 / 2 (mean 1.5, median "
+             "1.18); KS: Kolmogorov-Smirnov distance of alpha f to the reference's.", "",
+             "| particles | n | mean alpha f | alpha f 10/50/90 % | KS vs reference "
+             "| median pairwise pose distance | median rot / lin error |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ks = "-" if r.ks_vs_reference is None else f"{r.ks_vs_reference:.2f}"
+        q = "/".join(f"{v:.2f}" for v in r.alpha_f_quantiles)
+        lines.append(f"| {r.label} | {r.num_samples} | {r.alpha_f_mean:.2f} | {q} | {ks} | "
+                     f"{r.median_pose_distance:.2f} | {r.median_rotation_error:.2f} rad / "
+                     f"{r.median_position_error:.2f} m |")
+    return "\n".join(lines) + "\n"
