@@ -36,7 +36,13 @@ On a loaded, shared 2-core machine OpenBLAS's threaded small-k products (X @ X.T
 slow down badly; ``--blas-threads 1`` pins BLAS to one thread for a second opinion. The
 thread setting and the load average are written to the JSON.
 
-Target (issue): drake_svgd >= 5x faster than the naive formulation at n = 2000, d = 2 and 7.
+The fused limit (``fused_limit``) is a minimal loop with its exponents precomputed: exp of
+each pair once (upper-triangle tiles) and the two products per tile, nothing else; the
+full-matrix limit is ``exp`` of all n^2 precomputed exponents plus one ``K @ [G, X, 1]``.
+``eager`` is ``RBFKernel(fused=False)`` (K built and stored, then ``K @ G``).
+
+Targets (issue): >= 10x faster than the naive step and within 3x of the fused limit at
+n = 2000, d = 7 (>= 5x at d = 2 and 7 earlier).
 """
 from __future__ import annotations
 
@@ -68,6 +74,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from drake_svgd.stein.kernels import (  # noqa: E402
     RBFKernel,
     _rbf_tiles,
+    _single_threaded_blas,
     median_heuristic_from_particles,
     stein_direction,
 )
@@ -80,6 +87,64 @@ F32_TOL = 1e-5            # drake_svgd float32 vs float64 phi, relative to max |
 
 KERNEL_F64 = RBFKernel()
 KERNEL_F32 = RBFKernel(dtype="float32")
+KERNEL_EAGER = RBFKernel(fused=False)
+LIMIT_TARGET = 3.0         # drake_svgd step within 3x of the fused limit
+NAIVE_TARGET = 10.0        # and >= 10x faster than the naive step (n = 2000, d = 7)
+
+
+# ----------------------------------------------------------------------------------------
+# The fused limit: the least any exact step must do with numpy primitives.
+# ----------------------------------------------------------------------------------------
+def fused_limit(X: np.ndarray, G: np.ndarray, h: float, block: int = 192):
+    """A minimal one-pass loop, its inputs prepared untimed. Returns ``run() -> K @ B``.
+
+    The exponents -|x_i - x_j|^2 / h of the upper-triangle tiles are computed beforehand;
+    ``run`` only exponentiates each tile once and does the two products per tile
+    (``T @ B_j``, ``T.T @ B_i``) with B = [G, X, 1]: exp of every pair once and the matrix
+    products once, nothing else (no bandwidth, no distances, no repulsion assembly).
+    """
+    n, d = X.shape
+    B = np.hstack([G, X, np.ones((n, 1))])
+    D = np.sum((X[:, None, :] - X[None, :, :]) ** 2, axis=-1) if n * n * d <= 5e7 else None
+    tiles = []
+    for i0 in range(0, n, block):
+        i1 = min(i0 + block, n)
+        for j0 in range(i0, n, block):
+            j1 = min(j0 + block, n)
+            if D is not None:
+                E = -D[i0:i1, j0:j1] / h
+            else:
+                diff = X[i0:i1, None, :] - X[None, j0:j1, :]
+                E = -np.sum(diff * diff, axis=-1) / h
+            tiles.append((i0, i1, j0, j1, np.ascontiguousarray(E)))
+    buf = np.empty(block * block)
+
+    def run():
+        out = np.zeros((n, B.shape[1]))
+        with _single_threaded_blas():
+            for i0, i1, j0, j1, E in tiles:
+                T = buf[:E.size].reshape(E.shape)
+                np.exp(E, out=T)
+                out[i0:i1] += T @ B[j0:j1]
+                if j0 != i0:
+                    out[j0:j1] += T.T @ B[i0:i1]
+        return out
+    return run
+
+
+def full_matrix_limit(X: np.ndarray, G: np.ndarray, h: float):
+    """The plain numpy floor on the whole matrix: ``exp`` of all n^2 precomputed
+    exponents and one product ``K @ [G, X, 1]``."""
+    n = X.shape[0]
+    B = np.hstack([G, X, np.ones((n, 1))])
+    D = np.sum((X[:, None, :] - X[None, :, :]) ** 2, axis=-1)
+    E = -D / h
+    buf = np.empty_like(E)
+
+    def run():
+        np.exp(E, out=buf)
+        return buf @ B
+    return run
 
 
 # ----------------------------------------------------------------------------------------
@@ -182,11 +247,17 @@ def run_case(n: int, d: int, repeats: int) -> Dict[str, object]:
     phi_f32 = drake_step(X, G, KERNEL_F32)
     err_f32 = _rel_err(phi_f32, phi_drake)
 
-    t_drake, t_naive, t_f32 = _interleaved(
+    phi_eager = drake_step(X, G, KERNEL_EAGER)
+    err_eager = _rel_err(phi_drake, phi_eager)
+    limit = fused_limit(X, G, k_eval.bandwidth)
+    full_limit = full_matrix_limit(X, G, k_eval.bandwidth)
+    t_drake, t_naive, t_f32, t_eager, t_limit, t_full = _interleaved(
         [lambda: drake_step(X, G), lambda: naive_step(X, G),
-         lambda: drake_step(X, G, KERNEL_F32)],
+         lambda: drake_step(X, G, KERNEL_F32), lambda: drake_step(X, G, KERNEL_EAGER),
+         limit, full_limit],
         repeats)
     drake_ms, naive_ms, f32_ms = _ms(t_drake), _ms(t_naive), _ms(t_f32)
+    eager_ms, limit_ms, full_ms = _ms(t_eager), _ms(t_limit), _ms(t_full)
     comps = _components(X, G, repeats)
     return {
         "n": n,
@@ -209,6 +280,14 @@ def run_case(n: int, d: int, repeats: int) -> Dict[str, object]:
         "drake_svgd_f32_ms_all": [1e3 * t for t in t_f32],
         "phi_rel_err_f32_vs_f64": err_f32,
         "f32_match": err_f32 <= F32_TOL,
+        "eager_ms": eager_ms,
+        "fused_vs_eager": eager_ms / drake_ms,
+        "phi_rel_err_fused_vs_eager": err_eager,
+        "fused_limit_ms": limit_ms,
+        "vs_fused_limit": drake_ms / limit_ms,
+        "f32_vs_fused_limit": f32_ms / limit_ms,
+        "full_matrix_limit_ms": full_ms,
+        "vs_full_matrix_limit": drake_ms / full_ms,
         "components_ms": comps,
     }
 
@@ -240,16 +319,20 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\nOne SVGD step (median of {args.repeats} interleaved repeats; "
           f"OPENBLAS_NUM_THREADS={blas}, 1-min load {load:.1f} on {os.cpu_count()} CPUs)\n")
-    print("| n | d | drake_svgd ms | naive ms | speed-up | drake_svgd f32 ms "
-          "| f32 speed-up | f32 vs f64 |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| n | d | drake_svgd ms | naive ms | speed-up | f32 ms | f32 speed-up "
+          "| eager (K stored) ms | fused limit ms | step / limit | f32 / limit "
+          "| full-matrix limit ms |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         print(f"| {r['n']} | {r['d']} | {r['drake_svgd_ms']:.2f} | {r['naive_ms']:.2f} "
               f"| {r['speedup']:.2f}x | {r['drake_svgd_f32_ms']:.2f} "
-              f"| {r['speedup_f32']:.2f}x | {r['f32_vs_f64']:.2f}x |")
+              f"| {r['speedup_f32']:.2f}x | {r['eager_ms']:.2f} | {r['fused_limit_ms']:.2f} "
+              f"| {r['vs_fused_limit']:.2f}x | {r['f32_vs_fused_limit']:.2f}x "
+              f"| {r['full_matrix_limit_ms']:.2f} |")
 
     names = list(results[0]["components_ms"])
-    print("\ndrake_svgd float64 step stages (ms, median; each stage timed separately)\n")
+    print("\neager float64 step (RBFKernel(fused=False)) stages (ms, median; each stage "
+          "timed separately)\n")
     print("| n | d | " + " | ".join(names) + " | sum | full step |")
     print("|---:|---:|" + "---:|" * (len(names) + 2))
     for r in results:
@@ -261,7 +344,14 @@ def main(argv=None) -> int:
     target_met = bool(target_cases) and all(r["speedup"] >= TARGET_SPEEDUP
                                             for r in target_cases)
     correct = all(r["fixed_h_match"] and r["heuristic_match"] and r["f32_match"]
-                  for r in results)
+                  and r["phi_rel_err_fused_vs_eager"] <= 1e-10 for r in results)
+    step_cases = [r for r in results if r["n"] == TARGET_N and r["d"] == 7]
+    for r in step_cases:
+        print(f"fastest-step targets at n = {TARGET_N}, d = 7: {r['speedup']:.1f}x the naive "
+              f"step (target >= {NAIVE_TARGET:g}x: "
+              f"{'met' if r['speedup'] >= NAIVE_TARGET else 'NOT met'}), "
+              f"{r['vs_fused_limit']:.2f}x the fused limit (target <= {LIMIT_TARGET:g}x: "
+              f"{'met' if r['vs_fused_limit'] <= LIMIT_TARGET else 'NOT met'})")
     print(f"\ncorrectness (fixed-h phi within {FIXED_H_TOL:g}, heuristic phi within "
           f"{HEURISTIC_TOL:g}, float32 phi within {F32_TOL:g} of float64): "
           f"{'OK' if correct else 'FAILED'}")

@@ -293,3 +293,17 @@ def test_fused_step_memory_is_far_below_n_squared():
 def test_bad_block_size_raises():
     with pytest.raises(ValueError, match="`block_size` must be a positive int"):
         RBFKernel(block_size=0)
+
+
+@pytest.mark.parametrize("n, max_pairs", [(40, 10_000), (301, 5_000), (1000, 3_000)])
+def test_bandwidth_from_particles_equals_the_distance_matrix_rule(n, max_pairs):
+    # Both take the median over the same pairs: all i < j when n(n-1)/2 <= max_pairs
+    # (n = 40: 780 pairs), else the shifted subset (301: 16 shifts; 1000: 3 shifts). The
+    # matrix rule's distances come from the expansion |x|^2 + |y|^2 - 2 x.y, so the two
+    # agree to rounding, not bitwise.
+    from drake_svgd.stein.kernels import median_heuristic_from_particles
+
+    X = np.random.default_rng(n).normal(size=(n, 4)) * [1.0, 2.0, 0.5, 3.0]
+    a = median_heuristic_from_particles(X, 1.3, max_pairs=max_pairs)
+    b = median_heuristic(pairwise_squared_distances(X), 1.3, max_pairs=max_pairs)
+    assert a == pytest.approx(b, rel=1e-12)
