@@ -86,6 +86,15 @@ class SvgdOptions:
         k(x, y) P, so every particle moves along P times its Stein direction. The target is
         unchanged; a P close to the inverse Hessian of a badly conditioned cost (e.g. a
         trajectory's acceleration cost) removes the crawl of plain gradient steps.
+    cost_hessian : (d, d) array or None
+        Hessian of a cost with a constant one (e.g. a trajectory's acceleration cost): each
+        particle then moves along A_i^-1 times its direction, A_i = alpha C + J_i^T L'' J_i
+        (Gauss-Newton metric of its potential), so a grown penalty costs no extra steps.
+        Replaces ``preconditioner``; the fixed points are unchanged.
+    stationarity_tolerance : float or None
+        If set, the inner loop converges when the mean over particles of phi_i . r_i (the
+        squared Newton decrement with ``cost_hessian``) stays below it, instead of the
+        displacement test of ``inner_tolerance``.
     before_step : callable or None
         Called as ``before_step(step_index)`` before every gradient step, e.g. to draw a new
         point subset of a stochastic objective (Stein ICP); the particles are re-evaluated
@@ -133,6 +142,8 @@ class SvgdOptions:
     hybrid_tolerance: float = 1e-2
     feasibility_phase: bool = False
     preconditioner: Any = None
+    cost_hessian: Any = None
+    stationarity_tolerance: Optional[float] = None
     before_step: Any = None
     executor: Any = None
     program_factory: Any = None

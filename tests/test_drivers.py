@@ -19,7 +19,7 @@ from drake_svgd.stein.step_size import (
 
 HISTORY_KEYS = {"outer_iteration", "gradient_steps", "inner_steps", "inner_converged",
                 "feasible_fraction", "max_violation", "mean_cost", "step_size", "wall_time",
-                "parameters"}
+                "parameters", "first_feasible_step"}
 
 
 def _quadratic_cost(centre):
@@ -265,3 +265,90 @@ def test_q_method_samples_a_gaussian_restricted_to_a_line():
     assert abs(u.mean()) < 0.05
     assert abs(u.std() - 1.0) < 0.05
     np.testing.assert_allclose(out.particles[:, 0].std(), 1.0 / np.sqrt(2.0), rtol=0.05)
+
+
+# --- Opt-in Gauss-Newton metric (cost_hessian) and stationarity test ----------------------
+
+def _stiff_problem():
+    # f = x^T C x / 2 with C = diag(1000, 1) (condition 1e3), g = 1 - x0 - x1 <= 0 (linear).
+    # Constrained optimum: C x = gamma (1, 1), x0 + x1 = 1 -> x = (1, 1000) / 1001.
+    C = np.diag([1000.0, 1.0])
+
+    def cost(X):
+        return 0.5 * np.einsum("ni,ij,nj->n", X, C, X), X @ C
+
+    def halfplane(X):
+        return (1.0 - X[:, 0] - X[:, 1])[:, None], np.tile([[[-1.0, -1.0]]], (X.shape[0], 1, 1))
+
+    return CallbackProblem(2, cost, inequalities=halfplane), C
+
+
+@pytest.mark.parametrize("formulation", [AugmentedLagrangian(initial_penalty=0.1),
+                                         QuadraticPenalty(initial_penalty=0.1,
+                                                          max_penalty=1e12)])
+def test_gauss_newton_metric_keeps_the_optimum_and_needs_far_fewer_steps(formulation):
+    # Kernel off: every particle is an independent penalty descent, so all must reach the
+    # constrained optimum; the metric changes the path, not the fixed point. Plain gradient
+    # steps need ~ condition-number (1e3) steps per e-fold on the soft mode; Newton-like steps
+    # a few per outer iteration. The 5x margin is far inside that gap.
+    problem, C = _stiff_problem()
+    X0 = np.random.default_rng(3).uniform(-1, 0, size=(4, 2))
+    x_star = np.array([1.0, 1000.0]) / 1001.0
+    common = dict(formulation=formulation, kernel=IndependentKernel(), method="Q",
+                  alpha=1.0, tolerance=1e-8, max_steps=20000, max_outer_iterations=60)
+    gn = _run(problem, X0, cost_hessian=C, stationarity_tolerance=1e-10, **common)
+    assert gn.inner_converged and np.all(gn.violation <= 1e-8)
+    np.testing.assert_allclose(gn.particles, np.tile(x_star, (4, 1)), atol=1e-6)
+    plain = _run(problem, X0, inner_tolerance=1e-9, **common)
+    assert gn.num_steps * 5 < plain.num_steps, (gn.num_steps, plain.num_steps)
+
+
+def test_p_method_metric_is_the_linearisation_of_the_direction():
+    # Quadratic cost, linear active constraints: the p method's direction is affine in a
+    # common translation v of all particles (the RBF kernel only sees differences), and its
+    # change is -M_i v. So M_i^-1 (phi(X + v) - phi(X)) must be -v for every particle.
+    from drake_svgd.stein.drivers import _gauss_newton_direction
+    from drake_svgd.stein.kernels import stein_direction
+    problem, C = _stiff_problem()
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1.0, -0.5, size=(5, 2))           # all infeasible: the row is active
+    v = np.array([0.01, -0.02])
+    qp = QuadraticPenalty(initial_penalty=50.0)
+    params = qp.init(1, 0, 1)
+    kernel = RBFKernel()
+
+    def phi(Xs):
+        E = problem.evaluate(Xs)
+        _, _, dL_dg = qp.evaluate(params, E.equalities, E.inequalities)
+        grad_U = 2.0 * E.cost_gradient + np.einsum("nm,nmd->nd", dL_dg, E.inequality_jacobian)
+        return stein_direction(kernel(Xs), -grad_U), E
+
+    phi0, E0 = phi(X)
+    phi1, _ = phi(X + v)
+    step = _gauss_newton_direction(phi1 - phi0, 2.0, C, np.ones_like(X), E0.equality_jacobian,
+                                   E0.inequality_jacobian, qp, params, E0, kernel(X).matrix,
+                                   is_q=False)
+    np.testing.assert_allclose(step, -np.tile(v, (5, 1)), rtol=1e-6, atol=1e-10)
+
+
+def test_first_feasible_step_is_exact():
+    # g = x0 <= 0 from x0 = 1, no cost, fixed step: x0_k = (1 - 2 eps d)^k = 0.5^k with
+    # eps d = 1/4, so x0 first drops to 1e-6 or below at k = 20 (0.5^20 = 9.5e-7).
+    problem = CallbackProblem(1, lambda X: (np.zeros(X.shape[0]), np.zeros_like(X)),
+                              inequalities=lambda X: (X.copy(), np.ones((X.shape[0], 1, 1))))
+    out = _run(problem, np.ones((1, 1)), kernel=IndependentKernel(), step_rule=FixedStep(0.25),
+               formulation=QuadraticPenalty(initial_penalty=1.0), method="Q", max_steps=30,
+               inner_max_steps=30, inner_tolerance=1e-12)  # one inner loop: d stays 1
+    assert out.history[-1]["first_feasible_step"] == 20
+
+
+def test_gauss_newton_and_stationarity_settings_are_checked():
+    problem, C = _stiff_problem()
+    X0 = np.zeros((2, 2))
+    with pytest.raises(ValueError, match="either `preconditioner` or `cost_hessian`"):
+        _run(problem, X0, cost_hessian=C, preconditioner=np.eye(2))
+    with pytest.raises(ValueError, match=r"`cost_hessian` must be a symmetric positive "
+                                         r"definite \(2, 2\)"):
+        _run(problem, X0, cost_hessian=np.eye(3))
+    with pytest.raises(ValueError, match="`stationarity_tolerance` must be positive"):
+        _run(problem, X0, stationarity_tolerance=0.0)

@@ -54,7 +54,8 @@ from .figures import save_figure
 __all__ = ["SVGD_METHODS", "PERMUTATIONS", "START_KINDS", "TrajectoryRow", "TrialStats",
            "TrajectoryReport", "run_trajectory", "check_trajectories", "scaled_preconditioner",
            "initial_particles", "format_tables", "plot_outer_iterations",
-           "plot_comparison", "plot_steps", "add_arguments", "run_cli"]
+           "plot_comparison", "plot_steps", "run_steps_study", "format_steps_table",
+           "STUDY_RULE", "add_arguments", "run_cli"]
 
 #: (label, method, formulation, kernel) of every SVGD-core run, in table order.
 SVGD_METHODS: Tuple[Tuple[str, str, str, str], ...] = (
@@ -71,6 +72,15 @@ PERMUTATIONS: Tuple[Tuple[str, str], ...] = (
     ("p", "augmented_lagrangian"), ("p", "quadratic_penalty"))
 START_KINDS = ("perturbed", "straight")
 CLEARANCE_TOLERANCE = 1e-6
+#: What made the difference (Q method, perturbed start): (label, settings).
+ABLATION_VARIANTS = (
+    ("P = inv(H), displacement test (session 1)", {"gauss_newton": False,
+                                                   "stationarity": False}),
+    ("P = inv(H), stationarity test", {"gauss_newton": False, "stationarity": True}),
+    ("Gauss-Newton metric, displacement test", {"gauss_newton": True, "stationarity": False}),
+    ("Gauss-Newton metric, stationarity test (STUDY_RULE)", {"gauss_newton": True,
+                                                             "stationarity": True}),
+)
 BOX_INSET = 0.05
 
 
@@ -105,6 +115,7 @@ class TrialStats:
     steps_to_convergence: List[Optional[int]]
     steps_to_feasible: List[Optional[int]]
     wall_times: List[float]
+    checks_passed: List[float] = field(default_factory=list)  # fraction of final paths
 
     def quartiles(self, which: str) -> Tuple[float, float, float, int]:
         """(q1, median, q3, number reached); unreached trials count as +inf (censored)."""
@@ -185,11 +196,14 @@ def check_trajectories(problem: TrajectoryProblem, X: np.ndarray,
 
 
 def _steps_to_feasible(history: Sequence[dict]) -> Optional[int]:
-    """Gradient steps at the end of the first outer iteration with every particle feasible.
+    """Gradient steps until every particle was first feasible.
 
-    The history has one entry per outer iteration, so this is resolved to outer iterations
-    (an upper bound on the first step at which all particles were feasible).
+    Exact (to the step) from the driver's ``first_feasible_step``; a history without it is
+    resolved to outer iterations: the steps at the end of the first outer iteration with
+    every particle feasible (an upper bound).
     """
+    if history and "first_feasible_step" in history[-1]:
+        return history[-1]["first_feasible_step"]
     for h in history:
         if h.get("outer_iteration", 0) > 0 and h["feasible_fraction"] == 1.0:
             return int(h["gradient_steps"])
@@ -212,8 +226,39 @@ def _row(problem, start, label, X_init, X, costs, feasible, violations, status, 
         steps_to_feasible=steps_feasible, outer_iterations=outer, wall_time=wall)
 
 
+#: The one stopping rule and schedule of the four permutations (and the kernel-off run).
+#: Every particle moves along M_i^-1 phi_i, M_i the Gauss-Newton linearisation of its
+#: direction (``cost_hessian`` = the acceleration cost's constant Hessian; stein/drivers.py);
+#: an inner loop has converged when the mean over particles of phi_i . M_i^-1 phi_i (the
+#: squared Newton decrement, in nats of the potential U) stays below 1e-3 for 3 steps
+#: (at least 10, at most 200 steps per inner loop); the run succeeds when, at the end of a
+#: converged inner loop, every particle is feasible to 1e-6; budget 5000 steps. Penalty 0.1,
+#: x4 per outer iteration, capped at 1e10 (the p method's kernel-shared gradients leave
+#: a violation of ~1e3 / d, so 1e-6 needs d ~ 1e9). Box by projection for Q and p.
+STUDY_RULE = {"stationarity_tolerance": 1e-3, "inner_max_steps": 200,
+              "initial_penalty": 0.1, "penalty_growth": 4.0, "max_penalty": 1e10}
+
+
 def _svgd_options(method, formulation, kernel, alpha, max_steps, preconditioner,
-                  record=False, initial_penalty=0.1) -> SvgdOptions:
+                  record=False, initial_penalty=0.1, problem=None,
+                  stationarity: bool = True) -> SvgdOptions:
+    """Options of one SVGD run.
+
+    With ``problem`` (and a Q or p method) the run uses ``STUDY_RULE``: the Gauss-Newton
+    metric from the cost's Hessian and, if ``stationarity``, the stationarity test. Without
+    it, the constant ``preconditioner`` and the core's displacement test (session 1's runs,
+    kept for the ablation and the hybrid).
+    """
+    if problem is not None and method in ("Q", "p"):
+        rule = STUDY_RULE
+        return SvgdOptions(
+            alpha=alpha, method=method, formulation=formulation, kernel=kernel,
+            formulation_parameters={k: rule[k] for k in
+                                    ("initial_penalty", "penalty_growth", "max_penalty")},
+            cost_hessian=problem.acceleration_hessian(), box="project",
+            stationarity_tolerance=rule["stationarity_tolerance"] if stationarity else None,
+            inner_max_steps=rule["inner_max_steps"], max_steps=max_steps,
+            record_particles=record)
     return SvgdOptions(alpha=alpha, method=method, formulation=formulation, kernel=kernel,
                        formulation_parameters={"initial_penalty": initial_penalty,
                                                "penalty_growth": 4.0},
@@ -280,7 +325,7 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
         finals[f"{start}/initial"] = X_init
         for label, method, formulation, kernel in methods:
             options = _svgd_options(method, formulation, kernel, alpha, max_steps, P,
-                                    record=make_figures)
+                                    record=make_figures, problem=problem)
             t0 = time.perf_counter()
             result = SvgdSolver().Solve(problem.prog, X_init, options)
             wall = time.perf_counter() - t0
@@ -313,40 +358,31 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
                 f"classes {row.homotopy_classes:2d} cost median {row.cost_median:.3f} "
                 f"{per_solve:.2f} s per solve")
 
-    n_trial = trial_particles or num_particles
-    steps_trial = trial_max_steps or max_steps
-    stats = {pf: TrialStats(pf[0], pf[1], [], [], []) for pf in PERMUTATIONS}
-    for trial in range(num_trials):
-        X_init = initial_particles(problem, n_trial, 1000 + trial, "perturbed")
-        for method, formulation in PERMUTATIONS:  # interleaved: load drift hits all alike
-            options = _svgd_options(method, formulation, "rbf", alpha, steps_trial, P)
-            result = SvgdSolver().Solve(problem.prog, X_init, options)
-            s = stats[(method, formulation)]
-            s.steps_to_convergence.append(
-                result.num_gradient_steps if result.is_success() else None)
-            s.steps_to_feasible.append(_steps_to_feasible(result.history))
-            s.wall_times.append(result.wall_time)
-        if num_trials:
-            say(f"  trial {trial + 1}/{num_trials} done")
-    trials = list(stats.values())
+    trials = run_steps_study(num_trials, trial_particles or num_particles, num_waypoints,
+                             alpha, trial_max_steps or max_steps, log=log) if num_trials else []
 
     ablation_rows: List[dict] = []
     if ablation:
         X_init = initial_particles(problem, num_particles, seed, "perturbed")
-        for use in (False, True):
-            pre = scaled_preconditioner(problem) if use else None
-            options = _svgd_options("Q", "augmented_lagrangian", "rbf", alpha, max_steps, pre)
-            result = SvgdSolver().Solve(problem.prog, X_init, options)
-            ablation_rows.append({
-                "preconditioner": "inv(H), max eig 1" if use else "none",
-                "status": result.status.value, "gradient_steps": result.num_gradient_steps,
-                "steps_to_feasible": _steps_to_feasible(result.history),
-                "feasible_fraction": float(result.feasible.mean()),
-                "max_violation": float(result.violations.max()),
-                "cost_median": float(np.median(result.costs)),
-                "wall_time": result.wall_time})
-            say(f"  ablation preconditioner={use}: {result.status.value}, "
-                f"{result.num_gradient_steps} steps, {result.wall_time:.1f} s")
+        for form in ("augmented_lagrangian", "quadratic_penalty"):
+            for label, kw in ABLATION_VARIANTS:
+                # Same schedule, box and budget; only the metric and the inner test vary.
+                options = _svgd_options("Q", form, "rbf", alpha, max_steps, None,
+                                        problem=problem, stationarity=kw["stationarity"])
+                if not kw["gauss_newton"]:
+                    options = options.replace(cost_hessian=None,
+                                              preconditioner=scaled_preconditioner(problem))
+                result = SvgdSolver().Solve(problem.prog, X_init, options)
+                ablation_rows.append({
+                    "formulation": form, "variant": label,
+                    "status": result.status.value, "gradient_steps": result.num_gradient_steps,
+                    "steps_to_feasible": _steps_to_feasible(result.history),
+                    "feasible_fraction": float(result.feasible.mean()),
+                    "max_violation": float(result.violations.max()),
+                    "cost_median": float(np.median(result.costs)),
+                    "wall_time": result.wall_time})
+                say(f"  ablation Q/{form} {label}: {result.status.value}, "
+                    f"{result.num_gradient_steps} steps, {result.wall_time:.1f} s")
 
     report = TrajectoryReport(num_particles, num_waypoints, alpha, max_steps, num_trials,
                               rows, trials, ablation_rows, snapshots, finals)
@@ -360,10 +396,71 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
                 report.figures[f"comparison_{start}"] = str(plot_comparison(
                     report, problem, start, out / f"trajectory_comparison_{start}.png"))
             if num_trials:
-                report.figures["steps"] = str(plot_steps(report, out / "trajectory_steps.png"))
+                report.figures["steps"] = str(plot_steps(report.trials, report.max_steps,
+                                                         out / "trajectory_steps.png"))
         (out / "trajectory.json").write_text(json.dumps(report.to_json(), indent=2))
         (out / "trajectory.md").write_text(format_tables(report))
     return report
+
+
+def run_steps_study(num_trials: int = 50, num_particles: int = 20, num_waypoints: int = 20,
+                    alpha: float = 1000.0, max_steps: int = 5000, first_seed: int = 1000,
+                    json_path: Optional[str] = None, resume: bool = False,
+                    permutations: Sequence[Tuple[str, str]] = PERMUTATIONS,
+                    log=print) -> List[TrialStats]:
+    """Item 4: steps until convergence and until every particle is feasible, per permutation.
+
+    Trial k starts every permutation from the same perturbed particles (seed
+    ``first_seed + k``), interleaved so load drift hits all alike, under ``STUDY_RULE``.
+    Every final path is checked (``check_trajectories``); a run counts as converged only if
+    the solver reports success *and* every path passes. With ``json_path`` the statistics
+    are written after every trial; ``resume`` continues a file of the same configuration.
+    """
+    from ..solver import SvgdSolver
+    problem = make_trajectory_problem(num_waypoints)
+    config = {"num_particles": num_particles, "num_waypoints": num_waypoints, "alpha": alpha,
+              "max_steps": max_steps, "first_seed": first_seed, "rule": STUDY_RULE,
+              "permutations": [list(p) for p in permutations]}
+    stats = {pf: TrialStats(pf[0], pf[1], [], [], [], []) for pf in permutations}
+    done = 0
+    path = Path(json_path) if json_path is not None else None
+    if resume and path is not None and path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("config") != config:
+            raise ValueError(f"{path} holds a study of another configuration "
+                             f"({saved.get('config')}); remove it or drop `resume`")
+        for t in saved["trials"]:
+            stats[(t["method"], t["formulation"])] = TrialStats(**t)
+        done = min(len(t.steps_to_convergence) for t in stats.values())
+    for trial in range(done, num_trials):
+        X_init = initial_particles(problem, num_particles, first_seed + trial, "perturbed")
+        for method, formulation in permutations:
+            options = _svgd_options(method, formulation, "rbf", alpha, max_steps, None,
+                                    problem=problem)
+            result = SvgdSolver().Solve(problem.prog, X_init, options)
+            passed = check_trajectories(problem, result.particles)
+            s = stats[(method, formulation)]
+            s.steps_to_convergence.append(
+                result.num_gradient_steps if result.is_success() and passed.all() else None)
+            s.steps_to_feasible.append(_steps_to_feasible(result.history))
+            s.wall_times.append(result.wall_time)
+            s.checks_passed.append(float(passed.mean()))
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"config": config, "trials": [
+                asdict(t) for t in stats.values()]}, indent=1))
+            tmp.replace(path)
+        if log is not None:
+            log(f"  trial {trial + 1}/{num_trials}: " + ", ".join(
+                f"{m}-{_short(f)} {_fmt(stats[(m, f)].steps_to_convergence[-1])}"
+                f"/{_fmt(stats[(m, f)].steps_to_feasible[-1])}" for m, f in permutations)
+                + " (steps converged / all feasible)")
+    return list(stats.values())
+
+
+def _short(formulation: str) -> str:
+    return "AL" if formulation.startswith("aug") else "QP"
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,35 +491,48 @@ def format_tables(report: TrajectoryReport) -> str:
             f"{r.cost_min:.3f} / {r.cost_median:.3f} / {r.cost_max:.3f} | {r.cost_iqr:.3f} | "
             f"{_fmt(r.gradient_steps)} | {_fmt(r.steps_to_feasible)} | {r.wall_time:.1f} |")
     if report.trials:
-        lines += [
-            "",
-            f"Gradient steps over {report.num_trials} seeds (perturbed start). Quartiles "
-            "treat a trial that did not get there within the budget as +inf (censored), so "
-            "'inf' means more than a quarter / half / three quarters did not. Steps to all "
-            "feasible are resolved to outer iterations (the history has one entry per outer "
-            "iteration).",
-            "",
-            "| method | formulation | converged | convergence q1 / median / q3 | all feasible "
-            "| all feasible q1 / median / q3 | median time [s] |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for t in report.trials:
-            c1, c2, c3, nc = t.quartiles("steps_to_convergence")
-            f1, f2, f3, nf = t.quartiles("steps_to_feasible")
-            n = len(t.steps_to_convergence)
-            lines.append(
-                f"| {t.method} | {t.formulation} | {nc}/{n} | {c1:g} / {c2:g} / {c3:g} | "
-                f"{nf}/{n} | {f1:g} / {f2:g} / {f3:g} | {np.median(t.wall_times):.1f} |")
+        lines += [""] + format_steps_table(report.trials, report.max_steps)
     if report.ablation:
-        lines += ["", "Preconditioner ablation (Q / augmented Lagrangian, perturbed start):", "",
-                  "| preconditioner | status | steps | steps to all feasible | feasible "
-                  "| max violation | cost median | time [s] |", "|---|---|---|---|---|---|---|---|"]
+        lines += ["", "What made the difference (Q method, perturbed start, same schedule, box "
+                  "and budget; only the metric and the inner-loop test vary):", "",
+                  "| formulation | variant | status | steps | steps to all feasible | feasible "
+                  "| max violation | cost median | time [s] |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for a in report.ablation:
             lines.append(
-                f"| {a['preconditioner']} | {a['status']} | {a['gradient_steps']} | "
-                f"{_fmt(a['steps_to_feasible'])} | {a['feasible_fraction']:.2f} | "
-                f"{a['max_violation']:.1e} | {a['cost_median']:.3f} | {a['wall_time']:.1f} |")
+                f"| {a['formulation']} | {a['variant']} | {a['status']} | "
+                f"{a['gradient_steps']} | {_fmt(a['steps_to_feasible'])} | "
+                f"{a['feasible_fraction']:.2f} | {a['max_violation']:.1e} | "
+                f"{a['cost_median']:.3f} | {a['wall_time']:.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def format_steps_table(trials: Sequence[TrialStats], max_steps: int) -> List[str]:
+    """Markdown lines: medians and quartiles of the step-count study per permutation."""
+    n = max((len(t.steps_to_convergence) for t in trials), default=0)
+    lines = [
+        f"Gradient steps over {n} seeds (perturbed start, <= {max_steps} steps; rule: "
+        "``STUDY_RULE`` in experiments/trajectory.py). Converged = the solver's success "
+        "(every particle feasible to 1e-6 at the end of a converged inner loop) and every "
+        "final path passes the clearance check. Quartiles treat a trial that did not get "
+        "there as +inf (censored), so 'inf' means more than a quarter / half / three "
+        "quarters did not. Steps to all feasible: the first step after which every "
+        "particle was feasible.",
+        "",
+        "| method | formulation | converged | convergence q1 / median / q3 | all feasible "
+        "| all feasible q1 / median / q3 | paths passing check | median time [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for t in trials:
+        c1, c2, c3, nc = t.quartiles("steps_to_convergence")
+        f1, f2, f3, nf = t.quartiles("steps_to_feasible")
+        k = len(t.steps_to_convergence)
+        checks = f"{np.mean(t.checks_passed):.3f}" if t.checks_passed else "-"
+        lines.append(
+            f"| {t.method} | {t.formulation} | {nc}/{k} | {c1:g} / {c2:g} / {c3:g} | "
+            f"{nf}/{k} | {f1:g} / {f2:g} / {f3:g} | {checks} | "
+            f"{np.median(t.wall_times) if t.wall_times else float('nan'):.1f} |")
+    return lines
 
 
 def _draw_scene(ax, problem: TrajectoryProblem, paths: np.ndarray, title: str, ok=None):
@@ -499,7 +609,7 @@ def plot_comparison(report: TrajectoryReport, problem: TrajectoryProblem, start:
     return save_figure(fig, path, dpi=90)
 
 
-def plot_steps(report: TrajectoryReport, path) -> Path:
+def plot_steps(trials: Sequence[TrialStats], max_steps: int, path) -> Path:
     """Box plot of gradient steps per permutation (paper Fig. traj_iterations).
 
     Trials that did not converge are drawn at the budget (marked x) and counted in the label.
@@ -511,16 +621,16 @@ def plot_steps(report: TrajectoryReport, path) -> Path:
     for ax, which, title in ((axes[0], "steps_to_convergence", "until convergence"),
                              (axes[1], "steps_to_feasible", "until every particle feasible")):
         data, labels = [], []
-        for t in report.trials:
+        for t in trials:
             values = getattr(t, which)
-            arr = np.array([report.max_steps if v is None else v for v in values], float)
+            arr = np.array([max_steps if v is None else v for v in values], float)
             data.append(arr)
             missed = sum(v is None for v in values)
             labels.append(f"{t.method}-{'AL' if t.formulation.startswith('aug') else 'QP'}"
                           f"\n({missed}/{len(values)} not)")
         ax.boxplot(data)
         ax.set_xticks(range(1, len(labels) + 1), labels)
-        for k, (t, arr) in enumerate(zip(report.trials, data), start=1):
+        for k, (t, arr) in enumerate(zip(trials, data), start=1):
             miss = np.array([v is None for v in getattr(t, which)])
             ax.plot(np.full(miss.sum(), k), arr[miss], "rx", ms=4)
         ax.set_title(f"gradient steps {title}", fontsize=9)
@@ -546,6 +656,12 @@ def add_arguments(parser) -> None:
                         help="initial particles IPOPT starts from (default: all; quick: 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/trajectory")
+    parser.add_argument("--steps-study", action="store_true",
+                        help="run only the step-count study (item 4): Q/p x AL/QP over "
+                             "--trials seeds, written to OUT/steps_study.json after every "
+                             "trial, then its table and box plot")
+    parser.add_argument("--resume", action="store_true",
+                        help="with --steps-study: continue OUT/steps_study.json")
 
 
 def run_cli(args) -> int:
@@ -553,6 +669,8 @@ def run_cli(args) -> int:
     n = args.num_particles or (8 if quick else 20)
     steps = args.max_steps or (400 if quick else 5000)
     trials = args.trials if args.trials is not None else (3 if quick else 50)
+    if args.steps_study:
+        return _run_steps_study_cli(args, n, steps, trials)
     num_ipopt = args.num_ipopt if args.num_ipopt is not None else (1 if quick else None)
     print(f"drake-svgd trajectory: {n} particles, T = {args.num_waypoints}, alpha "
           f"{args.alpha:g}, <= {steps} steps, {trials} trials")
@@ -565,5 +683,24 @@ def run_cli(args) -> int:
     for name, fig in report.figures.items():
         print(f"figure {name}: {fig}")
     print(f"table: {args.out}/trajectory.md, json: {args.out}/trajectory.json\n"
+          f"total {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def _run_steps_study_cli(args, n: int, steps: int, trials: int) -> int:
+    out = Path(args.out)
+    json_path = out / "steps_study.json"
+    print(f"drake-svgd trajectory --steps-study: {trials} trials x {len(PERMUTATIONS)} "
+          f"permutations, {n} particles, T = {args.num_waypoints}, <= {steps} steps; "
+          f"writing {json_path} after every trial")
+    start = time.perf_counter()
+    stats = run_steps_study(trials, n, args.num_waypoints, args.alpha, steps,
+                            json_path=str(json_path), resume=args.resume)
+    table = "\n".join(format_steps_table(stats, steps)) + "\n"
+    (out / "steps_study.md").write_text(table)
+    figure = plot_steps(stats, steps, out / "trajectory_steps_study.png")
+    print()
+    print(table)
+    print(f"figure: {figure}\ntable: {out / 'steps_study.md'}, json: {json_path}\n"
           f"total {time.perf_counter() - start:.0f} s")
     return 0

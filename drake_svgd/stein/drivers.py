@@ -14,6 +14,18 @@ below ``inner_tolerance`` times the particles' RMS spread (at least ``inner_min_
 at most ``inner_max_steps``; a step that no step size passes ends it unconverged); then
 theta is updated. The run succeeds when, at the end of an inner loop, every particle is feasible
 to ``tolerance`` and that inner loop converged.
+
+Opt-in (``cost_hessian``): a per-particle Gauss-Newton metric A_i = alpha D_i C D_i +
+J_i^T diag(L'') J_i (C the cost's Hessian, D_i the box map's derivative, J_i the residual
+Jacobians, L'' the formulation's curvature in each residual) replaces the constant
+preconditioner: phi_i <- A_i^-1 phi_i. A stiff penalty then costs no more steps than a soft
+one (the stiff normal direction gets a Newton step), and since every A_i is invertible the
+fixed points phi = 0 of the particle system are unchanged. Opt-in
+(``stationarity_tolerance``): the inner loop converges when the mean over particles of
+phi_i . r_i (r_i the direction before A_i^-1 or P; with the Gauss-Newton metric the squared
+Newton decrement, in units of U) stays below it for ``inner_patience`` steps: a test on the
+direction, not on the step, so a small step from a grown penalty does not fake convergence
+and no collapsed-step guard is needed.
 """
 from __future__ import annotations
 
@@ -54,6 +66,8 @@ class SteinSettings:
     trust_radius: float = 0.2
     stop_when_saturated: bool = False
     before_step: Optional[Callable[[int], None]] = None
+    cost_hessian: Optional[np.ndarray] = None
+    stationarity_tolerance: Optional[float] = None
 
 
 class StepRecord(NamedTuple):
@@ -186,6 +200,18 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
             raise ValueError(f"`preconditioner` must be a symmetric positive definite ({d}, {d}) "
                              f"matrix, got shape {P.shape}")
         P_inv = np.linalg.inv(P)
+    C = None
+    if settings.cost_hessian is not None:
+        if P is not None:
+            raise ValueError("give either `preconditioner` or `cost_hessian`, not both: the "
+                             "Gauss-Newton metric built from `cost_hessian` replaces P")
+        C = np.asarray(settings.cost_hessian, dtype=float)
+        if C.shape != (d, d) or not np.allclose(C, C.T) or np.any(np.linalg.eigvalsh(C) <= 0):
+            raise ValueError(f"`cost_hessian` must be a symmetric positive definite ({d}, {d}) "
+                             f"matrix, got shape {C.shape}")
+    stat_tol = settings.stationarity_tolerance
+    if stat_tol is not None and not (np.isfinite(stat_tol) and stat_tol > 0):
+        raise ValueError(f"`stationarity_tolerance` must be positive and finite, got {stat_tol}")
     X = box.project(box.to_particles(np.asarray(X0, float)))
     Y, E = space.evaluate(X, gradients=True)
 
@@ -213,9 +239,12 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
     outer = 0
     inner_converged = False
     last_record = StepRecord(float("nan"), 0, False, float("nan"))
+    # First gradient step after which every particle was feasible (None: not yet).
+    first_feasible = (0 if np.all(max_violation(E, Y, problem.lower, problem.upper)
+                                  <= settings.tolerance) else None)
     if settings.record_particles:
         history.append(_history_entry(0, 0, 0, Y, E, box, params, formulation, last_record,
-                                      start, True, settings))
+                                      start, True, settings, None, first_feasible))
     stale = False  # E lags X (only with before_step: see below)
     while True:
         inner_steps = 0
@@ -244,7 +273,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 phi = stein_direction(k_eval, -alpha * df) - grad_L
             else:
                 phi = stein_direction(k_eval, -grad_U)
-            if P is not None:
+            raw = phi
+            if C is not None:
+                phi = _gauss_newton_direction(phi, alpha, C, dy_dx, Jh, Jg, formulation,
+                                              params, E, k_eval.matrix, is_q)
+            elif P is not None:
                 # Matrix-valued kernel k(x, y) P (Wang et al. 2019): the Stein direction and
                 # the repulsion both get P, the target stays the same.
                 phi = phi @ P
@@ -254,8 +287,14 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 # the line search sees match the step it can take.
                 phi = np.where(((X <= box.lower) & (phi < 0)) | ((X >= box.upper) & (phi > 0)),
                                0.0, phi)
-            # |phi|^2 in the metric of the step (P^-1 with a preconditioner).
-            phi_norm_sq = np.sum(phi * (phi if P_inv is None else phi @ P_inv), axis=1)
+            # |phi|^2 in the metric of the step (P^-1 with a preconditioner, A_i with the
+            # Gauss-Newton metric: phi_i . A_i phi_i = phi_i . raw_i).
+            if C is not None:
+                phi_norm_sq = np.sum(phi * raw, axis=1)
+            else:
+                phi_norm_sq = np.sum(phi * (phi if P_inv is None else phi @ P_inv), axis=1)
+            stat_i = np.sum(phi * raw, axis=1)
+            stationarity = float(np.mean(stat_i))
             slope = np.sum(grad_U * phi, axis=1)
             if not per_particle:
                 slope, phi_norm_sq = float(slope.sum()), float(phi_norm_sq.sum())
@@ -276,6 +315,9 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                     # The next step draws a new objective first; evaluating on the old one
                     # here would be thrown away.
                     Y, stale = box.to_problem(X), True
+            if first_feasible is None and not stale and np.all(
+                    max_violation(E, Y, problem.lower, problem.upper) <= settings.tolerance):
+                first_feasible = num_steps
             if progress is not None and num_steps % 10 == 0:
                 progress({"steps": num_steps, "step_size": info.step_size,
                           "feasible": float(np.mean(max_violation(E, Y, problem.lower,
@@ -285,8 +327,13 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 largest_step = max(largest_step, info.step_size)
             # A small displacement means convergence only if the step size has not collapsed
             # (a stiff particle can force a tiny shared step while the others still move).
-            if (info.accepted and displacement <= settings.inner_tolerance * _spread(X)
-                    and info.step_size >= settings.collapsed_step_ratio * largest_step):
+            if stat_tol is not None:
+                # The direction at the step's start point: a step-free stationarity test.
+                quiet = info.accepted and stationarity <= stat_tol
+            else:
+                quiet = (info.accepted and displacement <= settings.inner_tolerance * _spread(X)
+                         and info.step_size >= settings.collapsed_step_ratio * largest_step)
+            if quiet:
                 quiet_steps += 1
             else:
                 quiet_steps = 0
@@ -295,7 +342,11 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                 inner_converged = True
                 break
             if not info.accepted:
-                # No step size passes the test: end this inner loop, not converged.
+                # No step size passes the test: end this inner loop, not converged, unless
+                # the direction already passes the stationarity test (then the decrease a
+                # step could make is below the objective's rounding: measured at squared
+                # decrements ~1e-12 with a 1e4 penalty).
+                inner_converged = stat_tol is not None and stationarity <= stat_tol
                 break
         outer += 1
         if stale:
@@ -305,7 +356,7 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
         all_feasible = bool(np.all(violation <= settings.tolerance))
         history.append(_history_entry(outer, num_steps, inner_steps, Y, E, box, params,
                                       formulation, last_record, start, inner_converged,
-                                      settings, violation))
+                                      settings, violation, first_feasible))
         if (all_feasible and inner_converged) or num_steps >= settings.max_steps \
                 or outer >= settings.max_outer_iterations:
             break
@@ -315,7 +366,12 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
             # outer iterations would repeat the same inner problem.
             break
         params = formulation.update(params, E.equalities, E.inequalities, settings.pooling)
-        # Barrier parameters changed: the step state's memory is still a fine first guess.
+        # Barrier parameters changed: the step state's memory is still a fine first guess,
+        # except after a rejected step, which leaves the line search at its minimum step
+        # (each later step would then try once and be rejected again). Restarted only with
+        # the stationarity test, so runs of the displacement test are unchanged.
+        if stat_tol is not None and not last_record.accepted:
+            step_state = step_rule.init(X)
     if isinstance(problem, InequalityBox):
         E = _strip_box_rows(E, problem)
         problem = problem.inner
@@ -324,6 +380,50 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
                         history=history, num_steps=num_steps, num_outer_iterations=outer,
                         inner_converged=inner_converged, num_evaluations=space.num_evaluations,
                         wall_time=time.perf_counter() - start)
+
+
+def _residual_curvature(formulation, params, E: Evaluation, delta: float = 1e-7):
+    """Elementwise second derivative of L in each residual, by a central difference of dL.
+
+    L is a sum over residual rows in every formulation, so one perturbation of all rows at
+    once gives every row's curvature (exact for the piecewise quadratic penalties away
+    from a kink).
+    """
+    h, g = E.equalities, E.inequalities
+    _, dh_p, dg_p = formulation.evaluate(params, h + delta, g + delta)
+    _, dh_m, dg_m = formulation.evaluate(params, h - delta, g - delta)
+    kh = np.broadcast_to((dh_p - dh_m) / (2 * delta), h.shape)
+    kg = np.broadcast_to((dg_p - dg_m) / (2 * delta), g.shape)
+    return np.nan_to_num(kh, posinf=0.0, neginf=0.0), np.nan_to_num(kg, posinf=0.0, neginf=0.0)
+
+
+def _gauss_newton_direction(phi, alpha, C, dy_dx, Jh, Jg, formulation, params, E, K, is_q):
+    """phi_i <- M_i^-1 phi_i with M_i the Gauss-Newton linearisation of phi_i (batched).
+
+    M_j = alpha D_j C D_j + J_j^T diag(L''_j) J_j is particle j's Gauss-Newton Hessian of U_j.
+    The Q method uses M_i (its penalty gradient is its own). In the p method every gradient
+    passes through the kernel, so phi_i moves by -(1/n) sum_j k_ij M_j delta when particle i
+    and its neighbours move by delta: that smoothed matrix is the metric (with M_i alone, a
+    neighbour's stiff penalty threw particles out: costs rose from 0.15 to 131).
+    """
+    n, d = phi.shape
+    kh, kg = _residual_curvature(formulation, params, E)
+    A_cost = alpha * dy_dx[:, :, None] * C[None] * dy_dx[:, None, :]
+    A_pen = np.zeros((n, d, d))
+    for k, J in ((kh, Jh), (kg, Jg)):
+        if J.shape[1]:
+            A_pen += np.swapaxes(J * np.maximum(k, 0.0)[:, :, None], 1, 2) @ J
+    def smooth(A):  # (1/n) sum_j k_ij A_j; K may be sparse (the independent kernel)
+        return np.asarray(K @ A.reshape(n, -1), dtype=float).reshape(n, d, d) / n
+
+    # Measured (trajectory, Q / augmented Lagrangian): smoothing the cost curvature in the Q
+    # method as well shrank its steps to 0.1 - 0.2 and no inner loop converged in 5000
+    # steps; with the particle's own curvature it succeeded in 1320.
+    M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
+    # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0).
+    ridge = 1e-12 * np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
+    M += (ridge + 1e-300)[:, None, None] * np.eye(d)[None]
+    return np.linalg.solve(M, phi[..., None])[..., 0]
 
 
 def _take_params(params, indices):
@@ -339,7 +439,7 @@ def _strip_box_rows(E: Evaluation, wrapped: InequalityBox) -> Evaluation:
 
 
 def _history_entry(outer, steps, inner_steps, Y, E, box, params, formulation, record, start,
-                   inner_converged, settings, violation=None):
+                   inner_converged, settings, violation=None, first_feasible=None):
     if violation is None:
         violation = max_violation(E, Y, box.lower, box.upper)
     entry = {
@@ -353,6 +453,7 @@ def _history_entry(outer, steps, inner_steps, Y, E, box, params, formulation, re
         "step_size": float(record.step_size),
         "wall_time": time.perf_counter() - start,
         "parameters": formulation.summary(params),
+        "first_feasible_step": first_feasible,
     }
     if settings.record_particles:
         entry["particles"] = np.array(Y, copy=True)
