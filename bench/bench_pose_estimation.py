@@ -1,18 +1,19 @@
-"""Where a Stein ICP step spends its time, and a faster SE(3) kernel construction.
+"""Where a Stein ICP step spends its time, and the SE(3) kernel's two constructions.
 
 Times, at n poses and the experiment's subset size, interleaved A B A B in one run:
 
 * ``nn``: the cKDTree query of the ICP cost (all n * N transformed model points at once);
 * ``cost``: the whole ICP cost with its gradient (``PoseProblem.cost_batch``, NN included);
-* ``kernel``: ``SE3Kernel()(X)`` (n^2 rotation matrices and their logs);
-* ``kernel_quaternion``: a prototype with the same output that takes the pair logs from
-  unit quaternions: ``cos(theta_ij / 2) = |q_i . q_j|`` for all pairs is one (n, 4) x (4, n)
-  product, and the vector part of ``q_i^* q_j`` is three outer products and a cross
-  product, instead of n^2 3x3 products, traces and the SO(3) log's branches;
+* ``capture``: the capture cost of the table-wide start (both directions, untruncated);
+* ``kernel``: ``SE3Kernel()(X)``, whose pair logs ``Log(R_i^T R_j)`` come from unit
+  quaternions (an (n, 4) x (4, n) product and a few outer products);
+* ``kernel_matrix_log``: the same kernel with the pair logs from n^2 3x3 rotation products
+  and the SO(3) log's branches (``log_rotation``), the construction it replaced;
 
-on two particle sets: ``broad`` (the experiment's initial draw) and ``near`` (poses within
-a few mm of the truth, upright, any yaw: the state the run spends most steps in). Prints a
-markdown table and writes JSON (default ``bench/results/pose_estimation.json``).
+on two particle sets: ``broad`` (the experiment's initial draw: positions over the table,
+axis-angle in the ball of radius pi) and ``near`` (poses within a few mm of the truth,
+upright, any yaw: the state the run spends most steps in). Prints a markdown table and
+writes JSON (default ``bench/results/pose_estimation.json``).
 
     python bench/bench_pose_estimation.py [--n 300] [--repeats 5] [--json PATH]
 """
@@ -25,44 +26,19 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_svgd.problems.pose_estimation import (make_pose_problem, render_scene_cloud,
-                                                 sample_model_cloud)
-from drake_svgd.stein.se3_kernel import (KernelEvaluation, SE3Kernel, median_bandwidth,
-                                         right_jacobian, rotation_from_axis_angle)
+from drake_svgd.experiments.pose_estimation import table_position_box
+from drake_svgd.problems.pose_estimation import (TABLE_HEIGHT, TABLE_RADIUS, make_pose_problem,
+                                                 render_scene_cloud, sample_model_cloud)
+from drake_svgd.stein.se3_kernel import (KernelEvaluation, SE3Kernel, log_rotation,
+                                         median_bandwidth, right_jacobian,
+                                         rotation_from_axis_angle)
 
 
-def quaternions(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w, x, y, z) of scaled axis-angles r (n, 3)."""
-    theta = np.linalg.norm(r, axis=1)
-    half = 0.5 * theta
-    small = theta < 1e-8
-    factor = np.where(small, 0.5 - theta**2 / 48, np.sin(half) / np.where(small, 1.0, theta))
-    return np.column_stack([np.cos(half), factor[:, None] * r])
-
-
-def quaternion_pair_logs(r: np.ndarray) -> np.ndarray:
-    """``Log(R_i^T R_j)`` for all pairs (n, n, 3), from quaternions."""
-    q = quaternions(r)
-    w, v = q[:, 0], q[:, 1:]
-    # q_i^* q_j = (w_i w_j + v_i . v_j,  w_i v_j - w_j v_i - v_i x v_j)
-    scalar = np.outer(w, w) + v @ v.T
-    vec = (w[:, None, None] * v[None, :, :] - w[None, :, None] * v[:, None, :]
-           - np.cross(v[:, None, :], v[None, :, :]))
-    sign = np.where(scalar < 0, -1.0, 1.0)         # the shorter of q and -q
-    scalar = scalar * sign
-    vec = vec * sign[..., None]
-    s = np.linalg.norm(vec, axis=-1)
-    theta = 2.0 * np.arctan2(s, scalar)
-    small = s < 1e-12
-    ratio = np.where(small, 2.0 / np.maximum(scalar, 1e-300), theta / np.where(small, 1.0, s))
-    return ratio[..., None] * vec
-
-
-def quaternion_kernel(X: np.ndarray, rotation_weight: float = 1.0,
+def matrix_log_kernel(X: np.ndarray, rotation_weight: float = 1.0,
                       translation_weight: float = 100.0) -> KernelEvaluation:
-    """SE3Kernel's output through :func:`quaternion_pair_logs` (same formulas otherwise)."""
-    p = X[:, :3]
-    omega = quaternion_pair_logs(X[:, 3:])
+    """SE3Kernel's output with the pair logs from rotation matrices (the old construction)."""
+    p, R = X[:, :3], rotation_from_axis_angle(X[:, 3:])
+    omega = log_rotation(np.einsum("iba,jbc->ijac", R, R))
     dp = p[None, :, :] - p[:, None, :]
     D2 = (rotation_weight * np.einsum("ija,ija->ij", omega, omega)
           + translation_weight * np.einsum("ija,ija->ij", dp, dp))
@@ -96,7 +72,8 @@ def main(argv=None) -> int:
     model = sample_model_cloud(2000, np.random.default_rng(1))
     rng = np.random.default_rng(2)
     problem = make_pose_problem(scene, model, subset_size=args.subset_size, rng=rng,
-                                outlier_cost="d_max", X_WO_true=metadata.X_WO)
+                                outlier_cost="d_max", X_WO_true=metadata.X_WO,
+                                position_box=table_position_box(TABLE_RADIUS, TABLE_HEIGHT))
     n = args.n
     broad = problem.initial_particles(n, np.random.default_rng(3), kind="broad")
     near = np.zeros((n, 6))
@@ -107,38 +84,49 @@ def main(argv=None) -> int:
 
     rows = []
     for label, X in (("broad", broad), ("near", near)):
-        ours, proto = kernel(X), quaternion_kernel(X, translation_weight=args.translation_weight)
+        ours = kernel(X)
+        proto = matrix_log_kernel(X, translation_weight=args.translation_weight)
         agreement = float(max(np.abs(ours.matrix - proto.matrix).max(),
                               np.abs(ours.repulsion - proto.repulsion).max()
                               / max(1.0, np.abs(ours.repulsion).max())))
         points = (np.einsum("kab,mb->kma", rotation_from_axis_angle(X[:, 3:]),
                             problem.model_subset) + X[:, None, :3]).reshape(-1, 3)
-        timings = {"nn": [], "cost": [], "kernel": [], "kernel_quaternion": []}
+        timings = {"nn": [], "cost": [], "capture": [], "kernel": [], "kernel_matrix_log": []}
+
+        def capture_cost(X=X):
+            problem.set_cost_stage("capture")
+            try:
+                return problem.cost_batch(X)
+            finally:
+                problem.set_cost_stage("paper")
+
         for _ in range(args.repeats):  # interleaved: load drift hits every column alike
             timings["nn"].append(_time(lambda: problem.kdtree.query(
                 points, k=1, distance_upper_bound=problem.d_max), 1))
             timings["cost"].append(_time(lambda: problem.cost_batch(X), 1))
+            timings["capture"].append(_time(capture_cost, 1))
             timings["kernel"].append(_time(lambda: kernel(X), 1))
-            timings["kernel_quaternion"].append(_time(lambda: quaternion_kernel(
+            timings["kernel_matrix_log"].append(_time(lambda: matrix_log_kernel(
                 X, translation_weight=args.translation_weight), 1))
         med = {k: float(np.median(v)) for k, v in timings.items()}
         rows.append({"particles": label, "n": n, "nn_points": int(points.shape[0]),
                      **{f"{k}_s": v for k, v in med.items()},
                      "nn_us_per_point": 1e6 * med["nn"] / points.shape[0],
-                     "kernel_speedup": med["kernel"] / med["kernel_quaternion"],
+                     "kernel_speedup": med["kernel_matrix_log"] / med["kernel"],
                      "max_abs_difference": agreement})
 
     print(f"Stein ICP step components, n = {n}, subset {args.subset_size} points, scene "
           f"{scene.shape[0]} points (median of {args.repeats}, interleaved)\n")
-    print("| particles | NN [s] (us/point) | cost incl. NN [s] | SE3Kernel [s] "
-          "| quaternion kernel [s] | kernel speed-up | max difference |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"(load: {' '.join(f'{v:.1f}' for v in __import__('os').getloadavg())})\n")
+    print("| particles | NN [s] (us/point) | cost incl. NN [s] | capture cost [s] "
+          "| SE3Kernel (quaternion logs) [s] | matrix-log kernel [s] | kernel speed-up "
+          "| max difference |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['particles']} | {r['nn_s']:.3f} ({r['nn_us_per_point']:.1f}) | "
-              f"{r['cost_s']:.3f} | {r['kernel_s']:.3f} | {r['kernel_quaternion_s']:.3f} | "
-              f"{r['kernel_speedup']:.1f}x | {r['max_abs_difference']:.1e} |")
-    print("\nA step evaluates the cost twice when `before_step` is set (after the step, and "
-          "again on the new subset), so NN per step is twice the NN column.")
+              f"{r['cost_s']:.3f} | {r['capture_s']:.3f} | {r['kernel_s']:.3f} | "
+              f"{r['kernel_matrix_log_s']:.3f} | {r['kernel_speedup']:.1f}x | "
+              f"{r['max_abs_difference']:.1e} |")
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"rows": rows}, indent=2))

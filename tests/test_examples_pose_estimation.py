@@ -10,7 +10,8 @@ def test_pose_estimation_notebook_runs(tmp_path):
                       {"DRAKE_SVGD_EXAMPLE_PARTICLES": "12", "DRAKE_SVGD_EXAMPLE_STEPS": "30",
                        "DRAKE_SVGD_EXAMPLE_OUT": str(out)}, tmp_path)
     text = notebook_text(nb)
-    assert "| constrained_qp (quadratic_penalty) | broad |" in text
-    assert "| unconstrained_icp | stein_icp |" in text
+    assert "| constrained_qp (quadratic_penalty) | broad, table |" in text
+    assert "| unconstrained_icp | stein_icp, table |" in text
+    assert "max tilt before the projection" in text
     for name in ("constrained_qp", "unconstrained_icp"):
         assert (out / f"pose_estimation_{name}.png").stat().st_size > 20_000

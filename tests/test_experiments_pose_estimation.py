@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from drake_svgd.experiments.pose_estimation import (
-    CASES_BY_NAME, PAPER_CLAIMS, AnnealedAdam, TimedKDTree, TimedKernel, count_modes,
-    format_table, kde_mode, run_pose_estimation, yaw_uniformity)
+    CASES_BY_NAME, PAPER_CLAIMS, AnnealedAdam, BlockAdam, TimedKDTree, TimedKernel,
+    count_modes, format_table, kde_mode, run_pose_estimation, yaw_uniformity)
 from drake_svgd.stein.se3_kernel import SE3Kernel
 
 
@@ -75,6 +75,30 @@ def test_particle_normalisation_keeps_the_direction_of_each_particle():
     np.testing.assert_allclose(X_new, expected, rtol=1e-6)  # eps = 1e-12 in the denominator
 
 
+def test_block_adam_normalises_each_block_of_each_particle():
+    # One second moment per particle and block: the first step is rate * d_b / rms(d_b)
+    # per block b of d = scale * phi, so a huge rotation pull cannot shrink the position
+    # step (as one norm per particle does).
+    rule = BlockAdam(blocks=(2, 1), step_size=0.1, scale=[1.0, 2.0, 3.0], eps=1e-12)
+    phi = np.array([[3.0, 4.0, 1e6], [-1e-3, 0.0, -2.0]])
+    X_new, _, _, _ = rule.step(rule.init(np.zeros((2, 3))), np.zeros((2, 3)), phi, None, None,
+                               0.0, 0.0, lambda Z: Z)
+    d = phi * [1.0, 2.0, 3.0]
+    rms = np.sqrt(np.mean(d[:, :2] ** 2, axis=1, keepdims=True))
+    # rtol: Adam's eps = 1e-12 against an rms of 7e-4 in particle 2 is 1.4e-9.
+    np.testing.assert_allclose(X_new[:, :2], 0.1 * d[:, :2] / rms, rtol=1e-8)
+    np.testing.assert_allclose(X_new[:, 2], 0.1 * np.sign(d[:, 2]), rtol=1e-9)
+    one_norm = AnnealedAdam(step_size=0.1, normalisation="particle", scale=[1.0, 2.0, 3.0])
+    X_one, _, _, _ = one_norm.step(one_norm.init(np.zeros((2, 3))), np.zeros((2, 3)), phi,
+                                   None, None, 0.0, 0.0, lambda Z: Z)
+    assert np.abs(X_one[0, :2]).max() < 1e-6 < np.abs(X_new[0, :2]).min()
+    with pytest.raises(ValueError, match=r"`blocks` \(3, 3\) cover 6 coordinates; the "
+                                         "particles have 3"):
+        BlockAdam(blocks=(3, 3)).init(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="`blocks` must be positive sizes"):
+        BlockAdam(blocks=(3, 0))
+
+
 def test_annealed_adam_bad_input_raises():
     with pytest.raises(ValueError, match="`final_step_size` must not exceed `step_size`"):
         AnnealedAdam(step_size=1e-3, final_step_size=1e-2)
@@ -135,32 +159,29 @@ def test_timing_wrappers_count_what_they_wrap():
 
 
 # ----------------------------------------------------------------------------- the run
-@pytest.mark.slow
-def test_constrained_icp_is_upright_on_the_table_and_near_the_truth(tmp_path, full_size):
-    # 240 steps is the shortest budget that works from the broad start: Adam moves a
-    # particle by ~rate * scale = 0.03 rad per step, so removing a tilt of up to pi takes
-    # ~100 steps before the rate falls (measured: at 150 steps the tilt stayed at ~1 rad).
-    n, steps = (300, 500) if full_size else (30, 240)
-    cases = [CASES_BY_NAME["constrained_qp"], CASES_BY_NAME["unconstrained_icp"]]
-    report = run_pose_estimation(num_particles=n, max_steps=steps, cases=cases,
-                                 out_dir=str(tmp_path), log=None)
+def _check_run(report, n, tmp_path):
     rows = {r.case: r for r in report.rows}
     qp, free = rows["constrained_qp"], rows["unconstrained_icp"]
-    # The constraints' claim (paper: tilt exactly zero): the quadratic penalty reaches 1e8
-    # and the annealed rate ends at 1e-7, so the tilt offset s / 2c and the jitter are both
-    # ~1e-7. Not every particle gets there: a particle that starts nearly upside down is
-    # still rotating when the rate falls (measured at 300 particles: 98 % at <= 1e-6, the
-    # rest within 3e-6). We require 90 %, and every particle within 1e-3 rad.
-    assert qp.tilt_exact_fraction >= 0.9, format_table(report)
-    assert qp.max_tilt_angle <= 1e-3, format_table(report)
-    assert qp.below_table_fraction == 0.0   # the z bound is a projection: exact
-    # Near the truth: the mode within 1.5 cm (the model is 6 mm shorter than the can, so a
-    # top-aligned mode sits ~6 mm high; the x, y spread at alpha = 1e3 is a few mm).
-    assert qp.mode_position_error_norm < 0.015, format_table(report)
+    table = format_table(report)
+    # Every constrained particle ends exactly upright, on the table and above it: the final
+    # projection is exact (the tilt components are set to 0), whatever SVGD left.
+    assert qp.tilt_exact_fraction == 1.0 and qp.max_tilt_component == 0.0, table
+    assert qp.below_table_fraction == 0.0 and qp.off_table_fraction == 0.0, table
+    assert qp.feasible_fraction == 1.0, table          # Drake's EvalBinding, tolerance 1e-6
+    # ... and the projection only finishes the job: most of SVGD's own particles are
+    # upright to 1e-6 already (measured: 80 % at 20 particles and 240 steps, where a few
+    # that started nearly upside down are still turning; 100 % at 300 and 500).
+    assert qp.restoration_max_rotation == pytest.approx(qp.svgd_max_tilt_angle, rel=1e-6)
+    assert qp.svgd_tilt_exact_fraction >= 0.5, table
+    # From the table-wide start, with the capture stage, the mode is near the truth
+    # (measured: 8-11 mm at 30-300 particles; the unseen back and the 6 mm shorter model
+    # bias it towards the camera and up); 2.5 cm is far inside the table's 0.4 m.
+    assert qp.mode_position_error_norm < 0.025, table
+    assert qp.median_position_error < 0.03, table
     # Without the constraints nothing keeps the can upright: its tilt is not at 1e-6.
     assert free.max_tilt_angle > 1e-4
-    # Timing split adds up and names the nearest-neighbour work (n * subset points per
-    # evaluation, at least one evaluation per step).
+    # Timing split adds up and names the nearest-neighbour work (n * subset model points
+    # per evaluation, at least one evaluation per step).
     for r in report.rows:
         assert r.nn_points_per_step >= n * report.subset_size
         total = r.nn_seconds_per_step + r.kernel_seconds_per_step + r.rest_seconds_per_step
@@ -168,9 +189,18 @@ def test_constrained_icp_is_upright_on_the_table_and_near_the_truth(tmp_path, fu
     saved = json.loads((tmp_path / "pose_estimation.json").read_text())
     assert [r["case"] for r in saved["rows"]] == ["constrained_qp", "unconstrained_icp"]
     assert np.asarray(saved["particles"]["constrained_qp"]).shape == (n, 6)
-    for name in ("constrained_qp", "unconstrained_icp", "scene"):
-        assert (tmp_path / f"{'scene_cloud' if name == 'scene' else 'pose_estimation_' + name}"
-                ".png").stat().st_size > 20_000
-    table = format_table(report)
-    assert "| constrained_qp (quadratic_penalty) | broad |" in table
+    for name in ("pose_estimation_constrained_qp", "pose_estimation_unconstrained_icp",
+                 "scene_cloud", "pose_estimation_comparison"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 20_000
+    assert "| constrained_qp (quadratic_penalty) | broad, table | " in table
     assert PAPER_CLAIMS["z"] in table
+
+
+def test_constrained_icp_from_the_table_wide_start(tmp_path, full_size):
+    # 240 steps (48 of them on the capture cost) at 20 particles (~10 s on a quiet machine);
+    # --full runs the paper's 300 particles.
+    n, steps = (300, 500) if full_size else (20, 240)
+    cases = [CASES_BY_NAME["constrained_qp"], CASES_BY_NAME["unconstrained_icp"]]
+    report = run_pose_estimation(num_particles=n, max_steps=steps, cases=cases,
+                                 out_dir=str(tmp_path), log=None)
+    _check_run(report, n, tmp_path)

@@ -12,6 +12,8 @@ from drake_svgd.stein.se3_kernel import (
     left_jacobian,
     log_rotation,
     median_bandwidth,
+    pair_logs,
+    quaternion_from_axis_angle,
     right_jacobian,
     rotation_from_axis_angle,
 )
@@ -44,6 +46,34 @@ def test_log_inverts_exp_near_zero_and_near_pi():
     # Exactly pi: either sign of the axis is a valid log; the rotation must round-trip.
     R_pi = rotation_from_axis_angle(np.array([[0.0, np.pi, 0.0]]))
     np.testing.assert_allclose(rotation_from_axis_angle(log_rotation(R_pi)), R_pi, atol=1e-12)
+
+
+def test_quaternions_match_scipy_including_tiny_angles():
+    rng = np.random.default_rng(20)
+    r = np.vstack([_random_rotvecs(rng, 50), 1e-9 * rng.normal(size=(5, 3)),
+                   0.04 * rng.normal(size=(5, 3)), np.zeros((1, 3))])
+    xyzw = Rotation.from_rotvec(r).as_quat()          # scipy: (x, y, z, w), w >= 0 here
+    np.testing.assert_allclose(quaternion_from_axis_angle(r),
+                               np.column_stack([xyzw[:, 3], xyzw[:, :3]]), atol=1e-15)
+
+
+@pytest.mark.parametrize("max_angle", [1e-7, 0.03, 1.0, np.pi])
+def test_pair_logs_equal_the_matrix_logs(max_angle):
+    # The kernel's pair logs come from quaternions; they must equal Log(R_i^T R_j) from
+    # rotation matrices (log_rotation, checked above), away from the cut locus where both
+    # logs are valid and may differ in sign.
+    rng = np.random.default_rng(21)
+    r = np.vstack([_random_rotvecs(rng, 60, max_angle), [[0.0, 0.0, 0.0]]])
+    R = rotation_from_axis_angle(r)
+    ref = log_rotation(np.einsum("iba,jbc->ijac", R, R))
+    new = pair_logs(r)
+    theta = np.linalg.norm(ref, axis=-1)
+    off_cut = theta < np.pi - 1e-6
+    np.testing.assert_allclose(new[off_cut], ref[off_cut], atol=1e-13)
+    np.testing.assert_allclose(np.linalg.norm(new, axis=-1), theta, atol=1e-7)
+    np.testing.assert_allclose(np.diagonal(new, axis1=0, axis2=1), 0.0, atol=1e-15)
+    with pytest.raises(ValueError, match=r"`r` must have shape \(n, 3\)"):
+        pair_logs(r[None])
 
 
 @pytest.mark.parametrize("scale", [1e-6, 0.02, 1.0, 2.5])

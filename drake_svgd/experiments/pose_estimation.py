@@ -48,9 +48,10 @@ Choices the paper leaves open, and why:
   distance to the scene points above the table (``PoseProblem.set_cost_stage``), then the
   paper's cost. Without it most particles sit on empty table, where the paper's cost is flat
   (``constrained_qp_no_capture`` measures this).
-* A final restoration (:func:`~drake_svgd.problems.pose_estimation.restore_table_constraints`,
-  the core's Gauss-Newton restoration) moves every constrained particle exactly onto the
-  constraint set; the table reports the tilt before it (what SVGD itself reached) and after.
+* A final restoration (:func:`~drake_svgd.problems.pose_estimation.restore_table_constraints`:
+  the nearest rotation about the vertical, the disc, the table top, all in closed form)
+  moves every constrained particle exactly onto the constraint set; the table reports the
+  tilt before it (what SVGD itself reached) and after.
 
 Wall time per gradient step is split into the nearest-neighbour queries (a timing subclass
 of cKDTree handed to ``make_pose_problem(nearest_neighbours=...)``), the kernel (a timing
@@ -657,7 +658,7 @@ def format_table(report: PoseReport) -> str:
         f"subset every step), d_max = {report.d_max:g} m (outliers cost d_max), SE(3) kernel "
         f"translation weight {report.translation_weight:g}, {report.max_steps} steps "
         f"(capture cost for the first {report.capture_steps} where 'capture' says so), "
-        f"Q method, annealed Adam; constrained cases end with the Gauss-Newton restoration. "
+        f"Q method, annealed Adam; constrained cases end with the exact projection onto the constraints. "
         f"Scene: {report.scene_points} points rendered by Drake; true p_WO = "
         f"({', '.join(f'{v:.3f}' for v in report.p_WO_true)}); model cylinder r = "
         f"{1e3 * report.model_radius:.1f} mm, h = {1e3 * report.model_height:.1f} mm{base} "
@@ -820,7 +821,7 @@ def plot_comparison(report: PoseReport, path) -> Path:
         ax.scatter(Ss[:, 0], Ss[:, 1], s=0.2, c="0.8")
         ax.plot(TABLE_RADIUS * np.cos(circle), TABLE_RADIUS * np.sin(circle), "b-", lw=0.6)
         ax.scatter(X0[:, 0], X0[:, 1], s=2, c="0.5", label="start")
-        ax.scatter(P[:, 0], P[:, 1], s=3, c=colors[j % len(colors)], label="final")
+        ax.scatter(P[:, 0], P[:, 1], s=3, color=colors[j % len(colors)], label="final")
         ax.plot(*p_true[:2], "k+", ms=10)
         ax.set_aspect("equal")
         ax.set_title(names[j], fontsize=8)
@@ -887,7 +888,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--capture-steps", type=int, default=None,
                         help="steps on the capture cost (default max_steps // 5)")
     parser.add_argument("--no-restore", action="store_true",
-                        help="skip the final Gauss-Newton restoration")
+                        help="skip the final exact projection onto the constraints")
     parser.add_argument("--model-height-ratio", type=float, default=0.95)
     parser.add_argument("--model-radius-ratio", type=float, default=1.03)
     parser.add_argument("--model-base", action="store_true",

@@ -18,8 +18,12 @@
 # ICP cost compares a random subset of a (slightly mis-sized) can model with it. We sample
 # p(x) ∝ exp(-α f(x)) over the can's pose x = [p_WO, r] (r: scaled axis-angle) with the Q
 # method and the SE(3) kernel, drawing a fresh model subset before every gradient step.
-# With the table constraints (above the table, on the table, upright) the particles start
-# with any orientation; without them, as Stein ICP starts (small roll and pitch).
+# Initial positions are uniform over the table; the first fifth of the steps uses a capture
+# cost (model vs the object's points, both ways, untruncated) that pulls every particle
+# towards the can, then the paper's truncated cost takes over. With the table constraints
+# (above the table, on the table, upright) the particles start with any orientation and end
+# exactly upright (a closed-form projection finishes what the penalty leaves, ~1e-6 rad);
+# without them, as Stein ICP starts (small roll and pitch).
 #
 # Sizes come from environment variables so the test suite can run this notebook small.
 
@@ -29,10 +33,11 @@ import os
 import numpy as np
 
 from drake_svgd import SvgdSolver
-from drake_svgd.experiments.pose_estimation import (default_position_box, format_table,
-                                                    make_options, run_pose_estimation)
-from drake_svgd.problems.pose_estimation import (TABLE_HEIGHT, make_pose_problem,
-                                                 render_scene_cloud, sample_model_cloud)
+from drake_svgd.experiments.pose_estimation import (format_table, make_options,
+                                                    run_pose_estimation, table_position_box)
+from drake_svgd.problems.pose_estimation import (TABLE_HEIGHT, TABLE_RADIUS,
+                                                 make_pose_problem, render_scene_cloud,
+                                                 sample_model_cloud)
 
 NUM_PARTICLES = int(os.environ.get("DRAKE_SVGD_EXAMPLE_PARTICLES", "300"))
 MAX_STEPS = int(os.environ.get("DRAKE_SVGD_EXAMPLE_STEPS", "500"))
@@ -41,8 +46,9 @@ OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/pose_estimation_note
 # %% [markdown]
 # ## One solve, the way a Drake user writes it
 #
-# The program holds the ICP cost and the table constraints; the kernel, the step rule and
-# the per-step resampling are options (`make_options` spells out the experiment's).
+# The program holds the ICP cost and the table constraints; the kernel, the step rule, the
+# per-step resampling and the capture stage are options (`make_options` spells out the
+# experiment's).
 
 # %%
 scene, metadata = render_scene_cloud(seed=0)
@@ -50,20 +56,23 @@ model = sample_model_cloud(2000, np.random.default_rng(1))
 subset_rng = np.random.default_rng(2)
 problem = make_pose_problem(scene, model, rng=subset_rng, outlier_cost="d_max",
                             X_WO_true=metadata.X_WO,
-                            position_box=default_position_box(metadata.p_WO, TABLE_HEIGHT))
+                            position_box=table_position_box(TABLE_RADIUS, TABLE_HEIGHT))
 print(f"scene cloud: {scene.shape[0]} points; constraints:",
       [b.evaluator().get_description() for b in problem.prog.GetAllConstraints()])
 X0 = problem.initial_particles(NUM_PARTICLES, np.random.default_rng(3), kind="broad")
 # Q method + quadratic penalty, SE(3) kernel, annealed Adam, a fresh subset every step:
 options = make_options(problem, subset_rng, formulation="quadratic_penalty",
-                       max_steps=MAX_STEPS)
+                       max_steps=MAX_STEPS, capture_steps=MAX_STEPS // 5)
 print({k: getattr(options, k) for k in ("alpha", "method", "formulation", "inner_max_steps")},
       type(options.kernel).__name__, type(options.step_rule).__name__)
 result = SvgdSolver().Solve(problem.prog, X0, options)
 print(result.summary())
-errors = problem.pose_errors(result.particles)
+problem.set_cost_stage("paper")
+particles, restoration = problem.restore(result.particles)   # exact: tilt components 0
+errors = problem.pose_errors(particles)
 print(f"median position error {1e3 * np.median(errors.position_norm):.1f} mm, "
-      f"max tilt {problem.tilt(result.particles).max():.1e} rad")
+      f"max tilt before the projection {problem.tilt(result.particles).max():.1e} rad, "
+      f"after {problem.tilt(particles).max():.1e} rad")
 
 # %% [markdown]
 # ## Every case: constrained (quadratic penalty, augmented Lagrangian) and unconstrained
@@ -79,5 +88,5 @@ print(format_table(report))
 # %%
 from IPython.display import Image, display  # noqa: E402
 
-for name in ("constrained_qp", "unconstrained_icp"):
+for name in ("constrained_qp", "unconstrained_icp", "comparison"):
     display(Image(filename=report.figures[name]))
