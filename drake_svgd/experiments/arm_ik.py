@@ -44,9 +44,11 @@ from ..problems.arm_ik import ArmIkProblem, make_arm_ik_problem
 from .figures import save_figure
 
 __all__ = ["PAPER_STEPS", "DESIGNS", "ABLATION", "IkRow", "SnoptReport", "ArmIkReport",
-           "initial_particles", "run_cell", "run_snopt", "run_arm_ik", "farthest_points",
-           "format_table", "format_ablation", "format_snopt", "plot_arm_ik", "add_arguments",
-           "run_cli"]
+           "SpreadRow", "initial_particles", "run_cell", "run_snopt", "run_arm_ik",
+           "farthest_points", "manifold_random_walk", "reference_samples",
+           "pairwise_pose_distances", "spread_row", "format_table", "format_ablation",
+           "format_snopt", "format_spread", "plot_arm_ik",
+           "add_arguments", "run_cli"]
 
 DEFAULT_ALPHA = 10.0
 TOLERANCE = 1e-6
@@ -75,6 +77,19 @@ _SCHEDULE = {"inner_max_steps": 20,
 #: its neighbours' (differently oriented) constraint gradients barely mix in.
 _P_OURS = {**_PER_PARTICLE, **_SCHEDULE, "kernel": RowNormalizedRBF(bandwidth_factor=0.05)}
 
+#: The Q method's Stein part, row-normalised: with the plain kernel a particle's own
+#: cost pull is divided by n while its constraint pull is not, so the particles become
+#: feasible long before their cost has pulled them together (measured at 50 particles:
+#: mean alpha f 17.4 at the end against the reference's 1.4). Bandwidth x0.3 (x1: 3.2).
+_Q_KERNEL = {"kernel": RowNormalizedRBF(bandwidth_factor=0.3)}
+
+#: Once the penalty is at its cap (outer iteration 13 of this schedule) the particles no
+#: longer move (their steps are ~1/penalty), so the run stops two outer iterations later
+#: and the few particles caught in a local conflict of the constraints (an arm folded
+#: under the table edge with a joint on its limit: about 1 in 50) are brought onto the
+#: feasible set by Gauss-Newton (``stein.restoration``), which moves no feasible particle.
+_STOP_AND_RESTORE = {"max_outer_iterations": 15, "restore": True}
+
 #: The hybrid as we run it: the p phase with a local kernel, capped at the hybrid's default
 #: penalty 100, then Gauss-Newton restoration of every particle left outside.
 _HYBRID = {**_PER_PARTICLE, "inner_max_steps": 20, "bandwidth_factor": 0.05,
@@ -82,11 +97,12 @@ _HYBRID = {**_PER_PARTICLE, "inner_max_steps": 20, "bandwidth_factor": 0.05,
 
 #: name -> {method: (initial box fraction, SvgdOptions overrides)}. The box fraction is
 #: the part of every joint range the initial particles are drawn from, uniformly, around
-#: its centre.
+#: its centre. ``"restore": True`` (not an SvgdOptions field) restores the particles left
+#: infeasible at the end of the run (see :data:`_STOP_AND_RESTORE`).
 DESIGNS: Dict[str, Dict[str, Tuple[float, Mapping]]] = {
     "paper": {"Q": (1.0, {}), "p": (1.0, {}), "hybrid": (1.0, {})},
-    "ours": {"Q": (0.5, {**_PER_PARTICLE, **_SCHEDULE}), "p": (0.5, _P_OURS),
-             "hybrid": (0.5, _HYBRID)},
+    "ours": {"Q": (0.5, {**_PER_PARTICLE, **_SCHEDULE, **_Q_KERNEL, **_STOP_AND_RESTORE}),
+             "p": (0.5, _P_OURS), "hybrid": (0.5, _HYBRID)},
 }
 
 #: The ablation at one particle count: each row adds one change to the row above
@@ -97,13 +113,17 @@ ABLATION: Tuple[Tuple[str, str, str, float, Mapping], ...] = (
     ("+ per-particle steps", "Q", "augmented_lagrangian", 1.0, _PER_PARTICLE),
     ("+ short inner loops, penalty 10 -> 1e8", "Q", "augmented_lagrangian", 1.0,
      {**_PER_PARTICLE, **_SCHEDULE}),
-    ("+ start in the central half of the box (= ours, Q)", "Q", "augmented_lagrangian",
-     *DESIGNS["ours"]["Q"]),
-    ("ours + preconditioner (J^T J + r I)^-1", "Q", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, **_SCHEDULE, "preconditioner": "jacobian"}),
+    ("+ start in the central half of the box", "Q", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE}),
+    ("+ row-normalised kernel, bandwidth x0.3", "Q", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, **_Q_KERNEL}),
+    ("+ stop 2 outer iterations after the cap, Gauss-Newton for the rest (= ours, Q)", "Q",
+     "augmented_lagrangian", *DESIGNS["ours"]["Q"]),
     ("ours, no repulsion (independent kernel)", "Q", "augmented_lagrangian", 0.5,
-     {**_PER_PARTICLE, **_SCHEDULE, "kernel": "independent"}),
-    ("ours' Q settings as p method (RBF, box by tanh)", "p", "augmented_lagrangian", 0.5,
+     {**_PER_PARTICLE, **_SCHEDULE, **_STOP_AND_RESTORE, "kernel": "independent"}),
+    ("ours + preconditioner (J^T J + r I)^-1", "Q", "augmented_lagrangian", 0.5,
+     {**DESIGNS["ours"]["Q"][1], "preconditioner": "jacobian"}),
+    ("Q settings of row 3 as p method (RBF, box by tanh)", "p", "augmented_lagrangian", 0.5,
      {**_PER_PARTICLE, **_SCHEDULE}),
     ("p + row-normalised kernel", "p", "augmented_lagrangian", 0.5,
      {**_PER_PARTICLE, **_SCHEDULE, "kernel": RowNormalizedRBF()}),
@@ -138,6 +158,9 @@ class IkRow:
     status: str
     paper_steps: Optional[int] = None
     paper_known: bool = False
+    restored: int = 0
+    alpha_f_mean: float = float("nan")
+    ks_vs_reference: Optional[float] = None
 
 
 @dataclass
@@ -167,12 +190,17 @@ class ArmIkReport:
     particles: Dict[str, np.ndarray] = field(repr=False, default_factory=dict)
     figure: Optional[str] = None
     meshcat_html: Optional[str] = None
+    spread: List["SpreadRow"] = field(default_factory=list)
+    reference: Optional[np.ndarray] = field(repr=False, default=None)
+    reference_acceptance: Optional[float] = None
 
     def to_json(self) -> dict:
         return {"alpha": self.alpha, "max_steps": self.max_steps,
                 "rows": [asdict(r) for r in self.rows],
                 "ablation": [asdict(r) for r in self.ablation],
                 "snopt": None if self.snopt is None else self.snopt.to_json(),
+                "spread": [asdict(r) for r in self.spread],
+                "reference_acceptance": self.reference_acceptance,
                 "figure": self.figure, "meshcat_html": self.meshcat_html}
 
 
@@ -217,12 +245,21 @@ def _steps_to_feasible(history: Sequence[dict]) -> Tuple[Optional[int], Optional
 
 def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
              num_particles: int, box_fraction: float, overrides: Mapping, alpha: float,
-             max_steps: int, seed: int = 0, verbose: bool = False
-             ) -> Tuple[IkRow, np.ndarray]:
-    """One SVGD run from its own initial draw; returns the row and the final particles."""
+             max_steps: int, seed: int = 0, verbose: bool = False,
+             reference_alpha_f: Optional[np.ndarray] = None) -> Tuple[IkRow, np.ndarray]:
+    """One SVGD run from its own initial draw; returns the row and the final particles.
+
+    ``overrides["restore"]`` (popped): Gauss-Newton restoration of the particles still
+    infeasible at the end of the run (``stein.restoration.restore_feasibility``, the
+    minimum-norm correction; feasible particles are not moved). ``reference_alpha_f``:
+    alpha f of reference draws, for the row's KS distance.
+    """
+    from scipy.stats import ks_2samp
+
     from ..solver import SvgdSolver
     X0 = initial_particles(problem, num_particles, seed, box_fraction)
     overrides = dict(overrides)
+    restore = bool(overrides.pop("restore", False))
     if isinstance(overrides.get("preconditioner"), str):
         overrides["preconditioner"] = jacobian_preconditioner(problem, X0)
     options = SvgdOptions(num_particles=num_particles, alpha=alpha, seed=seed, method=method,
@@ -232,27 +269,45 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
     result = SvgdSolver().Solve(problem.prog, X0, options)
     elapsed = time.perf_counter() - start
     steps, t_feasible = _steps_to_feasible(result.history)
-    if method == "hybrid":
+    Q = np.array(result.particles)
+    feasible, violations = result.feasible, result.violations
+    restored = 0
+    if restore and not feasible.all():
+        from ..program import ProgramAdapter
+        from ..stein.problem import max_violation
+        from ..stein.restoration import restore_feasibility
+        adapter = ProgramAdapter(problem.prog)
+        Q[~feasible], _ = restore_feasibility(adapter, Q[~feasible],
+                                              tolerance=0.1 * TOLERANCE)
+        restored = int((~feasible).sum())
+        violations = max_violation(adapter.evaluate(Q, gradients=False), Q, adapter.lower,
+                                   adapter.upper)
+        feasible = violations <= TOLERANCE
+        elapsed = time.perf_counter() - start
+    if method == "hybrid" or restored:
         # Exact feasibility comes from the restoration after the last gradient step.
-        steps, t_feasible = ((result.num_gradient_steps, elapsed) if result.feasible.all()
+        steps, t_feasible = ((result.num_gradient_steps, elapsed) if feasible.all()
                              else (None, None))
-    Q = result.particles
     check = problem.check_particles(Q, tol=TOLERANCE)
+    af = alpha * problem.cost_batch(Q)[0]
     errors = problem.pose_errors(Q)
     key = (method, formulation, num_particles)
     row = IkRow(label=label, method=method, formulation=formulation,
                 num_particles=num_particles, steps_to_feasible=steps,
                 time_to_feasible=t_feasible, gradient_steps=result.num_gradient_steps,
                 outer_iterations=result.num_outer_iterations, wall_time=elapsed,
-                feasible_fraction=float(result.feasible.mean()),
-                max_violation=float(result.violations.max()),
+                feasible_fraction=float(feasible.mean()),
+                max_violation=float(violations.max()),
                 check_satisfied_fraction=float(check["satisfied"].mean()),
                 within_limits_fraction=float(check["within_limits"].mean()),
                 min_clearance=float(check["min_clearance"].min()),
                 median_rotation_error=float(np.median(errors[:, 0])),
                 median_position_error=float(np.median(errors[:, 1])),
                 status=result.status.value, paper_steps=PAPER_STEPS.get(key),
-                paper_known=key in PAPER_STEPS)
+                paper_known=key in PAPER_STEPS, restored=restored,
+                alpha_f_mean=float(af.mean()),
+                ks_vs_reference=(None if reference_alpha_f is None else
+                                 float(ks_2samp(af, reference_alpha_f).statistic)))
     return row, Q
 
 
@@ -322,8 +377,10 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
                max_steps: int = 1000, seed: int = 0, num_snopt: Optional[int] = 50,
                design: str = "ours", out_dir: Optional[str] = "results/arm_ik",
                make_figure: bool = True, meshcat: bool = True, verbose: bool = False,
-               log=print) -> ArmIkReport:
-    """Main table (Q: AL and QP at every count; p: AL; hybrid), ablation, SNOPT, figure."""
+               reference_steps: int = 600, log=print) -> ArmIkReport:
+    """Main table (Q: AL and QP at every count; p: AL; hybrid), ablation, SNOPT, the spread
+    of every run's final particles against a reference sampler started from the SNOPT
+    solutions (``reference_steps`` random-walk steps per chain; 0 skips it), figure."""
     if design not in DESIGNS:
         raise ValueError(f"`design` must be one of {tuple(DESIGNS)}, got {design!r}")
     problem = make_arm_ik_problem()
@@ -340,14 +397,34 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
         if log is not None:
             stf = "-" if row.steps_to_feasible is None else row.steps_to_feasible
             log(f"  {row.label:48s} n={row.num_particles:<4d} feasible after {stf} steps; "
-                f"final feasible {row.feasible_fraction:.2f}, {row.gradient_steps} steps, "
+                f"final feasible {row.feasible_fraction:.2f} ({row.restored} restored), "
+                f"mean alpha f {row.alpha_f_mean:.2f}, {row.gradient_steps} steps, "
                 f"{row.wall_time:.1f} s")
+
+    # SNOPT and the reference first: every SVGD row then carries its KS distance.
+    snopt = None
+    if num_snopt:
+        snopt = run_snopt(problem, initial_particles(problem, num_snopt, seed,
+                                                     chosen["Q"][0]))
+        if log is not None and snopt is not None:
+            log(f"  SNOPT: {snopt.num_checked}/{snopt.num_solves} solves feasible, "
+                f"{snopt.num_distinct} distinct, {snopt.wall_time:.1f} s")
+    reference = acceptance = reference_af = None
+    if reference_steps and snopt is not None and len(snopt.solutions):
+        t0 = time.perf_counter()
+        reference, acceptance = reference_samples(problem, snopt.solutions, alpha,
+                                                  int(reference_steps), seed=seed)
+        reference_af = alpha * problem.cost_batch(reference)[0]
+        if log is not None:
+            log(f"  reference: {len(snopt.solutions)} chains x {reference_steps} steps, "
+                f"acceptance {acceptance:.2f}, mean alpha f {reference_af.mean():.2f}, "
+                f"{time.perf_counter() - t0:.0f} s")
 
     for method, formulation, n in cells:
         label = f"{method}/{formulation} ({design})"
         fraction, ov = chosen[method]
         row, Q = run_cell(problem, label, method, formulation, n, fraction, ov, alpha,
-                          max_steps, seed, verbose)
+                          max_steps, seed, verbose, reference_af)
         rows.append(row)
         done[(method, formulation, n, fraction, id(ov))] = row
         particles[f"{method}/{formulation}/{n}"] = Q
@@ -360,17 +437,22 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
                 ablation.append(dataclasses.replace(same, label=label))
                 continue
             row, _ = run_cell(problem, label, method, formulation, ablation_particles, frac,
-                              ov, alpha, max_steps, seed, verbose)
+                              ov, alpha, max_steps, seed, verbose, reference_af)
             ablation.append(row)
             _log(row)
-    snopt = None
-    if num_snopt:
-        snopt = run_snopt(problem, initial_particles(problem, num_snopt, seed,
-                                                     chosen["Q"][0]))
-        if log is not None and snopt is not None:
-            log(f"  SNOPT: {snopt.num_checked}/{snopt.num_solves} solves feasible, "
-                f"{snopt.num_distinct} distinct, {snopt.wall_time:.1f} s")
-    report = ArmIkReport(alpha, max_steps, rows, ablation, snopt, particles)
+    report = ArmIkReport(alpha, max_steps, rows, ablation, snopt, particles,
+                         reference=reference, reference_acceptance=acceptance)
+    if reference is not None:
+        report.spread.append(spread_row(problem, "reference (random walk)", reference,
+                                        alpha))
+    for key, Q in particles.items():
+        method, formulation, n = key.split("/")
+        if formulation == "augmented_lagrangian":
+            report.spread.append(spread_row(problem, f"{method}/AL ({design})", Q, alpha,
+                                            reference_af))
+    if snopt is not None and len(snopt.solutions):
+        report.spread.append(spread_row(problem, "SNOPT solutions", snopt.solutions, alpha,
+                                        reference_af))
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -388,9 +470,12 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
                             log(f"  meshcat export failed: {err}")
         (out / "arm_ik.json").write_text(json.dumps(report.to_json(), indent=2))
         (out / "arm_ik.md").write_text(format_table(report) + "\n" + format_ablation(report)
-                                       + "\n" + format_snopt(report.snopt))
-        np.savez(out / "arm_ik_particles.npz", **{k.replace("/", "__"): v
-                                                   for k, v in report.particles.items()})
+                                       + "\n" + format_snopt(report.snopt) + "\n"
+                                       + format_spread(report.spread, alpha))
+        saved = {k.replace("/", "__"): v for k, v in report.particles.items()}
+        if report.reference is not None:
+            saved["reference"] = report.reference
+        np.savez(out / "arm_ik_particles.npz", **saved)
     return report
 
 
@@ -408,26 +493,38 @@ def _paper(row: IkRow) -> str:
 
 
 _HEADER = ("| {first} | n | steps to all feasible @1e-6 | paper steps | time to feasible [s] "
-           "| steps run | run time [s] | final feasible | CheckSatisfied | in limits "
-           "| min clearance [m] | median rot / lin error | status |")
+           "| steps run | run time [s] | final feasible | restored by Gauss-Newton "
+           "| CheckSatisfied | in limits | min clearance [m] | mean alpha f (reference: {ref}) "
+           "| KS vs reference | median rot / lin error | status |")
+_COLUMNS = 16
 
 
 def _line(row: IkRow, first: str) -> str:
     t = "-" if row.time_to_feasible is None else f"{row.time_to_feasible:.1f}"
     return (f"| {first} | {row.num_particles} | {_fmt_steps(row.steps_to_feasible)} | "
             f"{_paper(row)} | {t} | {row.gradient_steps} | {row.wall_time:.1f} | "
-            f"{row.feasible_fraction:.2f} | {row.check_satisfied_fraction:.2f} | "
+            f"{row.feasible_fraction:.2f} | {row.restored} | "
+            f"{row.check_satisfied_fraction:.2f} | "
             f"{row.within_limits_fraction:.2f} | {row.min_clearance:.3f} | "
+            f"{row.alpha_f_mean:.2f} | "
+            f"{'-' if row.ks_vs_reference is None else f'{row.ks_vs_reference:.2f}'} | "
             f"{row.median_rotation_error:.2f} rad / {row.median_position_error:.2f} m | "
             f"{row.status} |")
+
+
+def _reference_mean(report: ArmIkReport) -> str:
+    rows = [r for r in report.spread if r.label.startswith("reference")]
+    return f"{rows[0].alpha_f_mean:.2f}" if rows else "-"
 
 
 def format_table(report: ArmIkReport) -> str:
     """Markdown: steps and time until every particle is feasible, beside the paper's."""
     lines = [f"Arm IK (paper V-B), alpha = {report.alpha:g}, budget {report.max_steps} "
              "gradient steps per run. 'steps to all feasible': first outer iteration at "
-             "which every particle is feasible to 1e-6 (hybrid: after its restoration).", "",
-             _HEADER.format(first="method / formulation"), "|" + "---|" * 13]
+             "which every particle is feasible to 1e-6 (with a Gauss-Newton restoration: "
+             "the run's steps, when every particle is feasible after it).", "",
+             _HEADER.format(first="method / formulation", ref=_reference_mean(report)),
+             "|" + "---|" * _COLUMNS]
     lines += [_line(r, r.label) for r in report.rows]
     return "\n".join(lines) + "\n"
 
@@ -436,7 +533,8 @@ def format_ablation(report: ArmIkReport) -> str:
     if not report.ablation:
         return ""
     lines = ["Ablation (each row adds one change to the one above, unless it says otherwise)",
-             "", _HEADER.format(first="change"), "|" + "---|" * 13]
+             "", _HEADER.format(first="change", ref=_reference_mean(report)),
+             "|" + "---|" * _COLUMNS]
     lines += [_line(r, r.label) for r in report.ablation]
     return "\n".join(lines) + "\n"
 
@@ -463,23 +561,35 @@ def _figure_key(report: ArmIkReport) -> Optional[str]:
 
 def plot_arm_ik(report: ArmIkReport, problem: ArmIkProblem, path) -> Path:
     """Paper Fig. (IK) style: every particle by rotational and linear distance from the
-    target pose, one panel per particle count (Q method, augmented Lagrangian); below, the
-    four particles farthest from each other drawn on the robot."""
+    target pose, one panel per particle count (Q method, augmented Lagrangian), with the
+    reference sampler's draws and the SNOPT solutions; below, the distribution of alpha f
+    against the reference's and chi2_3 / 2; last, the four particles farthest from each
+    other drawn on the robot."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from scipy.stats import chi2
 
     keys = sorted((k for k in report.particles if k.startswith("Q/augmented_lagrangian/")),
                   key=lambda k: int(k.rsplit("/", 1)[1]))
     ncols = max(len(keys), 4)
-    fig = plt.figure(figsize=(3.4 * ncols, 7.0))
+    fig = plt.figure(figsize=(3.4 * ncols, 10.0))
+    ref = report.reference
+    if ref is not None and ref.shape[0] > 2000:
+        ref = ref[np.linspace(0, ref.shape[0] - 1, 2000).astype(int)]
+    ref_E = None if ref is None else problem.pose_errors(ref)
+    ref_af = None if ref is None else np.sort(report.alpha * problem.cost_batch(ref)[0])
+    snopt = report.snopt.solutions if report.snopt is not None else None
+    grid = np.linspace(0, 12, 200)
     for j, key in enumerate(keys):
-        ax = fig.add_subplot(2, ncols, j + 1)
-        E = problem.pose_errors(report.particles[key])
-        ax.scatter(E[:, 0], E[:, 1], s=10, alpha=0.7, label="SVGD (Q, AL)")
-        if report.snopt is not None and report.snopt.solutions is not None \
-                and len(report.snopt.solutions):
-            S = problem.pose_errors(report.snopt.solutions)
+        Q = report.particles[key]
+        ax = fig.add_subplot(3, ncols, j + 1)
+        if ref_E is not None:
+            ax.scatter(ref_E[:, 0], ref_E[:, 1], s=3, color="0.75", label="reference")
+        E = problem.pose_errors(Q)
+        ax.scatter(E[:, 0], E[:, 1], s=12, alpha=0.8, label="SVGD (Q, AL)")
+        if snopt is not None and len(snopt):
+            S = problem.pose_errors(snopt)
             ax.scatter(S[:, 0], S[:, 1], s=14, marker="x", color="k", alpha=0.6,
                        label="SNOPT solutions")
         ax.set_xlabel("rotation from target [rad]", fontsize=8)
@@ -488,11 +598,24 @@ def plot_arm_ik(report: ArmIkReport, problem: ArmIkProblem, path) -> Path:
         ax.tick_params(labelsize=7)
         if j == 0:
             ax.legend(fontsize=7)
+        ax = fig.add_subplot(3, ncols, ncols + j + 1)
+        af = np.sort(report.alpha * problem.cost_batch(Q)[0])
+        ax.step(af, np.arange(1, af.size + 1) / af.size, where="post", label="SVGD (Q, AL)")
+        if ref_af is not None:
+            ax.step(ref_af, np.arange(1, ref_af.size + 1) / ref_af.size, where="post",
+                    color="0.5", label="reference")
+        ax.plot(grid, chi2.cdf(2 * grid, 3), "k:", lw=1, label="chi2_3 / 2")
+        ax.set_xlim(0, 12)
+        ax.set_xlabel("alpha f", fontsize=8)
+        ax.set_ylabel("fraction of particles", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if j == 0:
+            ax.legend(fontsize=7)
     key = _figure_key(report)
     if key is not None:
         Q = report.particles[key]
         for j, idx in enumerate(farthest_points(Q)):
-            ax = fig.add_subplot(2, ncols, ncols + j + 1, projection="3d")
+            ax = fig.add_subplot(3, ncols, 2 * ncols + j + 1, projection="3d")
             problem.draw_arm(ax, Q[idx], color=f"C{j}")
             ax.set_xlim(-0.3, 1.0)
             ax.set_ylim(-0.65, 0.65)
@@ -509,8 +632,13 @@ def plot_arm_ik(report: ArmIkReport, problem: ArmIkProblem, path) -> Path:
 # Command line (discovered by drake_svgd.cli)
 # ----------------------------------------------------------------------------------------
 def add_arguments(parser) -> None:
-    parser.add_argument("--quick", action="store_true",
-                        help="10 and 20 particles, 300 steps, ablation at 20, 10 SNOPT solves")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true",
+                      help="10 and 20 particles, 300 steps, no ablation, 10 SNOPT solves, "
+                           "100 reference steps (about a minute)")
+    size.add_argument("--full", action="store_true",
+                      help="the paper's sizes (the default): 10/50/100 particles (p: 10/50), "
+                           "1000 steps, ablation at 50, 50 SNOPT solves, 600 reference steps")
     parser.add_argument("--particles", type=int, nargs="+", default=None,
                         help="particle counts of the Q method and hybrid (default 10 50 100)")
     parser.add_argument("--p-particles", type=int, nargs="+", default=None,
@@ -521,6 +649,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--alpha", type=float, default=DEFAULT_ALPHA)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--snopt-solves", type=int, default=None)
+    parser.add_argument("--reference-steps", type=int, default=None,
+                        help="random-walk steps per reference chain (0 skips the reference)")
     parser.add_argument("--design", choices=tuple(DESIGNS), default="ours")
     parser.add_argument("--no-meshcat", action="store_true", help="skip the HTML export")
     parser.add_argument("--out", default="results/arm_ik")
@@ -532,7 +662,9 @@ def run_cli(args) -> int:
     counts = args.particles or ([10, 20] if quick else [10, 50, 100])
     p_counts = args.p_particles or ([10, 20] if quick else [10, 50])
     ablation_n = (args.ablation_particles if args.ablation_particles is not None
-                  else (20 if quick else 50))
+                  else (0 if quick else 50))
+    reference_steps = (args.reference_steps if args.reference_steps is not None
+                       else (100 if quick else 600))
     steps = args.max_steps or (300 if quick else 1000)
     num_snopt = args.snopt_solves if args.snopt_solves is not None else (10 if quick else 50)
     print(f"drake-svgd ik: alpha {args.alpha:g}, Q/hybrid at {counts}, p at {p_counts}, "
@@ -542,61 +674,17 @@ def run_cli(args) -> int:
     report = run_arm_ik(particle_counts=counts, p_particle_counts=p_counts,
                         ablation_particles=ablation_n, alpha=args.alpha, max_steps=steps,
                         seed=args.seed, num_snopt=num_snopt, design=args.design,
-                        out_dir=args.out, meshcat=not args.no_meshcat, verbose=args.verbose)
+                        out_dir=args.out, meshcat=not args.no_meshcat, verbose=args.verbose,
+                        reference_steps=reference_steps)
     print()
     print(format_table(report))
     print(format_ablation(report))
     print(format_snopt(report.snopt))
+    print(format_spread(report.spread, report.alpha))
     print(f"figure: {report.figure}\nmeshcat: {report.meshcat_html}\n"
           f"tables: {args.out}/arm_ik.md, json: {args.out}/arm_ik.json\n"
           f"total {time.perf_counter() - start:.0f} s")
     return 0
-
-
-# ----------------------------------------------------------------------------------------
-# Gauss-Newton correction after every step (an option of the Q method)
-# ----------------------------------------------------------------------------------------
-class GaussNewtonProjection:
-    """Step rule: the inner rule's Stein step, then damped Gauss-Newton steps that bring every
-    particle back onto the constraint set (``stein.restoration.restore_feasibility``: the
-    minimum-norm correction, so the tangential part of the step is kept), as CSVTO does.
-
-    Why: with penalties alone, a particle is only exactly feasible once its penalty is huge,
-    and then its own line search shrinks the step to ~1/penalty, so it freezes wherever it
-    became feasible (measured here: the mean of alpha f stayed at 17.4 from step 140 to
-    1000, where a Gaussian in the three free twist coordinates predicts 1.5). Projected
-    after every step, particles stay feasible at a moderate penalty and keep moving along
-    the manifold.
-
-    Only for runs whose particles live in the problem's coordinates (the Q method's box
-    projection, or ``box="inequalities"``), since the correction is computed there.
-    """
-
-    def __init__(self, prog, inner: str = "per_particle_line_search",
-                 tolerance: float = 0.1 * TOLERANCE, max_iterations: int = 20):
-        from ..program import ProgramAdapter
-        from ..stein.step_size import make_step_rule
-        if not 0 < tolerance:
-            raise ValueError(f"`tolerance` must be positive, got {tolerance!r}")
-        self.problem = ProgramAdapter(prog)
-        self.inner = make_step_rule(inner)
-        self.name = f"{self.inner.name}+gauss_newton"
-        self.needs_subset_objective = getattr(self.inner, "needs_subset_objective", False)
-        self.tolerance = float(tolerance)
-        self.max_iterations = int(max_iterations)
-
-    def init(self, X: np.ndarray):
-        return self.inner.init(X)
-
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
-             max_displacement=None):
-        from ..stein.restoration import restore_feasibility
-        X_new, payload, state, info = self.inner.step(
-            state, X, phi, objective, base, slope, phi_norm_sq, project,
-            max_displacement=max_displacement)
-        X_new, _ = restore_feasibility(self.problem, X_new, tolerance=self.tolerance,
-                                       max_iterations=self.max_iterations)
-        return project(X_new), payload, state, info
 
 
 # ----------------------------------------------------------------------------------------
