@@ -38,6 +38,11 @@ from drake_svgd import SvgdOptions, SvgdSolver  # noqa: E402
 from drake_svgd.parallel import ExecutorEvaluation  # noqa: E402
 from drake_svgd.problems.arm_ik import make_arm_ik_problem  # noqa: E402
 from drake_svgd.program import ProgramAdapter  # noqa: E402
+from drake_svgd.solver import sample  # noqa: E402
+
+#: Serial variants of the line-search trials (``ProgramAdapter(reuse_trial_gradients=...)``;
+#: plain "serial" is the default, "auto").
+TRIAL_VARIANTS = {"serial, trials values only": False, "serial, trials with gradients": True}
 
 
 def python_function_program():
@@ -107,14 +112,19 @@ def run(workers: int = 2, arm_n: int = 60, python_n: int = 2000, steps: int = 4,
                     t = time.perf_counter()
                     a.evaluate(c["X"])
                     eval_times[k].append(time.perf_counter() - t)
-                for k in adapters:
+                for k in list(adapters) + list(TRIAL_VARIANTS):
                     opts = c["options"]
-                    if k != "serial":
+                    if k in executors:
                         opts = opts.replace(executor=executors[k], program_factory=c["factory"],
                                             max_workers=workers)
                     t = time.perf_counter()
-                    r = SvgdSolver().Solve(c["prog"], None, opts)
-                    solve_times[k].append(time.perf_counter() - t)
+                    if k in TRIAL_VARIANTS:
+                        adapter = ProgramAdapter(c["prog"],
+                                                 reuse_trial_gradients=TRIAL_VARIANTS[k])
+                        r = sample(adapter, None, opts)
+                    else:
+                        r = SvgdSolver().Solve(c["prog"], None, opts)
+                    solve_times.setdefault(k, []).append(time.perf_counter() - t)
                     particles[k] = r.particles
             same = {k: bool(np.array_equal(particles[k], particles["serial"]))
                     for k in particles}
@@ -142,9 +152,10 @@ def table(out: dict) -> str:
              "| program | n | executor | evaluate ms | speed-up | solve s | speed-up "
              "| same particles |", "|---|---:|---|---:|---:|---:|---:|---|"]
     for name, c in out["cases"].items():
-        for k in c["evaluate_s"]:
-            lines.append(f"| {name} | {c['n']} | {k} | {1e3 * c['evaluate_s'][k]:.1f} "
-                         f"| {c['evaluate_speedup'][k]:.2f}x | {c['solve_s'][k]:.2f} "
+        for k in c["solve_s"]:
+            ev = (f"{1e3 * c['evaluate_s'][k]:.1f} | {c['evaluate_speedup'][k]:.2f}x"
+                  if k in c["evaluate_s"] else "– | –")
+            lines.append(f"| {name} | {c['n']} | {k} | {ev} | {c['solve_s'][k]:.2f} "
                          f"| {c['solve_speedup'][k]:.2f}x | "
                          f"{c['same_particles_as_serial'][k]} |")
     return "\n".join(lines)

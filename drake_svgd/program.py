@@ -30,7 +30,8 @@ Expression costs/constraints, and a per-particle AutoDiff loop for everything el
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+import time
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 
@@ -47,7 +48,7 @@ from pydrake.symbolic import Variable
 from drake_svgd.evaluators import BindingKernel, make_kernel
 from drake_svgd.stein.problem import Evaluation
 
-__all__ = ["ProgramAdapter"]
+__all__ = ["ProgramAdapter", "trial_gradients_pay"]
 
 _UNSUPPORTED = (
     PositiveSemidefiniteConstraint,
@@ -88,6 +89,18 @@ class _Entry:
         return J if self.merge is None else J @ self.merge
 
 
+def trial_gradients_pay(trials_per_gradient: float, value_seconds: float,
+                        gradient_seconds: float) -> bool:
+    """Whether line-search trials should compute the opaque bindings' gradients.
+
+    Per accepted step with r trials: values-only trials cost r v plus one gradient
+    evaluation g at the accepted point; trials with gradients cost r g (the accepted point
+    is the last trial, reused). So they pay when r g < r v + g.
+    """
+    r = trials_per_gradient
+    return r * gradient_seconds < r * value_seconds + gradient_seconds
+
+
 class ProgramAdapter:
     """Batched evaluation of a ``MathematicalProgram`` (implements ``BatchedProblem``).
 
@@ -99,15 +112,18 @@ class ProgramAdapter:
     parallel : drake_svgd.parallel.ExecutorEvaluation, optional
         Evaluates the per-particle (generic) bindings over an executor, particles split in
         chunks; checked against ``prog`` here. Everything vectorised stays in this process.
-    reuse_trial_gradients : bool
+    reuse_trial_gradients : {"auto", True, False}
         Line-search trials ask for values only, and the accepted trial is then evaluated
-        again with gradients. For the per-particle AutoDiff (generic) bindings a value costs
-        about as much as value and gradient (measured: 0.9-1.4x, ``bench/bench_parallel.py``), so
-        trials evaluate them with gradients and keep the last result; the next gradient
-        evaluation at the very same particles reuses it. Measured on a run with two trials
-        per step: 3 evaluations of the opaque bindings per step become 2. Call
-        :meth:`clear_evaluation_cache` when the evaluators' own state changes (the solver
-        does, before ``before_step``).
+        again with gradients. For the per-particle AutoDiff (generic) bindings a trial can
+        instead compute the gradients too and keep the last result: the next gradient
+        evaluation at the very same particles reuses it. That pays when a gradient
+        evaluation costs g and a value-only one v with r trials per gradient evaluation and
+        r g < r v + g (see :func:`trial_gradients_pay`). ``"auto"`` times both on the run
+        itself (per particle) and decides each trial; True/False force it. Measured (same
+        run, ``bench/bench_parallel.py``): 1.65x faster whole runs on a Python-function
+        program (g/v about 1.4), slower on the arm program whose double path is cheap.
+        Call :meth:`clear_evaluation_cache` when the evaluators' own state changes (the
+        solver does, around ``before_step``).
 
     Attributes
     ----------
@@ -131,7 +147,7 @@ class ProgramAdapter:
     """
 
     def __init__(self, prog: MathematicalProgram, parallel=None,
-                 reuse_trial_gradients: bool = True):
+                 reuse_trial_gradients: Union[bool, str] = "auto"):
         if not isinstance(prog, MathematicalProgram):
             raise TypeError(f"ProgramAdapter expects a MathematicalProgram; got "
                             f"{type(prog).__name__}")
@@ -223,7 +239,13 @@ class ProgramAdapter:
         self.parallel = parallel
         if parallel is not None:
             parallel.attach(self)
-        self.reuse_trial_gradients = bool(reuse_trial_gradients)
+        if reuse_trial_gradients not in ("auto", True, False):
+            raise ValueError(f"`reuse_trial_gradients` must be 'auto', True or False, got "
+                             f"{reuse_trial_gradients!r}")
+        self.reuse_trial_gradients = reuse_trial_gradients
+        # Per-particle seconds of the opaque bindings (None: not yet measured) and counts.
+        self._seconds = {False: None, True: None}
+        self._calls = {False: 0, True: 0}
         self._opaque = ([(True, i) for i, e in enumerate(self._costs)
                          if e.kernel.kind == "generic"]
                         + [(False, i) for i, e in enumerate(self._constraints)
@@ -320,7 +342,9 @@ class ProgramAdapter:
                 and np.array_equal(cache[0], X)):
             self.num_cache_hits += 1
             return cache[1]
-        with_gradients = gradients or (use_cache and self.reuse_trial_gradients)
+        with_gradients = gradients or (use_cache and self._trial_wants_gradients())
+        self._calls[gradients] += 1
+        start = time.perf_counter()
         out = None
         if self.parallel is not None:
             out = self.parallel.evaluate(X, with_gradients)
@@ -329,9 +353,22 @@ class ProgramAdapter:
             for key in self._opaque:
                 e = (self._costs if key[0] else self._constraints)[key[1]]
                 out[key] = e.kernel(X[:, e.idx], with_gradients)
+        per_particle = (time.perf_counter() - start) / max(X.shape[0], 1)
+        old = self._seconds[with_gradients]
+        self._seconds[with_gradients] = (per_particle if old is None
+                                         else 0.7 * old + 0.3 * per_particle)
         if use_cache and with_gradients and not gradients:
             self._trial_cache = (X.copy(), out)
         return out
+
+    def _trial_wants_gradients(self) -> bool:
+        if self.reuse_trial_gradients != "auto":
+            return bool(self.reuse_trial_gradients)
+        v, g = self._seconds[False], self._seconds[True]
+        if v is None or g is None:
+            return False           # measure the value-only path first
+        trials = self._calls[False] / max(self._calls[True], 1)
+        return trial_gradients_pay(trials, v, g)
 
     def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
                   use_cache: bool = False) -> Evaluation:

@@ -372,7 +372,7 @@ def counting_program():
 
 def test_trial_then_gradient_evaluation_at_the_same_particles_reuses_autodiff():
     prog, calls = counting_program()
-    adapter = ProgramAdapter(prog)
+    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
     X = particles(2)
     trial = adapter.evaluate(X, gradients=False)        # AutoDiff once per particle
     assert calls == {"autodiff": N, "double": 0, "scale": 1.0}
@@ -386,7 +386,7 @@ def test_trial_then_gradient_evaluation_at_the_same_particles_reuses_autodiff():
 
 def test_trial_cache_misses_on_other_particles_and_after_clearing():
     prog, calls = counting_program()
-    adapter = ProgramAdapter(prog)
+    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
     X = particles(2)
     adapter.evaluate(X, gradients=False)
     moved = X.copy()
@@ -414,7 +414,7 @@ def test_solver_clears_the_trial_cache_before_each_before_step():
     from drake_svgd.solver import sample
 
     results = []
-    for reuse in (True, False):
+    for reuse in ("auto", True, False):
         prog, calls = counting_program()
 
         def before_step(i, calls=calls):
@@ -424,4 +424,27 @@ def test_solver_clears_the_trial_cache_before_each_before_step():
                               before_step=before_step)
         results.append(sample(ProgramAdapter(prog, reuse_trial_gradients=reuse), None,
                               options).particles)
-    np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_array_equal(results[0], results[2])
+    np.testing.assert_array_equal(results[1], results[2])
+
+
+def test_trial_gradients_pay_by_the_cost_model():
+    # r trials per gradient evaluation: values-only costs r v + g, with gradients r g.
+    # r = 2, v = 1: g = 1.9 -> 3.8 < 3.9 pays; g = 2.1 -> 4.2 > 4.1 does not (break-even
+    # g = r v / (r - 1) = 2). One trial per step (r = 1) always pays: g < v + g.
+    from drake_svgd.program import trial_gradients_pay
+    assert trial_gradients_pay(2.0, 1.0, 1.9)
+    assert not trial_gradients_pay(2.0, 1.0, 2.1)
+    assert trial_gradients_pay(1.0, 1.0, 50.0)
+
+
+def test_auto_reuse_measures_the_value_path_first():
+    prog, calls = counting_program()
+    adapter = ProgramAdapter(prog)                       # "auto"
+    X = particles(2)
+    adapter.evaluate(X, gradients=True)                  # times the gradient path
+    adapter.evaluate(X, gradients=False)                 # v unknown: values only
+    assert calls["double"] == N and calls["autodiff"] == N
+    with pytest.raises(ValueError, match="`reuse_trial_gradients` must be 'auto', True or "
+                                         "False"):
+        ProgramAdapter(prog, reuse_trial_gradients="always")

@@ -1,0 +1,186 @@
+"""The benchmark suite: ``python -m bench [--full] [--only NAME ...]`` from the repository root.
+
+Runs every benchmark (quick sizes by default, ``--full`` for the large ones), each printing
+its own table and writing its JSON under ``bench/results/``; then prints one markdown table
+of the headline ratios (every ratio measured within one run, against a baseline timed in
+the same run) and writes ``bench/results/suite.json``. Plots: ``bench/results/scaling.png``.
+
+Quick: Stein step at n = 2000 (vs naive numpy and the fused limit), the scaling grid up to
+n = 2000, the adapter vs per-particle ``prog.EvalBinding``, scale-out over 2 workers
+(process pool and Dask), SNOPT multi-start vs SVGD on the 2D program (N = 300).
+``--full`` adds n = 5000 and 10000 to the grid, N = 2000 and the arm program to the
+multi-start comparison, larger scale-out runs, and the experiments' own benchmarks
+(``bench_trajectory``, ``bench_arm_ik``, ``bench_pose_estimation``).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import time
+from typing import Callable, Dict, List
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+
+def _json(name: str) -> str:
+    return os.path.join(RESULTS, f"{name}.json")
+
+
+def _plan(full: bool) -> Dict[str, List[str]]:
+    """Arguments of each benchmark's ``main``."""
+    plan = {
+        "stein_step": ["--sizes", "2000", "--dims", "2", "7", "--repeats",
+                       "7" if full else "5", "--json", _json("stein_step")],
+        "scaling": (["--sizes", *map(str, (10, 100, 1000, 2000, 5000, 10000)),
+                     "--eager-max-n", "5000"] if full else [])
+        + ["--json", _json("scaling"), "--plot", os.path.join(RESULTS, "scaling.png")],
+        "adapter": ["--n", "2000", "--repeats", "5" if full else "3", "--json",
+                    _json("adapter")],
+        "parallel": (["--arm-n", "100", "--steps", "10", "--repeats", "3"] if full
+                     else ["--arm-n", "60", "--python-n", "1000", "--steps", "8",
+                           "--repeats", "3"]) + ["--json", _json("parallel")],
+        "multistart": (["--n", "2000", "--arm"] if full else ["--n", "300"])
+        + ["--json", _json("multistart")],
+    }
+    if full:
+        plan["trajectory"] = ["--json", _json("trajectory")]
+        plan["arm_ik"] = ["--json", _json("arm_ik")]
+        plan["pose_estimation"] = ["--json", _json("pose_estimation")]
+    return plan
+
+
+def _load(name: str):
+    path = _json(name)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
+    """One row per headline ratio, read back from the JSON the benchmarks just wrote."""
+    rows = []
+
+    def add(bench, what, ratio, baseline):
+        rows.append({"benchmark": bench, "what": what, "ratio": ratio, "baseline": baseline})
+
+    s = _load("stein_step") if "stein_step" in ran else None
+    for r in (s or {}).get("results", []):
+        tag = f"one Stein step, n = {r['n']}, d = {r['d']}"
+        add("stein_step", tag, f"{r['speedup']:.1f}x faster (float32: {r['speedup_f32']:.1f}x)",
+            "straightforward numpy step ((n, n, d) tensor, np.median)")
+        add("stein_step", tag, f"{r['vs_fused_limit']:.2f}x the time "
+            f"(float32: {r['f32_vs_fused_limit']:.2f}x)",
+            "fused limit (exp of each pair once + the two products, exponents precomputed)")
+        add("stein_step", tag, f"{r['fused_vs_eager']:.2f}x faster", "eager kernel (K stored)")
+    sc = _load("scaling") if "scaling" in ran else None
+    if sc:
+        add("scaling", "time exponent in n (n >= 1000)", ", ".join(
+            f"d={d}: n^{e:.2f}" for d, e in sc["exponent_in_n"].items()), "least squares fit")
+        big = max(sc["rows"], key=lambda r: (r["n"], r["d"]))
+        add("scaling", f"peak memory, n = {big['n']}, d = {big['d']}",
+            f"{big['peak_bytes'] / 1e6:.1f} MB = {big['peak_bytes'] / big['naive_tensor_bytes']:.4f}"
+            f"x", f"an (n, n, d) tensor ({big['naive_tensor_bytes'] / 1e6:.0f} MB)")
+    ad = _load("adapter") if "adapter" in ran else None
+    if ad:
+        fast = [r for r in ad["results"] if r["path"] != "generic"]
+        gen = [r for r in ad["results"] if r["path"] == "generic"]
+        if fast:
+            add("adapter", f"fast paths at n = {ad['n']} ({len(fast)} binding types)",
+                f"{min(r['speedup'] for r in fast):.0f}-{max(r['speedup'] for r in fast):.0f}x "
+                "faster", "per-particle prog.EvalBinding(AutoDiff) loop")
+        if gen:
+            add("adapter", "generic (AutoDiff) path", f"{min(r['ratio_vs_bare_eval'] for r in gen):.2f}-"
+                f"{max(r['ratio_vs_bare_eval'] for r in gen):.2f}x the time",
+                "bare evaluator().Eval(InitializeAutoDiff(z)) loop")
+    pa = _load("parallel") if "parallel" in ran else None
+    for name, c in (pa or {}).get("cases", {}).items():
+        for ex in ("process pool", "dask"):
+            if ex in c["evaluate_speedup"]:
+                add("parallel", f"{name}: evaluate n = {c['n']} / whole solve, {ex}, "
+                    f"{pa['workers']} workers",
+                    f"{c['evaluate_speedup'][ex]:.2f}x / {c['solve_speedup'][ex]:.2f}x",
+                    "serial (same particles: "
+                    f"{c['same_particles_as_serial'][ex]})")
+        for variant in ("serial, trials values only", "serial, trials with gradients"):
+            if variant in c["solve_s"]:
+                add("parallel", f"{name}: whole solve, default trials (auto)",
+                    f"{c['solve_s'][variant] / c['solve_s']['serial']:.2f}x faster",
+                    variant.replace("serial, ", "trials forced to "))
+    ms = _load("multistart") if "multistart" in ran else None
+    for name in ("toy2d", "arm"):
+        c = (ms or {}).get(name)
+        if not c or "snopt" not in c:
+            continue
+        what = f"{name}, N = {c['n']}"
+        if "svgd_time_over_snopt" in c:
+            add("multistart", what + ": time to N feasible",
+                f"SVGD {c['svgd_time_over_snopt']:.1f}x the time", "SNOPT multi-start")
+        if c.get("snopt_emd_over_svgd") is not None:
+            add("multistart", what + ": EMD to the exact distribution",
+                f"SVGD {c['svgd']['emd'] / c['noise_floor']:.2f}x the noise floor, SNOPT "
+                f"{c['snopt']['emd'] / c['noise_floor']:.2f}x "
+                f"({c['snopt_emd_over_svgd']:.1f}x SVGD's)",
+                f"noise floor {c['noise_floor']:.3f}")
+    return rows
+
+
+def markdown(rows: List[Dict[str, str]]) -> str:
+    lines = ["| benchmark | what | ratio (same run) | baseline |", "|---|---|---|---|"]
+    lines += [f"| {r['benchmark']} | {r['what']} | {r['ratio']} | {r['baseline']} |"
+              for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="large sizes and experiment benches")
+    ap.add_argument("--only", nargs="+", default=None, help="run only these benchmarks")
+    args = ap.parse_args(argv)
+    os.makedirs(RESULTS, exist_ok=True)
+    plan = _plan(args.full)
+    if args.only:
+        unknown = sorted(set(args.only) - set(plan))
+        if unknown:
+            ap.error(f"unknown benchmark(s) {unknown}; known: {sorted(plan)}")
+        plan = {k: v for k, v in plan.items() if k in args.only}
+    ran, failed, seconds = [], {}, {}
+    load_before = os.getloadavg()
+    for name, bench_args in plan.items():
+        print(f"\n## {name}\n", flush=True)
+        module = importlib.import_module(f"bench_{name}")
+        main_fn: Callable = module.main
+        t = time.perf_counter()
+        try:
+            code = main_fn(bench_args)
+        except Exception as exc:  # noqa: BLE001  one failing benchmark must not hide the rest
+            code = f"{type(exc).__name__}: {exc}"
+        seconds[name] = time.perf_counter() - t
+        if code not in (0, None):
+            failed[name] = code
+        ran.append(name)
+    rows = headline_rows(ran)
+    load_after = os.getloadavg()
+    print(f"\n## Summary ({'full' if args.full else 'quick'}; 1-min load {load_before[0]:.1f} "
+          f"before, {load_after[0]:.1f} after, {os.cpu_count()} CPUs)\n")
+    print(markdown(rows))
+    print("\nseconds per benchmark: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
+    if failed:
+        print(f"FAILED: {failed}")
+    with open(_json("suite"), "w") as f:
+        json.dump({"full": args.full, "ran": ran, "failed": {k: str(v) for k, v in
+                                                             failed.items()},
+                   "seconds": seconds, "load_before": load_before, "load_after": load_after,
+                   "headline": rows}, f, indent=2)
+    print(f"wrote {_json('suite')}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
