@@ -9,8 +9,10 @@ def test_arm_ik_notebook_runs(tmp_path):
     nb = run_notebook(ROOT / "examples" / "arm_ik" / "arm_ik.ipynb",
                       {"DRAKE_SVGD_EXAMPLE_PARTICLES": "6", "DRAKE_SVGD_EXAMPLE_STEPS": "60",
                        "DRAKE_SVGD_EXAMPLE_ABLATION": "0", "DRAKE_SVGD_EXAMPLE_SNOPT": "3",
+                       "DRAKE_SVGD_EXAMPLE_REFERENCE": "10",
                        "DRAKE_SVGD_EXAMPLE_OUT": str(out)}, tmp_path)
     text = notebook_text(nb)
     assert "| Q/augmented_lagrangian (ours) | 6 |" in text
     assert "| SNOPT solves |" in text
+    assert "| reference (random walk) |" in text
     assert (out / "arm_ik.png").stat().st_size > 10_000

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from drake_svgd.experiments.arm_ik import (ABLATION, PAPER_STEPS, RowNormalizedRBF, _distinct,
-                                           _steps_to_feasible,
-                                           farthest_points, format_ablation, format_snopt,
+from drake_svgd.experiments.arm_ik import (ABLATION, DESIGNS, PAPER_STEPS, RowNormalizedRBF,
+                                           _distinct, _steps_to_feasible, farthest_points,
+                                           format_ablation, format_snopt, format_spread,
                                            format_table, initial_particles,
-                                           jacobian_preconditioner, run_arm_ik)
+                                           jacobian_preconditioner, run_arm_ik, run_cell)
 from drake_svgd.problems.arm_ik import make_arm_ik_problem
 
 
@@ -92,6 +92,7 @@ def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, 
     report = run_arm_ik(particle_counts=counts, p_particle_counts=counts[:2],
                         ablation_particles=50 if full_size else None,
                         max_steps=steps, num_snopt=50 if full_size else 6,
+                        reference_steps=600 if full_size else 20,
                         out_dir=str(tmp_path), meshcat=False, log=None)
     table = format_table(report)
     # Every row of the paper's setting that our counts cover is in the table, with its number.
@@ -103,6 +104,12 @@ def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, 
     assert len(saved["rows"]) == len(report.rows) == 3 * len(counts) + len(counts[:2])
     assert (tmp_path / "arm_ik.png").stat().st_size > 10_000
     rows = {(r.method, r.formulation, r.num_particles): r for r in report.rows}
+    # The distribution, not only feasibility: the reference sampler ran, and every Q row is
+    # compared with it (the numbers themselves are the experiment's output, not asserted).
+    spread = format_spread(report.spread, report.alpha)
+    assert "| reference (random walk) |" in spread and "| SNOPT solutions |" in spread
+    assert all(r.ks_vs_reference is not None for r in report.rows)
+    assert "reference" in np.load(tmp_path / "arm_ik_particles.npz").files
     # The issue's requirement 4 for our Q design: every final particle feasible at 1e-6,
     # checked again here by Drake's own CheckSatisfied, the joint limits and the clearance.
     arm = make_arm_ik_problem()
@@ -125,6 +132,24 @@ def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, 
         assert snopt.num_checked <= snopt.num_success <= snopt.num_solves
         assert 1 <= snopt.num_distinct <= snopt.num_checked
         assert f"| {snopt.num_solves} | {snopt.num_success} |" in format_snopt(snopt)
+
+
+def test_restoration_after_a_short_run_makes_every_particle_feasible(arm):
+    """Five steps leave every particle far from the manifold; the design's Gauss-Newton
+    restoration (``"restore": True``) then brings each onto the feasible set, checked by
+    Drake's CheckSatisfied, the joint limits and the clearance."""
+    fraction, overrides = DESIGNS["ours"]["Q"]
+    row, Q = run_cell(arm, "short", "Q", "augmented_lagrangian", 4, fraction, overrides,
+                      10.0, 5, seed=1)
+    assert row.gradient_steps == 5 and row.restored >= 1
+    assert row.feasible_fraction == 1.0 and row.steps_to_feasible == 5
+    check = arm.check_particles(Q)
+    assert check["satisfied"].all() and check["within_limits"].all() and check["clear"].all()
+    # Without the option the same run stays infeasible.
+    plain = {k: v for k, v in overrides.items() if k != "restore"}
+    row, _ = run_cell(arm, "short", "Q", "augmented_lagrangian", 4, fraction, plain, 10.0, 5,
+                      seed=1)
+    assert row.restored == 0 and row.feasible_fraction < 1.0
 
 
 def test_manifold_random_walk_samples_von_mises_on_the_circle():

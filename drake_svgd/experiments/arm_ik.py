@@ -790,6 +790,13 @@ def reference_samples(problem: ArmIkProblem, starts: np.ndarray, alpha: float,
         return (np.all((Z >= problem.q_lower) & (Z <= problem.q_upper), axis=1)
                 & np.all(g <= 0, axis=1))
 
+    # Starts feasible to a solver's tolerance are put on the manifold to the walk's own
+    # (1e-10) first; any that then touch an inequality are left out.
+    starts = np.asarray(starts, dtype=float)
+    starts, ok = _project_along(equalities, starts, equalities(starts)[1], 1e-10, 30)
+    starts = starts[ok & allowed(starts)]
+    if not starts.shape[0]:
+        raise ValueError("reference_samples: no start could be put on the manifold")
     samples, acceptance = manifold_random_walk(
         equalities, lambda Z: problem.cost_batch(Z)[0], allowed, starts, alpha, num_steps,
         step_size=step_size, seed=seed)

@@ -27,29 +27,39 @@ import numpy as np
 
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.experiments.arm_ik import (DESIGNS, format_ablation, format_snopt,
-                                           format_table, initial_particles, run_arm_ik)
+                                           format_spread, format_table, initial_particles,
+                                           run_arm_ik)
 from drake_svgd.problems.arm_ik import make_arm_ik_problem
+from drake_svgd.program import ProgramAdapter
+from drake_svgd.stein.restoration import restore_feasibility
 
 COUNTS = [int(n) for n in os.environ.get("DRAKE_SVGD_EXAMPLE_PARTICLES", "10 50 100").split()]
 MAX_STEPS = int(os.environ.get("DRAKE_SVGD_EXAMPLE_STEPS", "1000"))
 ABLATION = int(os.environ.get("DRAKE_SVGD_EXAMPLE_ABLATION", "50"))
 SNOPT = int(os.environ.get("DRAKE_SVGD_EXAMPLE_SNOPT", "50"))
+REFERENCE = int(os.environ.get("DRAKE_SVGD_EXAMPLE_REFERENCE", "600"))
 OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/arm_ik_notebook")
 
 # %% [markdown]
 # ## One solve, the way a Drake user writes it
 #
 # Our design for this problem: one backtracking step per particle, short inner loops with
-# a fast penalty schedule, initial particles in the central half of every joint range.
+# a fast penalty schedule, a row-normalised kernel (each particle's own cost pull is not
+# divided by n), initial particles in the central half of every joint range; the run stops
+# two outer iterations after the penalty cap, and the rare particle caught in a local
+# conflict of the constraints is moved onto the feasible set by Gauss-Newton.
 
 # %%
 arm = make_arm_ik_problem()
 box_fraction, overrides = DESIGNS["ours"]["Q"]
+options = {k: v for k, v in overrides.items() if k != "restore"}
 X0 = initial_particles(arm, COUNTS[0], seed=0, box_fraction=box_fraction)
 result = SvgdSolver().Solve(arm.prog, X0, SvgdOptions(method="Q", alpha=10.0,
-                                                      max_steps=MAX_STEPS, **overrides))
+                                                      max_steps=MAX_STEPS, **options))
 print(result.summary())
 Q = result.GetParticles(arm.q)
+Q, info = restore_feasibility(ProgramAdapter(arm.prog), Q, tolerance=1e-7)
+print("restored:", info.num_infeasible == 0, "after", info.iterations, "Gauss-Newton steps")
 print("every particle satisfies CheckSatisfied at 1e-6:",
       all(arm.prog.CheckSatisfied(arm.prog.GetAllConstraints(), q, 1e-6) for q in Q))
 print("rotation / distance from the target pose:\n", np.round(arm.pose_errors(Q), 3))
@@ -60,13 +70,23 @@ print("rotation / distance from the target pose:\n", np.round(arm.pose_errors(Q)
 # %%
 report = run_arm_ik(particle_counts=COUNTS, p_particle_counts=COUNTS[:2],
                     ablation_particles=ABLATION, max_steps=MAX_STEPS, num_snopt=SNOPT,
-                    out_dir=OUT_DIR)
+                    reference_steps=REFERENCE, out_dir=OUT_DIR)
 print(format_table(report))
 print(format_ablation(report))
 print(format_snopt(report.snopt))
 
 # %% [markdown]
-# ## The figure (paper Fig. IK style) and the four solutions farthest apart
+# ## The distribution, not only feasibility
+#
+# The reference is an independent sampler of the same target: a Metropolis random walk on
+# the constraint manifold started from the SNOPT solutions. alpha f of the particles against
+# the reference's (a Gaussian in the three free twist coordinates would give chi2_3 / 2).
+
+# %%
+print(format_spread(report.spread, report.alpha))
+
+# %% [markdown]
+# ## The figure (paper Fig. IK style), alpha f against the reference, and the four solutions farthest apart
 
 # %%
 from IPython.display import Image, display  # noqa: E402
