@@ -3,15 +3,17 @@
 
 Three parts, all in one run:
 
-1. Per method (Q/p x AL/QP, hybrid, kernel off), from the same initial particles and for the
-   same fixed budget of gradient steps: wall time, steps, time per step, and the status.
+1. Per method (Q/p x AL/QP, hybrid, kernel off; the experiment's STUDY_RULE options), from
+   the same initial particles and for the same fixed budget of gradient steps: wall time,
+   steps, time per step, and the status.
    Methods are interleaved over ``--repeats`` rounds (A B C .. A B C ..) so load drift on the
    shared machine hits all alike; the median is reported.
 2. The per-step cost split: the Stein part (``RBFKernel()(X)`` + ``stein_direction``) against
    the constraint/cost evaluation ``ProgramAdapter(prog).evaluate(X, gradients=True)``, for
    the vectorised clearance evaluator (``make_trajectory_problem(vectorized=True)``) and the
    per-particle AutoDiff path (``vectorized=False``: Drake evaluates the Python function on
-   AutoDiffXd, one particle at a time). All three are timed interleaved.
+   AutoDiffXd, one particle at a time), and the Gauss-Newton metric's batched (n, d, d)
+   build and solve. All are timed interleaved.
 3. One whole Q/AL run with the vectorised and with the AutoDiff problem, interleaved.
 4. With ``--prototype-trials N``: the step-count study (Q/p x AL/QP, N seeds) with the core
    as is and with a prototype of a proposed driver change, interleaved. The driver's inner
@@ -39,27 +41,31 @@ from pathlib import Path
 import numpy as np
 
 from drake_svgd import SvgdOptions, SvgdSolver
-from drake_svgd.experiments.trajectory import (SVGD_METHODS, initial_particles,
-                                               scaled_preconditioner)
+from drake_svgd.experiments.trajectory import (SVGD_METHODS, _svgd_options,
+                                               initial_particles, scaled_preconditioner)
 from drake_svgd.problems.trajectory import make_trajectory_problem
 from drake_svgd.program import ProgramAdapter
 from drake_svgd.stein.kernels import RBFKernel, stein_direction
 
 
-def _options(method, formulation, kernel, steps, P, alpha):
+def _options(method, formulation, kernel, steps, P, alpha, problem=None):
+    """Session 1's runs (P, default rule); with ``problem`` the experiment's STUDY_RULE run."""
+    if problem is not None:
+        return _svgd_options(method, formulation, kernel, alpha, steps, None, problem=problem)
     return SvgdOptions(alpha=alpha, method=method, formulation=formulation, kernel=kernel,
                        formulation_parameters={"initial_penalty": 0.1}, preconditioner=P,
                        max_steps=steps)
 
 
 def bench_methods(problem, X0, steps, repeats, alpha):
+    """Every method with the STUDY_RULE options (hybrid: its default run) for ``steps`` steps."""
     P = scaled_preconditioner(problem)
     times = {label: [] for label, *_ in SVGD_METHODS}
     info = {}
     for _ in range(repeats):
         for label, method, formulation, kernel in SVGD_METHODS:
-            r = SvgdSolver().Solve(problem.prog, X0,
-                                   _options(method, formulation, kernel, steps, P, alpha))
+            r = SvgdSolver().Solve(problem.prog, X0, _options(
+                method, formulation, kernel, steps, P, alpha, problem=problem))
             times[label].append(r.wall_time)
             info[label] = (r.num_gradient_steps, r.status.value, r.num_evaluations)
     rows = []
@@ -81,6 +87,17 @@ def bench_split(problems, X, repeats, inner=5):
            .clearance_batch(X)}
     for name, a in adapters.items():
         fns[f"evaluate ({name})"] = (lambda a=a: a.evaluate(X, gradients=True))
+    # The Gauss-Newton metric of STUDY_RULE: build M_i (n, d, d) and solve, Q method.
+    from drake_svgd.stein.drivers import _gauss_newton_direction
+    from drake_svgd.stein.formulations import AugmentedLagrangian
+    E = adapters["vectorised"].evaluate(X, gradients=True)
+    al = AugmentedLagrangian(initial_penalty=1e4)
+    params = al.init(X.shape[0], E.equalities.shape[1], E.inequalities.shape[1])
+    H = problems["vectorised"].acceleration_hessian()
+    K = kernel(X).matrix
+    fns["Gauss-Newton metric (M_i, batched solve)"] = lambda: _gauss_newton_direction(
+        G, 1000.0, H, np.ones_like(X), E.equality_jacobian, E.inequality_jacobian, al, params,
+        E, K, True)
     best = {k: np.inf for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():

@@ -83,6 +83,10 @@ def test_steps_to_feasible_reads_the_first_fully_feasible_outer_iteration():
     # Entry 0 is the initial state (record_particles) and does not count.
     assert _steps_to_feasible(history) == 90
     assert _steps_to_feasible(history[:2]) is None
+    # The driver's exact first all-feasible step wins when the history has it.
+    exact = [dict(h, first_feasible_step=77) for h in history]
+    assert _steps_to_feasible(exact) == 77
+    assert _steps_to_feasible([dict(history[1], first_feasible_step=None)]) is None
 
 
 def test_quartiles_treat_unreached_trials_as_censored():
@@ -127,3 +131,31 @@ def test_report_covers_every_method_and_start_and_checks_every_path(tmp_path, fu
     snopt = {r.start: r for r in report.rows if r.method == "SNOPT"}
     assert snopt["straight"].homotopy_classes < snopt["perturbed"].homotopy_classes, table
     assert snopt["perturbed"].check_passed_fraction == 1.0
+
+
+def test_steps_study_writes_every_trial_resumes_and_checks_every_path(tmp_path):
+    # Two permutations, 4 particles, T = 20: small enough for the default suite. The study
+    # rule (Gauss-Newton metric + stationarity test) makes these converge well inside the
+    # budget (measured: Q-QP 3 particles ~500 steps); a None here means the rule regressed.
+    from drake_svgd.experiments.trajectory import STUDY_RULE, run_steps_study
+    path = tmp_path / "study.json"
+    perms = (("Q", "quadratic_penalty"), ("p", "quadratic_penalty"))
+    kwargs = dict(num_particles=4, num_waypoints=20, max_steps=2500, json_path=str(path),
+                  permutations=perms, log=None)
+    first = run_steps_study(num_trials=1, **kwargs)
+    saved = json.loads(path.read_text())
+    assert saved["config"]["rule"] == STUDY_RULE and len(saved["trials"]) == 2
+    for t in first:
+        assert len(t.steps_to_convergence) == 1
+        # Requirement 5: a converged run's final paths all pass the geometric check, and
+        # every particle was feasible no later than the step the run converged at.
+        assert t.steps_to_convergence[0] is not None, t
+        assert t.checks_passed == [1.0]
+        assert t.steps_to_feasible[0] <= t.steps_to_convergence[0]
+    # Resuming runs only the missing trial; the first trial's numbers are kept as saved.
+    second = run_steps_study(num_trials=2, resume=True, **kwargs)
+    for a, b in zip(first, second):
+        assert b.steps_to_convergence[:1] == a.steps_to_convergence
+        assert len(b.steps_to_convergence) == 2
+    with pytest.raises(ValueError, match="holds a study of another configuration"):
+        run_steps_study(num_trials=2, resume=True, **{**kwargs, "max_steps": 100})

@@ -13,8 +13,8 @@ noise, where independent optimisation has to collapse onto few classes):
   the same ``MathematicalProgram``;
 * diversity (homotopy classes among the feasible final particles, cost spread) per method;
 * gradient steps until convergence over many seeds for the four Q/p x AL/QP permutations;
-* a preconditioner ablation (``P = inv(acceleration_hessian())`` scaled to largest
-  eigenvalue 1, against none).
+* an ablation: constant preconditioner ``P = inv(acceleration_hessian())`` against the
+  Gauss-Newton metric, each with the displacement and the stationarity inner-loop test.
 
 Our choices (the paper states none of them): ``alpha = 1000``. The cost is a sum of squared
 second differences of a path with ``d = 2T`` coordinates; under exp(-alpha f) the mean
@@ -24,18 +24,18 @@ concentrates on low-cost paths without being an optimiser. At alpha = 10 the exc
 and SVGD's paths then cost ~0.4 (measured). Initial penalty 0.1, growth 4.
 
 Initial particles are clipped 0.05 inside the workspace box (the builder's perturbed draw
-puts some waypoints exactly on it): ``stein/drivers.py`` zeroes the direction of a particle
-on an active bound *before* multiplying by the preconditioner P, so ``phi @ P`` points
-through the bound again, the projection cuts that part, and the line search's predicted
-slope no longer matches the step it takes.
+puts some waypoints exactly on it): a particle starting on a bound has its direction there
+cut by the projection, which the line search's predicted slope does not see.
 
-Measured caveat of the core, kept visible: ``stein/drivers.py`` counts a step as quiet
-(inner-loop convergence) only if its size is at least ``collapsed_step_ratio`` (1e-2) times
-the largest step of the *whole run*. The line search's step shrinks as the penalty grows,
-so after a few outer iterations no inner loop can converge and each runs to
-``inner_max_steps``: with the core as is, Q/p x AL/QP rarely reach ``success`` here.
-``bench/bench_trajectory.py --prototype-trials N`` measures the same study with that guard
-off.
+Convergence (item 4) under one rule for Q/p x AL/QP and the kernel-off run,
+``STUDY_RULE``: the opt-in Gauss-Newton metric of ``stein/drivers.py`` (``cost_hessian`` =
+this cost's constant Hessian) and its step-free stationarity test. What made the difference
+(the ablation below measures it): with the constant preconditioner P the stiffness of a
+grown penalty sets one step size for the soft cost modes too (condition ~ 2 d / (alpha
+lambda_min(H))), so the inner loops crawl and the displacement test cannot tell a crawl
+from convergence; the per-particle metric gives the stiff normal direction a Newton step,
+so a penalty of 1e8 costs no more steps than 0.1. The hybrid keeps the package's default
+run (P and the displacement test).
 """
 from __future__ import annotations
 
@@ -403,26 +403,44 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
     return report
 
 
+def _study_trial(num_particles: int, num_waypoints: int, alpha: float, max_steps: int,
+                 seed: int, permutations: Sequence[Tuple[str, str]]) -> List[dict]:
+    """One trial of the step study: every permutation from the same particles of ``seed``."""
+    from ..solver import SvgdSolver
+    problem = make_trajectory_problem(num_waypoints)
+    X_init = initial_particles(problem, num_particles, seed, "perturbed")
+    out = []
+    for method, formulation in permutations:  # interleaved: load drift hits all alike
+        options = _svgd_options(method, formulation, "rbf", alpha, max_steps, None,
+                                problem=problem)
+        result = SvgdSolver().Solve(problem.prog, X_init, options)
+        passed = check_trajectories(problem, result.particles)
+        out.append({"converged": (result.num_gradient_steps
+                                  if result.is_success() and passed.all() else None),
+                    "feasible": _steps_to_feasible(result.history),
+                    "wall_time": result.wall_time, "checks_passed": float(passed.mean())})
+    return out
+
+
 def run_steps_study(num_trials: int = 50, num_particles: int = 20, num_waypoints: int = 20,
                     alpha: float = 1000.0, max_steps: int = 5000, first_seed: int = 1000,
                     json_path: Optional[str] = None, resume: bool = False,
                     permutations: Sequence[Tuple[str, str]] = PERMUTATIONS,
-                    log=print) -> List[TrialStats]:
+                    workers: int = 1, log=print) -> List[TrialStats]:
     """Item 4: steps until convergence and until every particle is feasible, per permutation.
 
     Trial k starts every permutation from the same perturbed particles (seed
-    ``first_seed + k``), interleaved so load drift hits all alike, under ``STUDY_RULE``.
-    Every final path is checked (``check_trajectories``); a run counts as converged only if
-    the solver reports success *and* every path passes. With ``json_path`` the statistics
-    are written after every trial; ``resume`` continues a file of the same configuration.
+    ``first_seed + k``) under ``STUDY_RULE``. Every final path is checked
+    (``check_trajectories``); a run counts as converged only if the solver reports success
+    *and* every path passes. With ``json_path`` the statistics are written after every
+    trial (in the order trials finish; ``seeds`` says which); ``resume`` continues a file
+    of the same configuration. ``workers > 1`` runs trials in that many processes.
     """
-    from ..solver import SvgdSolver
-    problem = make_trajectory_problem(num_waypoints)
     config = {"num_particles": num_particles, "num_waypoints": num_waypoints, "alpha": alpha,
               "max_steps": max_steps, "first_seed": first_seed, "rule": STUDY_RULE,
               "permutations": [list(p) for p in permutations]}
     stats = {pf: TrialStats(pf[0], pf[1], [], [], [], []) for pf in permutations}
-    done = 0
+    seeds: List[int] = []
     path = Path(json_path) if json_path is not None else None
     if resume and path is not None and path.exists():
         saved = json.loads(path.read_text())
@@ -431,31 +449,41 @@ def run_steps_study(num_trials: int = 50, num_particles: int = 20, num_waypoints
                              f"({saved.get('config')}); remove it or drop `resume`")
         for t in saved["trials"]:
             stats[(t["method"], t["formulation"])] = TrialStats(**t)
-        done = min(len(t.steps_to_convergence) for t in stats.values())
-    for trial in range(done, num_trials):
-        X_init = initial_particles(problem, num_particles, first_seed + trial, "perturbed")
-        for method, formulation in permutations:
-            options = _svgd_options(method, formulation, "rbf", alpha, max_steps, None,
-                                    problem=problem)
-            result = SvgdSolver().Solve(problem.prog, X_init, options)
-            passed = check_trajectories(problem, result.particles)
+        seeds = list(saved["seeds"])
+    todo = [first_seed + k for k in range(num_trials) if first_seed + k not in seeds]
+
+    def record(seed, results):
+        seeds.append(seed)
+        for (method, formulation), r in zip(permutations, results):
             s = stats[(method, formulation)]
-            s.steps_to_convergence.append(
-                result.num_gradient_steps if result.is_success() and passed.all() else None)
-            s.steps_to_feasible.append(_steps_to_feasible(result.history))
-            s.wall_times.append(result.wall_time)
-            s.checks_passed.append(float(passed.mean()))
+            s.steps_to_convergence.append(r["converged"])
+            s.steps_to_feasible.append(r["feasible"])
+            s.wall_times.append(r["wall_time"])
+            s.checks_passed.append(r["checks_passed"])
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps({"config": config, "trials": [
+            tmp.write_text(json.dumps({"config": config, "seeds": seeds, "trials": [
                 asdict(t) for t in stats.values()]}, indent=1))
             tmp.replace(path)
         if log is not None:
-            log(f"  trial {trial + 1}/{num_trials}: " + ", ".join(
-                f"{m}-{_short(f)} {_fmt(stats[(m, f)].steps_to_convergence[-1])}"
-                f"/{_fmt(stats[(m, f)].steps_to_feasible[-1])}" for m, f in permutations)
+            log(f"  trial {len(seeds)}/{num_trials} (seed {seed}): " + ", ".join(
+                f"{m}-{_short(f)} {_fmt(r['converged'])}/{_fmt(r['feasible'])}"
+                for (m, f), r in zip(permutations, results))
                 + " (steps converged / all feasible)")
+
+    args = (num_particles, num_waypoints, alpha, max_steps)
+    if workers <= 1:
+        for seed in todo:
+            record(seed, _study_trial(*args, seed, permutations))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_study_trial, *args, seed, tuple(permutations)): seed
+                       for seed in todo}
+            for future in as_completed(futures):
+                record(futures[future], future.result())
     return list(stats.values())
 
 
@@ -662,6 +690,8 @@ def add_arguments(parser) -> None:
                              "trial, then its table and box plot")
     parser.add_argument("--resume", action="store_true",
                         help="with --steps-study: continue OUT/steps_study.json")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="with --steps-study: trials run in this many processes")
 
 
 def run_cli(args) -> int:
@@ -695,7 +725,8 @@ def _run_steps_study_cli(args, n: int, steps: int, trials: int) -> int:
           f"writing {json_path} after every trial")
     start = time.perf_counter()
     stats = run_steps_study(trials, n, args.num_waypoints, args.alpha, steps,
-                            json_path=str(json_path), resume=args.resume)
+                            json_path=str(json_path), resume=args.resume,
+                            workers=args.workers)
     table = "\n".join(format_steps_table(stats, steps)) + "\n"
     (out / "steps_study.md").write_text(table)
     figure = plot_steps(stats, steps, out / "trajectory_steps_study.png")

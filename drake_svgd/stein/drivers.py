@@ -36,7 +36,7 @@ from typing import Any, Callable, List, NamedTuple, Optional
 import numpy as np
 
 from .box import Projection, make_box_handler
-from .kernels import Kernel, stein_direction
+from .kernels import Kernel, _single_threaded_blas, stein_direction
 from .problem import BatchedProblem, Evaluation, max_violation
 
 __all__ = ["METHODS", "SteinSettings", "DriverOutput", "run_driver", "InequalityBox"]
@@ -398,6 +398,15 @@ def _residual_curvature(formulation, params, E: Evaluation, delta: float = 1e-7)
 
 
 def _gauss_newton_direction(phi, alpha, C, dy_dx, Jh, Jg, formulation, params, E, K, is_q):
+    # Small products: threaded BLAS made K @ (n, d^2) 12x slower here (7.6 vs 0.6 ms, n = 20,
+    # d = 40, loaded 2-core machine), so one thread (as the kernel's tiles).
+    with _single_threaded_blas():
+        return _gauss_newton_direction_body(phi, alpha, C, dy_dx, Jh, Jg, formulation, params,
+                                            E, K, is_q)
+
+
+def _gauss_newton_direction_body(phi, alpha, C, dy_dx, Jh, Jg, formulation, params, E, K,
+                                 is_q):
     """phi_i <- M_i^-1 phi_i with M_i the Gauss-Newton linearisation of phi_i (batched).
 
     M_j = alpha D_j C D_j + J_j^T diag(L''_j) J_j is particle j's Gauss-Newton Hessian of U_j.
