@@ -111,8 +111,9 @@ class SvgdOptions:
         object with a ``prog`` attribute) in each worker, because a program cannot be
         pickled. Checked against the solved program (variables, bindings, order).
     max_workers : int or None
-        The governor: at most this many chunks in flight per evaluation (default: the
-        executor's worker count, else ``os.cpu_count()``).
+        The governor: at most this many processes evaluate at once, this one included (it
+        takes one chunk while the executor runs ``max_workers - 1``). Default: the
+        executor's worker count plus one, else ``os.cpu_count()``.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool

@@ -16,9 +16,12 @@ attribute (e.g. ``drake_svgd.problems.arm_ik.make_arm_ik_problem``'s result). Th
 checked against the caller's program (variables, bindings, their order and columns) before
 any evaluation is trusted.
 
-The governor: at most ``max_workers`` chunks are in flight per evaluation (default: the
-executor's own worker count, else ``os.cpu_count()``), in the spirit of Drake's
-``Parallelism``: the caller decides how many cores a run may take.
+The governor: an evaluation is split in at most ``max_workers`` chunks, and the calling
+process evaluates one of them itself while the executor runs the others (as the calling
+thread does in Drake's ``Parallelism``), so ``max_workers`` is the number of processes
+working at once. Default: the executor's worker count plus this process (else
+``os.cpu_count()``). On a 2-core machine ``max_workers=2`` with a one-process pool keeps
+both cores busy and ships half the particles.
 """
 from __future__ import annotations
 
@@ -105,6 +108,11 @@ def _evaluate_chunk(token: str, program_factory: Callable, signature: Tuple,
                     X: np.ndarray, gradients: bool) -> List[Tuple[np.ndarray, Any]]:
     """Worker side: the raw kernel outputs of the selected bindings at particles ``X``."""
     adapter = _worker_adapter(token, program_factory, signature)
+    return _evaluate_entries(adapter, cost_indices, constraint_indices, X, gradients)
+
+
+def _evaluate_entries(adapter, cost_indices, constraint_indices, X, gradients):
+    """The same code in a worker and in the calling process (bit-identical results)."""
     out = []
     for entries, indices in ((adapter._costs, cost_indices),
                              (adapter._constraints, constraint_indices)):
@@ -126,7 +134,8 @@ class ExecutorEvaluation:
     program_factory : callable
         Picklable, no arguments, returns the same program in each worker (see module doc).
     max_workers : int, optional
-        At most this many chunks per evaluation (the governor).
+        At most this many chunks per evaluation, this process evaluating one (the
+        governor): ``max_workers - 1`` chunks go to the executor.
     min_chunk : int
         Fewest particles per chunk: below that, the transfer costs more than it saves, so
         fewer chunks are used (one chunk: evaluated in this process).
@@ -145,7 +154,8 @@ class ExecutorEvaluation:
             raise TypeError(f"`program_factory` must be callable, got "
                             f"{type(program_factory).__name__}")
         if max_workers is None:
-            max_workers = getattr(executor, "_max_workers", None) or os.cpu_count() or 1
+            pool = getattr(executor, "_max_workers", None)
+            max_workers = pool + 1 if pool else (os.cpu_count() or 1)
         if not (isinstance(max_workers, int) and max_workers >= 1):
             raise ValueError(f"`max_workers` must be a positive int, got {max_workers!r}")
         self.executor = executor
@@ -154,6 +164,7 @@ class ExecutorEvaluation:
         self.min_chunk = int(min_chunk)
         self.token = uuid.uuid4().hex
         self.signature: Optional[Tuple] = None
+        self._adapter = None
         self.cost_indices: List[int] = []
         self.constraint_indices: List[int] = []
         self.num_submitted = 0
@@ -168,6 +179,7 @@ class ExecutorEvaluation:
             raise ValueError("`program_factory` builds a program that does not match the one "
                              "being solved: " + _describe_mismatch(signature, got))
         self.signature = signature
+        self._adapter = adapter
         self.cost_indices = [i for i, e in enumerate(adapter._costs)
                              if e.kernel.kind in PARALLEL_KINDS]
         self.constraint_indices = [i for i, e in enumerate(adapter._constraints)
@@ -191,13 +203,17 @@ class ExecutorEvaluation:
         bounds = np.linspace(0, n, chunks + 1).astype(int)
         futures = []
         try:
-            for a, b in zip(bounds[:-1], bounds[1:]):
+            for a, b in zip(bounds[:-2], bounds[1:-1]):
                 futures.append(self.executor.submit(
                     _evaluate_chunk, self.token, self.program_factory, self.signature,
                     self.cost_indices, self.constraint_indices,
                     np.ascontiguousarray(X[a:b]), gradients))
             self.num_submitted += len(futures)
-            parts = [f.result() for f in futures]
+            # The last chunk here, while the workers run theirs.
+            mine = _evaluate_entries(self._adapter, self.cost_indices,
+                                     self.constraint_indices,
+                                     np.ascontiguousarray(X[bounds[-2]:]), gradients)
+            parts = [f.result() for f in futures] + [mine]
         except Exception as exc:
             for f in futures:
                 f.cancel()

@@ -67,7 +67,8 @@ def test_dask_local_cluster_gives_the_serial_particles(serial_result):
 
 
 def test_chunks_reassemble_in_particle_order(pool):
-    # 3 chunks of 17 particles (6, 5, 6): uneven splits must still line up row by row.
+    # 3 chunks of 17 particles (5, 6, 6), the last evaluated in this process: uneven
+    # splits must still line up row by row.
     prog = python_function_program(extra_constraint=True)
     serial = ProgramAdapter(prog)
     parallel = ExecutorEvaluation(pool, functools.partial(python_function_program,
@@ -81,7 +82,7 @@ def test_chunks_reassemble_in_particle_order(pool):
                       "equality_jacobian", "inequality_jacobian"):
             ref, got = getattr(a, field), getattr(b, field)
             assert (ref is None and got is None) or np.array_equal(ref, got), field
-    assert parallel.num_submitted == 6      # 3 chunks per evaluation, two evaluations
+    assert parallel.num_submitted == 4      # 2 of 3 chunks sent per evaluation, two evaluations
     # Only the two Python-function constraints and the cost travel; the linear row stays.
     assert parallel.cost_indices == [0] and parallel.constraint_indices == [0, 1]
 
@@ -94,7 +95,7 @@ def test_governor_bounds_the_chunks(pool):
     # Never more chunks than particles allow (min_chunk = 2 particles per chunk).
     many = ExecutorEvaluation(pool, python_function_program, max_workers=8)
     ProgramAdapter(prog, parallel=many).evaluate(np.zeros((6, 2)))
-    assert many.num_submitted == 3
+    assert many.num_submitted == 2          # 3 chunks, this process takes one
 
 
 def test_arm_problem_factory_with_prog_attribute(pool):
