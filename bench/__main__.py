@@ -104,7 +104,7 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
         for ex in ("process pool", "dask"):
             if ex in c["evaluate_speedup"]:
                 add("parallel", f"{name}: evaluate n = {c['n']} / whole solve, {ex}, "
-                    f"{pa['workers']} workers",
+                    f"{pa['workers']} processes",
                     f"{c['evaluate_speedup'][ex]:.2f}x / {c['solve_speedup'][ex]:.2f}x",
                     "serial (same particles: "
                     f"{c['same_particles_as_serial'][ex]})")

@@ -12,7 +12,9 @@ Two programs whose bindings all take the per-particle AutoDiff (generic) path:
 For each, in one interleaved run (serial, pool, dask, serial, ...): one
 ``ProgramAdapter.evaluate`` with gradients at ``n`` particles, and a whole
 ``SvgdSolver().Solve`` (Q method) of ``steps`` gradient steps (line-search trials included). The
-parallel runs must give exactly the serial particles. Workers: ``--workers`` (2 here).
+parallel runs must give exactly the serial particles. ``--workers`` (2 here) is the
+number of processes evaluating at once (``max_workers``): this one and ``workers - 1``
+executor workers.
 
 Usage::
 
@@ -147,7 +149,8 @@ def run(workers: int = 2, arm_n: int = 60, python_n: int = 2000, steps: int = 4,
 
 
 def table(out: dict) -> str:
-    lines = [f"Scale-out over {out['workers']} workers ({out['cpu_count']} CPUs, 1-min load "
+    lines = [f"Scale-out over {out['workers']} processes (this one and {out['workers'] - 1} "
+             f"executor worker(s); {out['cpu_count']} CPUs, 1-min load "
              f"{out['load_before'][0]:.1f} before, {out['load_after'][0]:.1f} after)", "",
              "| program | n | executor | evaluate ms | speed-up | solve s | speed-up "
              "| same particles |", "|---|---:|---|---:|---:|---:|---:|---|"]
