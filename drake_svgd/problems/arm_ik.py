@@ -336,8 +336,11 @@ class _ArmEvaluation:
         self._last_Q: Optional[np.ndarray] = None
         self._last: Optional[Tuple[np.ndarray, ...]] = None
         self._buffers = None
-        self._link_of_body = {plant.GetBodyByName(nm).index(): li
-                              for li, nm in enumerate(ARM_LINKS)}
+        # Body index -> link row (-1: not an arm link), as an array: looking BodyIndex
+        # objects up in a dict costs ~1 us each through pybind.
+        self._link_of_body = np.full(plant.num_bodies(), -1, dtype=int)
+        for li, nm in enumerate(ARM_LINKS):
+            self._link_of_body[int(plant.GetBodyByName(nm).index())] = li
         for li, nm in enumerate(ARM_LINKS):
             joint = plant.GetJointByName(f"iiwa_joint_{li + 1}")
             if joint.position_start() != li or joint.child_body().name() != nm:
@@ -454,8 +457,8 @@ class _ArmEvaluation:
             dist = np.concatenate(dist)
             jac = np.concatenate(jac, axis=0)
             owner = np.repeat(np.arange(n), count)
-            link_of = self._link_of_body
-            link = np.array([link_of[b] for b in body])
+            link = self._link_of_body[np.fromiter(map(int, body), dtype=int,
+                                                  count=len(body))]
             # Per (particle, link) the row of the smallest distance: sort by distance, keep
             # the first of each group.
             order = np.lexsort((dist, link, owner))
