@@ -123,8 +123,15 @@ def test_experiment_reports_every_cell_and_every_particle_is_feasible(tmp_path, 
         assert arm.check_particles(Q)["min_clearance"].min() >= arm.clearance_margin - 1e-6
         assert q_al.check_satisfied_fraction == 1.0 and q_al.within_limits_fraction == 1.0
     if full_size:
-        # The target: Q at 50 particles feasible within 1000 steps.
+        # The target: Q at 50 particles feasible within 1000 steps; the p method at
+        # 10 and 50 particles converges too (every particle feasible, re-checked by Drake).
         assert rows[("Q", "augmented_lagrangian", 50)].steps_to_feasible <= 1000
+        for n in (10, 50):
+            p_al = rows[("p", "augmented_lagrangian", n)]
+            assert p_al.steps_to_feasible is not None and p_al.restored == 0, table
+            assert p_al.check_satisfied_fraction == 1.0 and p_al.within_limits_fraction == 1.0
+            Q = report.particles[f"p/augmented_lagrangian/{n}"]
+            assert arm.check_particles(Q)["clear"].all()
         assert len(report.ablation) == len(ABLATION)
         assert format_ablation(report).count("\n| ") == len(ABLATION) + 1
     snopt = report.snopt
