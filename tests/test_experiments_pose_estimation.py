@@ -196,6 +196,7 @@ def _check_run(report, n, tmp_path):
     assert PAPER_CLAIMS["z"] in table
 
 
+@pytest.mark.slow
 def test_constrained_icp_from_the_table_wide_start(tmp_path, full_size):
     # 240 steps (48 of them on the capture cost) at 20 particles (~10 s on a quiet machine);
     # --full runs the paper's 300 particles.

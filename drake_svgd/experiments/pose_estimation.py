@@ -25,15 +25,17 @@ Choices the paper leaves open, and why:
 * ``alpha = 1000``. The true pose costs ~0.013 and moving the can 1 cm sideways adds
   ~0.004 (measured, mean over subsets), so ``alpha = 1000`` makes that offset ``e^-4``
   less likely: a distribution of a few millimetres in x, y, as a 1 mm-noise depth view
-  warrants. Lifting the can by the model's 6 mm height mismatch changes f by less than the
-  subset noise (std ~0.0012), which is what leaves z two modes.
-* The step rule: :class:`AnnealedAdam` (:func:`make_step_rule`). The objective changes
+  warrants. In z it is broad: at the true x, y the density exp(-alpha f) (whole model, no
+  subset noise) peaks with the model's top on the can's top (+8 mm for the 6 mm shorter
+  model) and is still 0.44 of that at the table top, where the bound cuts it off.
+* The step rule: :class:`BlockAdam` (:func:`make_step_rule`). The objective changes
   every step, so a line search would compare different functions; Adam scales the noisy
   Stein direction. A constant rate keeps every particle jittering by about the rate
   (measured: tilt ~1e-3 rad at rate 1e-2), so the rate is annealed geometrically (the
   stochastic-approximation schedule) down to 1e-7. Adam's second moment is one number per
-  particle, not per coordinate: per-coordinate Adam concentrated the yaw (see
-  :func:`make_step_rule`). ``step_rule="adam"`` and ``"fixed"`` remain selectable; a fixed
+  particle and block (position, rotation), not per coordinate (per-coordinate Adam
+  concentrated the yaw) nor per particle (the growing upright penalty took the whole
+  step and froze the positions; see :class:`BlockAdam`). ``step_rule="adam"`` and ``"fixed"`` remain selectable; a fixed
   step must stay below ``1 / (2 c)`` of the growing penalty c, so it either crawls early
   or diverges late (measured: step 1e-5 became unstable at c = 2.6e5).
 * The SE(3) kernel's ``translation_weight = 1e4`` (1 cm counts like 1 rad). The final
@@ -41,13 +43,13 @@ Choices the paper leaves open, and why:
   weight (100) the median bandwidth is set by the yaw spread alone, the position kernel is
   ~7 cm wide and the position repulsion too weak to keep a spread.
 * The penalty schedule: x4 every 15 steps up to 1e8 (:func:`make_options`).
-
 * Initial positions uniform over the table's extent (the square around its disc, up to
   25 cm above the top), as the issue asks; reaching the object from there needs the
-  **capture stage**: for the first ``capture_steps`` steps the cost is the untruncated mean
-  distance to the scene points above the table (``PoseProblem.set_cost_stage``), then the
-  paper's cost. Without it most particles sit on empty table, where the paper's cost is flat
-  (``constrained_qp_no_capture`` measures this).
+  **capture stage**: for the first ``capture_steps`` steps (a fifth of the budget) the cost
+  is the untruncated distance, both ways, between the model and the scene points above the
+  table (``PoseProblem.set_cost_stage``, :func:`~drake_svgd.problems.pose_estimation.
+  capture_cost_batch`), then the paper's cost. Without it most particles sit on empty
+  table, where the paper's cost does not pull sideways (``constrained_qp_no_capture``).
 * A final restoration (:func:`~drake_svgd.problems.pose_estimation.restore_table_constraints`:
   the nearest rotation about the vertical, the disc, the table top, all in closed form)
   moves every constrained particle exactly onto the constraint set; the table reports the
@@ -310,6 +312,7 @@ class PoseRow:
     tilt_exact_fraction: float      # share of particles with tilt angle <= 1e-6
     below_table_fraction: float     # share with the base below the table top by > 1e-6
     off_table_fraction: float       # share with x^2 + y^2 > r^2 (by more than 1e-6 m^2)
+    on_table_top_fraction: float    # share with z exactly the table top (on the bound)
     svgd_max_tilt_angle: float      # before the final restoration (= max_tilt_angle if none)
     svgd_tilt_exact_fraction: float
     svgd_feasible_fraction: float
@@ -412,6 +415,7 @@ def _row(case: PoseCase, problem, result, P: np.ndarray, restoration, wall: floa
         tilt_exact_fraction=float(np.mean(tilt <= TILT_TOLERANCE)),
         below_table_fraction=float(np.mean(P[:, 2] < problem.table_height - 1e-6)),
         off_table_fraction=float(np.mean(P[:, 0] ** 2 + P[:, 1] ** 2 > r2 + 1e-6)),
+        on_table_top_fraction=float(np.mean(P[:, 2] == problem.table_height)),
         svgd_max_tilt_angle=float(svgd_tilt.max()),
         svgd_tilt_exact_fraction=float(np.mean(svgd_tilt <= TILT_TOLERANCE)),
         svgd_feasible_fraction=float(result.feasible.mean()),
@@ -666,9 +670,10 @@ def format_table(report: PoseReport) -> str:
         "",
         "| case | start | capture | mode err [mm] (x, y, z) | mean err [mm] (x, y, z) "
         "| median err [mm] | < 2 cm | max tilt SVGD / final [rad] | tilt <= 1e-6 SVGD / final "
-        "| below table | off table | feasible | modes x/y/z | z peaks - z_true [mm] | yaw R "
+        "| below table | off table | feasible | modes x/y/z | z peaks - z_true [mm] "
+        "| z on the table top | yaw R "
         "| s/step (NN, kernel, rest) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report.rows:
         mode = ", ".join(f"{1e3 * v:.1f}" for v in r.mode_position_error)
@@ -684,7 +689,8 @@ def format_table(report: PoseReport) -> str:
             f"{r.svgd_tilt_exact_fraction:.2f} / {r.tilt_exact_fraction:.2f} | "
             f"{r.below_table_fraction:.2f} | {r.off_table_fraction:.2f} | "
             f"{r.feasible_fraction:.2f} | "
-            f"{r.modes_x}/{r.modes_y}/{r.modes_z} | {peaks} | {r.yaw_resultant:.2f} | "
+            f"{r.modes_x}/{r.modes_y}/{r.modes_z} | {peaks} | {r.on_table_top_fraction:.2f} | "
+            f"{r.yaw_resultant:.2f} | "
             f"{r.seconds_per_step:.3f} ({r.nn_seconds_per_step:.3f}, "
             f"{r.kernel_seconds_per_step:.3f}, {r.rest_seconds_per_step:.3f}) |")
     n = report.num_particles
@@ -698,7 +704,8 @@ def format_table(report: PoseReport) -> str:
         + "). feasible = every constraint (Drake's EvalBinding) within 1e-6 (1 for the "
         f"unconstrained). yaw R = |mean exp(i yaw)|: 0 for a uniform yaw; n = {n} uniform "
         f"samples give about {np.sqrt(np.pi / (4 * n)):.2f}. Modes: local maxima of the "
-        "univariate KDE above 10 % of its peak. NN = nearest-neighbour queries of the ICP "
+        "univariate KDE above 10 % of its peak; 'z on the table top': particles exactly on "
+        "the bound z = table top (the Q method projects onto it). NN = nearest-neighbour queries of the ICP "
         f"cost ({report.rows[0].nn_points_per_step:.0f} points per step), kernel = SE(3) "
         "kernel, rest = everything else in the solver's loop.",
         "",
@@ -778,7 +785,8 @@ def plot_pose_estimation(report: PoseReport, case: str, path) -> Path:
         kde = _kde(values)
         if kde is None:
             ax.axvline(values[0], color="tab:red")
-            ax.set_title(f"all = {values[0]:.1e}", fontsize=7)
+            ax.set_xlim(values[0] - 1e-6, values[0] + 1e-6)    # the tolerance, for scale
+            ax.set_title(f"all {values.size} particles = {values[0]:.1e}", fontsize=7)
         else:
             lo, hi = values.min(), values.max()
             pad = 0.15 * (hi - lo)
@@ -809,24 +817,25 @@ def plot_comparison(report: PoseReport, path) -> Path:
     p_true = np.asarray(report.p_WO_true)
     S = report.scene_cloud
     Ss = S[::max(1, S.shape[0] // 8000)]
-    fig, axes = plt.subplots(2, max(3, len(names)), figsize=(3.2 * max(3, len(names)), 6.4))
+    cols = max(3, min(4, len(names)))
+    top_rows = -(-len(names) // cols)
+    fig = plt.figure(figsize=(3.3 * cols, 3.2 * (top_rows + 1)))
+    grid = fig.add_gridspec(top_rows + 1, cols)
     circle = np.linspace(0, 2 * np.pi, 200)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j in range(axes.shape[1]):
-        ax = axes[0, j]
-        if j >= len(names):
-            ax.axis("off")
-            continue
-        P, X0 = report.particles[names[j]], report.initial_particles[names[j]]
-        ax.scatter(Ss[:, 0], Ss[:, 1], s=0.2, c="0.8")
+    for j, name in enumerate(names):
+        ax = fig.add_subplot(grid[j // cols, j % cols])
+        P, X0 = report.particles[name], report.initial_particles[name]
+        ax.scatter(Ss[:, 0], Ss[:, 1], s=0.2, color="0.8")
         ax.plot(TABLE_RADIUS * np.cos(circle), TABLE_RADIUS * np.sin(circle), "b-", lw=0.6)
-        ax.scatter(X0[:, 0], X0[:, 1], s=2, c="0.5", label="start")
+        ax.scatter(X0[:, 0], X0[:, 1], s=2, color="0.5", label="start")
         ax.scatter(P[:, 0], P[:, 1], s=3, color=colors[j % len(colors)], label="final")
         ax.plot(*p_true[:2], "k+", ms=10)
         ax.set_aspect("equal")
-        ax.set_title(names[j], fontsize=8)
+        ax.set_title(name, fontsize=8)
         ax.tick_params(labelsize=6)
-    ax_err, ax_tilt, ax_z = axes[1, 0], axes[1, 1], axes[1, 2]
+    axes = np.array([[fig.add_subplot(grid[top_rows, k]) for k in range(3)]])
+    ax_err, ax_tilt, ax_z = axes[0, 0], axes[0, 1], axes[0, 2]
     for j, name in enumerate(names):
         P = report.particles[name]
         c = colors[j % len(colors)]
@@ -840,15 +849,14 @@ def plot_comparison(report: PoseReport, path) -> Path:
     ax_err.set_xlabel("|p - p_true| [mm]", fontsize=7)
     ax_tilt.set_xscale("log")
     ax_tilt.axvline(TILT_TOLERANCE, color="k", lw=0.5, ls="--")
-    ax_tilt.set_xlabel("tilt of the can's axis [rad] (dashed: 1e-6)", fontsize=7)
+    ax_tilt.set_xlabel("tilt of the can's axis [rad] (dashed: 1e-6; exact 0 drawn at 1e-16)",
+                       fontsize=7)
     ax_z.axvline(0.0, color="k", lw=0.5, ls="--")
     ax_z.set_xlabel("z - table top [mm] (dashed: the table)", fontsize=7)
     for ax in (ax_err, ax_tilt, ax_z):
         ax.set_ylabel("fraction of particles", fontsize=7)
         ax.tick_params(labelsize=6)
     ax_err.legend(fontsize=6)
-    for ax in axes[1, 3:]:
-        ax.axis("off")
     fig.suptitle("With and without the table constraints: final particles (top), "
                  "cumulative distributions (bottom)", fontsize=9)
     fig.tight_layout()
