@@ -250,12 +250,15 @@ class ProgramAdapter:
                          if e.kernel.kind == "generic"]
                         + [(False, i) for i, e in enumerate(self._constraints)
                            if e.kernel.kind == "generic"])
-        self._trial_cache = None   # (X, {key: (values, jacobian)}) of the last trial
-        self.num_cache_hits = 0
+        # This step's trials with gradients: their outputs, and row bytes -> (trial, row).
+        self._trial_store: List[dict] = []
+        self._trial_rows: Dict[bytes, tuple] = {}
+        self.num_cache_hits = 0            # particles served from a trial
 
     def clear_evaluation_cache(self) -> None:
-        """Forget the last trial's opaque-binding results (the evaluators changed)."""
-        self._trial_cache = None
+        """Forget the trials' opaque-binding results (the evaluators changed)."""
+        self._trial_store = []
+        self._trial_rows = {}
 
     # ----------------------------------------------------------------------------------
     def _indices(self, binding) -> np.ndarray:
@@ -334,31 +337,66 @@ class ProgramAdapter:
         return self._evaluate(X, gradients, check=True, use_cache=True)
 
     def _opaque_outputs(self, X: np.ndarray, gradients: bool, use_cache: bool) -> dict:
-        """Raw outputs of the generic bindings: from the trial cache, the executor, or here."""
+        """Raw outputs of the generic bindings: from this step's trials, the executor, or here.
+
+        Trials are remembered row by row (a per-particle line search evaluates subsets),
+        so a gradient evaluation reuses every particle whose coordinates equal a trial's
+        and evaluates only the others.
+        """
         if not self._opaque:
             return {}
-        cache = self._trial_cache
-        if (use_cache and gradients and cache is not None and cache[0].shape == X.shape
-                and np.array_equal(cache[0], X)):
-            self.num_cache_hits += 1
-            return cache[1]
+        n = X.shape[0]
+        if use_cache and gradients and self._trial_rows:
+            found = [self._trial_rows.get(row.tobytes()) for row in X]
+            missing = np.array([i for i, f in enumerate(found) if f is None], dtype=int)
+            if missing.size < n:
+                fresh = self._evaluate_opaque(X[missing], True) if missing.size else {}
+                out = {}
+                for key in self._opaque:
+                    parts = [self._trial_store[f[0]][key] for f in found if f is not None]
+                    rows = [f[1] for f in found if f is not None]
+                    first = parts[0]
+                    vals = np.empty((n,) + first[0].shape[1:])
+                    J = np.empty((n,) + first[1].shape[1:])
+                    hit = np.array([i for i, f in enumerate(found) if f is not None])
+                    vals[hit] = np.stack([p[0][r] for p, r in zip(parts, rows)])
+                    J[hit] = np.stack([p[1][r] for p, r in zip(parts, rows)])
+                    if missing.size:
+                        vals[missing], J[missing] = fresh[key]
+                    out[key] = (vals, J)
+                self.num_cache_hits += n - missing.size
+                self._calls[True] += n
+                self.clear_evaluation_cache()
+                return out
         with_gradients = gradients or (use_cache and self._trial_wants_gradients())
-        self._calls[gradients] += 1
+        self._calls[gradients] += n
+        out = self._evaluate_opaque(X, with_gradients)
+        if use_cache and gradients:
+            self.clear_evaluation_cache()    # the next step's trials start afresh
+        elif use_cache and with_gradients:
+            if len(self._trial_store) >= 64:  # a rule that never asks for gradients
+                self.clear_evaluation_cache()
+            index = len(self._trial_store)
+            self._trial_store.append(out)
+            for r, row in enumerate(X):
+                self._trial_rows[row.tobytes()] = (index, r)
+        return out
+
+    def _evaluate_opaque(self, X: np.ndarray, gradients: bool) -> dict:
+        """The generic bindings at ``X``, over the executor or here; timed per particle."""
         start = time.perf_counter()
         out = None
         if self.parallel is not None:
-            out = self.parallel.evaluate(X, with_gradients)
+            out = self.parallel.evaluate(X, gradients)
         if out is None:
             out = {}
             for key in self._opaque:
                 e = (self._costs if key[0] else self._constraints)[key[1]]
-                out[key] = e.kernel(X[:, e.idx], with_gradients)
+                out[key] = e.kernel(X[:, e.idx], gradients)
         per_particle = (time.perf_counter() - start) / max(X.shape[0], 1)
-        old = self._seconds[with_gradients]
-        self._seconds[with_gradients] = (per_particle if old is None
-                                         else 0.7 * old + 0.3 * per_particle)
-        if use_cache and with_gradients and not gradients:
-            self._trial_cache = (X.copy(), out)
+        old = self._seconds[gradients]
+        self._seconds[gradients] = (per_particle if old is None
+                                    else 0.7 * old + 0.3 * per_particle)
         return out
 
     def _trial_wants_gradients(self) -> bool:
@@ -367,6 +405,7 @@ class ProgramAdapter:
         v, g = self._seconds[False], self._seconds[True]
         if v is None or g is None:
             return False           # measure the value-only path first
+        # Particles evaluated in trials per particle evaluated with gradients.
         trials = self._calls[False] / max(self._calls[True], 1)
         return trial_gradients_pay(trials, v, g)
 

@@ -377,7 +377,7 @@ def test_trial_then_gradient_evaluation_at_the_same_particles_reuses_autodiff():
     trial = adapter.evaluate(X, gradients=False)        # AutoDiff once per particle
     assert calls == {"autodiff": N, "double": 0, "scale": 1.0}
     full = adapter.evaluate(X.copy(), gradients=True)   # equal values, not the same array
-    assert calls["autodiff"] == N and adapter.num_cache_hits == 1
+    assert calls["autodiff"] == N and adapter.num_cache_hits == N
     fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(X, gradients=True)
     for field in ("cost", "inequalities", "cost_gradient", "inequality_jacobian"):
         np.testing.assert_array_equal(getattr(full, field), getattr(fresh, field))
@@ -391,14 +391,35 @@ def test_trial_cache_misses_on_other_particles_and_after_clearing():
     adapter.evaluate(X, gradients=False)
     moved = X.copy()
     moved[3, 1] += 1e-12                                 # one coordinate, one ulp-ish away
-    adapter.evaluate(moved, gradients=True)
-    assert adapter.num_cache_hits == 0 and calls["autodiff"] == 2 * N
+    adapter.evaluate(moved, gradients=True)              # every row but particle 3 reused
+    assert adapter.num_cache_hits == N - 1 and calls["autodiff"] == N + 1
+    E = adapter.evaluate(moved, gradients=True)          # the cache is spent: all afresh
+    assert adapter.num_cache_hits == N - 1 and calls["autodiff"] == 2 * N + 1
+    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(moved)
+    np.testing.assert_array_equal(E.cost_gradient, fresh.cost_gradient)
+    hits = adapter.num_cache_hits
     adapter.evaluate(X, gradients=False)
     adapter.clear_evaluation_cache()
     calls["scale"] = 2.0                                 # the evaluator's state changed
     E = adapter.evaluate(X, gradients=True)
-    assert adapter.num_cache_hits == 0
+    assert adapter.num_cache_hits == hits
     np.testing.assert_allclose(E.cost, 2.0 * (X[:, 0] ** 2 + 3.0 * X[:, 1]), rtol=1e-15)
+
+
+def test_subset_trials_serve_the_rows_they_evaluated():
+    # A per-particle line search evaluates the pending particles only, in two trials here
+    # (rows 0-3, then rows 4-5 moved); the gradient evaluation at the accepted particles
+    # reuses those 6 rows, in the original order, and evaluates row 6 alone.
+    prog, calls = counting_program()
+    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
+    X = particles(2)
+    adapter.evaluate(X[:4], gradients=False)
+    adapter.evaluate(X[4:6], gradients=False)
+    E = adapter.evaluate(X, gradients=True)
+    assert adapter.num_cache_hits == 6 and calls["autodiff"] == N
+    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(X)
+    for field in ("cost", "cost_gradient", "inequalities", "inequality_jacobian"):
+        np.testing.assert_array_equal(getattr(E, field), getattr(fresh, field))
 
 
 def test_without_reuse_trials_evaluate_doubles():
