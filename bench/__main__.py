@@ -84,9 +84,10 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
         add("scaling", "time exponent in n (n >= 1000)", ", ".join(
             f"d={d}: n^{e:.2f}" for d, e in sc["exponent_in_n"].items()), "least squares fit")
         big = max(sc["rows"], key=lambda r: (r["n"], r["d"]))
+        share = big["peak_bytes"] / big["naive_tensor_bytes"]
         add("scaling", f"peak memory, n = {big['n']}, d = {big['d']}",
-            f"{big['peak_bytes'] / 1e6:.1f} MB = {big['peak_bytes'] / big['naive_tensor_bytes']:.4f}"
-            f"x", f"an (n, n, d) tensor ({big['naive_tensor_bytes'] / 1e6:.0f} MB)")
+            f"{big['peak_bytes'] / 1e6:.1f} MB = {share:.4f}x",
+            f"an (n, n, d) tensor ({big['naive_tensor_bytes'] / 1e6:.0f} MB)")
     ad = _load("adapter") if "adapter" in ran else None
     if ad:
         fast = [r for r in ad["results"] if r["path"] != "generic"]
@@ -96,8 +97,9 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
                 f"{min(r['speedup'] for r in fast):.0f}-{max(r['speedup'] for r in fast):.0f}x "
                 "faster", "per-particle prog.EvalBinding(AutoDiff) loop")
         if gen:
-            add("adapter", "generic (AutoDiff) path", f"{min(r['ratio_vs_bare_eval'] for r in gen):.2f}-"
-                f"{max(r['ratio_vs_bare_eval'] for r in gen):.2f}x the time",
+            ratios = [r["ratio_vs_bare_eval"] for r in gen]
+            add("adapter", "generic (AutoDiff) path",
+                f"{min(ratios):.2f}-{max(ratios):.2f}x the time",
                 "bare evaluator().Eval(InitializeAutoDiff(z)) loop")
     pa = _load("parallel") if "parallel" in ran else None
     for name, c in (pa or {}).get("cases", {}).items():
