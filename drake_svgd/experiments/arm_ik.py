@@ -303,7 +303,9 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
                 min_clearance=float(check["min_clearance"].min()),
                 median_rotation_error=float(np.median(errors[:, 0])),
                 median_position_error=float(np.median(errors[:, 1])),
-                status=result.status.value, paper_steps=PAPER_STEPS.get(key),
+                status=(result.status.value if not restored else
+                        f"{result.status.value}, then {restored} restored"),
+                paper_steps=PAPER_STEPS.get(key),
                 paper_known=key in PAPER_STEPS, restored=restored,
                 alpha_f_mean=float(af.mean()),
                 ks_vs_reference=(None if reference_alpha_f is None else
@@ -412,11 +414,19 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
     reference = acceptance = reference_af = None
     if reference_steps and snopt is not None and len(snopt.solutions):
         t0 = time.perf_counter()
-        reference, acceptance = reference_samples(problem, snopt.solutions, alpha,
+        # Chains start at the solutions near the target's mode (alpha f <= 3, the 90 %
+        # quantile of chi2_3 / 2): one started in a local minimum of f (measured: 4 of 49
+        # SNOPT solutions here, at alpha f 6.9-8.1) stays there for the whole walk and
+        # over-weights a region of relative density ~exp(-7).
+        starts = snopt.solutions
+        near = alpha * problem.cost_batch(starts)[0] <= 3.0
+        if near.sum() >= 5:
+            starts = starts[near]
+        reference, acceptance = reference_samples(problem, starts, alpha,
                                                   int(reference_steps), seed=seed)
         reference_af = alpha * problem.cost_batch(reference)[0]
         if log is not None:
-            log(f"  reference: {len(snopt.solutions)} chains x {reference_steps} steps, "
+            log(f"  reference: {len(starts)} chains x {reference_steps} steps, "
                 f"acceptance {acceptance:.2f}, mean alpha f {reference_af.mean():.2f}, "
                 f"{time.perf_counter() - t0:.0f} s")
 
