@@ -29,7 +29,7 @@ import numpy as np
 
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.experiments.trajectory import (
-    check_trajectories, format_tables, initial_particles, run_trajectory, scaled_preconditioner)
+    STUDY_RULE, check_trajectories, format_tables, initial_particles, run_trajectory)
 from drake_svgd.problems.trajectory import make_trajectory_problem
 
 NUM_PARTICLES = int(os.environ.get("DRAKE_SVGD_EXAMPLE_PARTICLES", "20"))
@@ -41,15 +41,20 @@ OUT_DIR = os.environ.get("DRAKE_SVGD_EXAMPLE_OUT", "results/trajectory_notebook"
 # %% [markdown]
 # ## One solve, the way a Drake user writes it
 #
-# The preconditioner is the inverse of the cost's constant Hessian (condition number ~3e4):
-# plain gradient steps crawl along the smooth modes of a path.
+# The cost's Hessian is constant and badly conditioned (~3e4), and a grown penalty is stiffer
+# still: plain gradient steps crawl. ``cost_hessian`` gives every particle the Gauss-Newton
+# metric of its potential (cost plus penalty), so each step is Newton-like; the inner loop
+# stops on a step-free stationarity test. This is ``STUDY_RULE``, the rule of the
+# experiment's step-count study (Q method, augmented Lagrangian here).
 
 # %%
 problem = make_trajectory_problem(20)
 X0 = initial_particles(problem, NUM_PARTICLES, seed=0, kind="perturbed")
-options = SvgdOptions(alpha=1000.0, method="hybrid", max_steps=MAX_STEPS,
-                      formulation_parameters={"initial_penalty": 0.1},
-                      preconditioner=scaled_preconditioner(problem))
+options = SvgdOptions(alpha=1000.0, method="Q", max_steps=MAX_STEPS, box="project",
+                      formulation_parameters={"initial_penalty": 0.1, "penalty_growth": 4.0,
+                                              "max_penalty": 1e10},
+                      cost_hessian=problem.acceleration_hessian(),
+                      stationarity_tolerance=STUDY_RULE["stationarity_tolerance"])
 result = SvgdSolver().Solve(problem.prog, X0, options)
 print(result.summary())
 waypoints = result.GetParticles(problem.waypoints)
