@@ -7,11 +7,14 @@ What is measured, per cell (method x formulation x number of particles):
 
 * ``steps_to_feasible``: gradient steps until *every* particle is feasible to 1e-6 (read
   from the history at the end of each outer iteration; the paper's number), and the wall
-  time to that point. The Q method's repulsion keeps particles moving, so its inner loop
-  rarely meets the displacement test and the run itself goes on to ``max_steps``; the
-  particles it returns are the ones at the end of the run, re-checked here.
+  time to that point; with a Gauss-Newton restoration after the run, the run's steps and
+  time when every particle is feasible after it (the number restored is in the row).
 * every final particle against ``prog.CheckSatisfied`` at 1e-6, the joint limits and the
   table clearance (``ArmIkProblem.check_particles``).
+* the distribution: mean alpha f and its Kolmogorov-Smirnov distance to an independent
+  reference sampler of the same target (:func:`manifold_random_walk` on the constraint
+  manifold, started from the SNOPT solutions), and the spread table (pairwise SE(3) pose
+  distances, distance to the target).
 
 Two designs are compared (the ablation table adds one change at a time):
 
@@ -22,8 +25,12 @@ Two designs are compared (the ablation table adds one change at a time):
   schedule, not the inner convergence test, drives feasibility), and initial particles
   uniform in the central half of every joint range (the repulsion then does not start
   particles pinned on joint limits, where the Q method's clipped steps cannot reach h = 0).
-  The p method additionally uses :class:`RowNormalizedRBF` with a local bandwidth (its
-  own constraint pull is otherwise divided by n), the hybrid a local bandwidth.
+  The Q method uses a row-normalised RBF kernel (x0.3 bandwidth: without it the particles
+  froze at mean alpha f 17 against the reference's ~1.4), stops two outer iterations after
+  the penalty cap and restores the rare particle left in a local conflict of the
+  constraints by Gauss-Newton; the p method uses :class:`RowNormalizedRBF` with a local
+  bandwidth (its own constraint pull is otherwise divided by n), the hybrid a local
+  bandwidth.
 
 alpha = 10 is our choice (the paper does not state it): the Gaussian's standard deviation
 along each free twist direction is then 1/sqrt(2 alpha) ~ 0.22 rad / 0.22 m.

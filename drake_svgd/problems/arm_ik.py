@@ -16,7 +16,9 @@ on the target ``X_WT``. It is restricted to placement poses:
   a rotation log is discontinuous, is *not* a solution.
 * height: ``p_WE_z − (table_height + height_offset) = 0``.
 * joint limits (bounding box from the plant) and a clearance inequality, one row per arm
-  link: ``margin − min signed distance(link, table) ≤ 0`` from SceneGraph.
+  link: ``margin − min(signed distance(link, table), influence) ≤ 0`` from SceneGraph
+  (``SceneGraphCollisionChecker.CalcRobotClearance``, arm-table pairs only; distances and
+  their q-Jacobians computed in C++).
 
 ``constraint_form="squared"`` replaces the two vector residuals by the paper's squared norms
 ``‖h_tilt‖²`` and ``dz²`` (zero gradient on the manifold; kept for comparison only).
