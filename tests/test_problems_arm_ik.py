@@ -228,7 +228,7 @@ def test_clearance_clear_configuration(prob):
     assert exact.max() > prob.clearance_influence
     np.testing.assert_allclose(d, np.minimum(exact, prob.clearance_influence), atol=1e-12)
     assert np.all(G[0][exact > prob.clearance_influence] == 0)
-    assert d.min() > 0.1
+    assert exact.min() > 0.1
     chk = prob.check_particles(q[None])
     assert chk["clear"][0] and chk["within_limits"][0]
     assert not chk["satisfied"][0]  # placement equalities are violated at q = 0

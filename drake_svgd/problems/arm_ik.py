@@ -720,7 +720,7 @@ def make_arm_ik_problem(
     constraint_form: str = "residual",
     vectorized: bool = True,
     clearance_query: str = "checker",
-    clearance_influence: float = 0.3,
+    clearance_influence: float = 0.1,
 ) -> ArmIkProblem:
     """Build the SE(3)-Gaussian arm IK program with placement constraints (paper Sec. V-B).
 
