@@ -17,10 +17,11 @@ to ``tolerance`` and that inner loop converged.
 
 Opt-in (``cost_hessian``): a per-particle Gauss-Newton metric A_i = alpha D_i C D_i +
 J_i^T diag(L'') J_i (C the cost's Hessian, D_i the box map's derivative, J_i the residual
-Jacobians, L'' the formulation's curvature in each residual) replaces the constant
-preconditioner: phi_i <- A_i^-1 phi_i. A stiff penalty then costs no more steps than a soft
-one (the stiff normal direction gets a Newton step), and since every A_i is invertible the
-fixed points phi = 0 of the particle system are unchanged. Opt-in
+Jacobians, L'' the formulation's curvature in each residual; in the p method smoothed over
+neighbours by the kernel) replaces the constant preconditioner: phi_i <- A_i^-1 phi_i. A
+stiff penalty then costs no more steps than a soft one (the stiff normal direction gets a
+Newton step), and since every A_i is invertible the fixed points phi = 0 of the particle
+system are unchanged. Opt-in
 (``stationarity_tolerance``): the inner loop converges when the mean over particles of
 phi_i . r_i (r_i the direction before A_i^-1 or P; with the Gauss-Newton metric the squared
 Newton decrement, in units of U) stays below it for ``inner_patience`` steps: a test on the
@@ -422,12 +423,14 @@ def _gauss_newton_direction_body(phi, alpha, C, dy_dx, Jh, Jg, formulation, para
     for k, J in ((kh, Jh), (kg, Jg)):
         if J.shape[1]:
             A_pen += np.swapaxes(J * np.maximum(k, 0.0)[:, :, None], 1, 2) @ J
+
     def smooth(A):  # (1/n) sum_j k_ij A_j; K may be sparse (the independent kernel)
         return np.asarray(K @ A.reshape(n, -1), dtype=float).reshape(n, d, d) / n
 
-    # Measured (trajectory, Q / augmented Lagrangian): smoothing the cost curvature in the Q
-    # method as well shrank its steps to 0.1 - 0.2 and no inner loop converged in 5000
-    # steps; with the particle's own curvature it succeeded in 1320.
+    # Measured (trajectory, 20 particles, seed 1000): smoothing the cost curvature in the Q
+    # method as well left Q-AL unconverged at 5000 steps and Q-QP took 1706; with the
+    # particle's own curvature they took 1420 and 1135. The Q direction's cost part is
+    # smoothed but the line search's objective U_i is not, so the longer step overshoots.
     M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
     # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0).
     ridge = 1e-12 * np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
