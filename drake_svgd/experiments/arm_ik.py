@@ -511,7 +511,8 @@ def _paper(row: IkRow) -> str:
 
 _HEADER = ("| {first} | n | steps to all feasible @1e-6 | paper steps | time to feasible [s] "
            "| steps run | run time [s] | final feasible | restored by Gauss-Newton "
-           "| CheckSatisfied | in limits | min clearance [m] | mean alpha f (reference: {ref}) "
+           "| CheckSatisfied | in limits | min clearance [m] (capped at the influence distance) "
+           "| mean alpha f (reference: {ref}) "
            "| KS vs reference | median rot / lin error | status |")
 _COLUMNS = 16
 
