@@ -78,7 +78,8 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
         add("stein_step", tag, f"{r['vs_fused_limit']:.2f}x the time "
             f"(float32: {r['f32_vs_fused_limit']:.2f}x)",
             "fused limit (exp of each pair once + the two products, exponents precomputed)")
-        add("stein_step", tag, f"{r['fused_vs_eager']:.2f}x faster", "eager kernel (K stored)")
+        add("stein_step", tag, f"eager / fused time {r['fused_vs_eager']:.2f}x",
+            "eager kernel (K stored, then K @ G)")
     sc = _load("scaling") if "scaling" in ran else None
     if sc:
         add("scaling", "time exponent in n (n >= 1000)", ", ".join(
@@ -123,7 +124,9 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
         what = f"{name}, N = {c['n']}"
         if "svgd_time_over_snopt" in c:
             add("multistart", what + ": time to N feasible",
-                f"SVGD {c['svgd_time_over_snopt']:.1f}x the time", "SNOPT multi-start")
+                f"SVGD {c['svgd_time_over_snopt']:.1f}x the time (feasible: SVGD "
+                f"{c['svgd']['feasible']}, SNOPT {c['snopt']['feasible']} of {c['n']})",
+                "SNOPT multi-start")
         if c.get("snopt_emd_over_svgd") is not None:
             add("multistart", what + ": EMD to the exact distribution",
                 f"SVGD {c['svgd']['emd'] / c['noise_floor']:.2f}x the noise floor, SNOPT "

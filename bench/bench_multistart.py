@@ -101,6 +101,7 @@ def arm(n: int, max_steps: int = 300, seed: int = 0) -> dict:
                         "distinct": snopt.num_distinct}
     row, _ = run_cell(problem, "ours", "Q", "augmented_lagrangian", n, fraction, overrides,
                       DEFAULT_ALPHA, max_steps, seed=seed)
+    # SVGD's time to N feasible: the first history entry with every particle feasible.
     out["svgd"] = {"seconds": row.wall_time, "seconds_to_all_feasible": row.time_to_feasible,
                    "feasible": int(round(row.feasible_fraction * n)),
                    "gradient_steps": row.gradient_steps}
@@ -128,10 +129,11 @@ def table(out: dict) -> str:
                 f"{'–' if emd is None else f'{emd:.3f}'} | "
                 f"{'–' if emd is None or floor is None else f'{emd / floor:.2f}'} |")
         if "svgd_time_over_snopt" in case:
+            emd_ratio = case.get("snopt_emd_over_svgd")
             lines.append(f"| {name} | | SVGD time / SNOPT time | "
                          f"{case['svgd_time_over_snopt']:.2f}x | | "
-                         f"{case.get('snopt_emd_over_svgd', float('nan')):.1f}x "
-                         "(SNOPT EMD / SVGD EMD) | |")
+                         + ("–" if emd_ratio is None else
+                            f"{emd_ratio:.1f}x (SNOPT EMD / SVGD EMD)") + " | |")
     return "\n".join(lines)
 
 
