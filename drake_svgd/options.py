@@ -110,7 +110,7 @@ class SvgdOptions:
         ``functools.partial`` of one) that builds the same ``MathematicalProgram`` (or an
         object with a ``prog`` attribute) in each worker, because a program cannot be
         pickled. Checked against the solved program (variables, bindings, order).
-    max_workers : int or None
+    max_workers : int, pydrake.common.Parallelism or None
         The governor: at most this many processes evaluate at once, this one included (it
         takes one chunk while the executor runs ``max_workers - 1``). Default: the
         executor's worker count plus one, else ``os.cpu_count()``.
@@ -191,6 +191,9 @@ class SvgdOptions:
         if self.program_factory is not None and self.executor is None:
             raise ValueError("`program_factory` is only used with `executor`; pass an executor "
                              "or drop the factory")
+        if callable(getattr(self.max_workers, "num_threads", None)):
+            # pydrake.common.Parallelism, Drake's own governor: take its thread count.
+            object.__setattr__(self, "max_workers", int(self.max_workers.num_threads()))
         if self.max_workers is not None and not (
                 isinstance(self.max_workers, int) and self.max_workers >= 1):
             raise ValueError(f"`max_workers` must be a positive int or None, got "

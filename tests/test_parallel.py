@@ -111,6 +111,13 @@ def test_arm_problem_factory_with_prog_attribute(pool):
     assert np.array_equal(a.cost_gradient, b.cost_gradient)
 
 
+def test_drake_parallelism_is_accepted_as_the_governor(pool):
+    from pydrake.common import Parallelism
+    options = SvgdOptions(executor=pool, program_factory=python_function_program,
+                          max_workers=Parallelism(3))
+    assert options.max_workers == 3
+
+
 def test_executor_without_factory_raises(pool):
     with pytest.raises(ValueError, match="`executor` needs `program_factory`"):
         SvgdOptions(executor=pool)
