@@ -159,3 +159,20 @@ def test_steps_study_writes_every_trial_resumes_and_checks_every_path(tmp_path):
         assert len(b.steps_to_convergence) == 2
     with pytest.raises(ValueError, match="holds a study of another configuration"):
         run_steps_study(num_trials=2, resume=True, **{**kwargs, "max_steps": 100})
+
+
+def test_steps_study_cli_writes_table_figure_and_json(tmp_path, capsys):
+    import argparse
+
+    from drake_svgd.experiments.trajectory import add_arguments, run_cli
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--steps-study", "--trials", "1", "--num-particles", "3",
+                              "--max-steps", "150", "--out", str(tmp_path)])
+    assert run_cli(args) == 0
+    out = capsys.readouterr().out
+    assert "| Q | augmented_lagrangian |" in out and "| p | quadratic_penalty |" in out
+    saved = json.loads((tmp_path / "steps_study.json").read_text())
+    assert saved["seeds"] == [1000] and len(saved["trials"]) == 4
+    assert (tmp_path / "steps_study.md").read_text() in out
+    assert (tmp_path / "trajectory_steps_study.png").stat().st_size > 10_000

@@ -674,7 +674,8 @@ def plot_steps(trials: Sequence[TrialStats], max_steps: int, path) -> Path:
 
 def add_arguments(parser) -> None:
     parser.add_argument("--quick", action="store_true",
-                        help="small size: 8 particles, T = 20, 400 steps, 3 trials")
+                        help="small size: 8 particles, T = 20, 2000 steps, 2 trials (the four "
+                             "permutations converge in ~600-1500 steps under STUDY_RULE)")
     parser.add_argument("--num-particles", type=int, default=None)
     parser.add_argument("--num-waypoints", type=int, default=20)
     parser.add_argument("--alpha", type=float, default=1000.0)
@@ -697,8 +698,8 @@ def add_arguments(parser) -> None:
 def run_cli(args) -> int:
     quick = args.quick
     n = args.num_particles or (8 if quick else 20)
-    steps = args.max_steps or (400 if quick else 5000)
-    trials = args.trials if args.trials is not None else (3 if quick else 50)
+    steps = args.max_steps or (2000 if quick else 5000)
+    trials = args.trials if args.trials is not None else (2 if quick else 50)
     if args.steps_study:
         return _run_steps_study_cli(args, n, steps, trials)
     num_ipopt = args.num_ipopt if args.num_ipopt is not None else (1 if quick else None)
