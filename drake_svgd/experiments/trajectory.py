@@ -36,6 +36,13 @@ lambda_min(H))), so the inner loops crawl and the displacement test cannot tell 
 from convergence; the per-particle metric gives the stiff normal direction a Newton step,
 so a penalty of 1e8 costs no more steps than 0.1. The hybrid keeps the package's default
 run (P and the displacement test).
+
+Measured (50 seeds, 20 particles, <= 5000 steps): median steps to convergence Q-AL 1321
+(44/50 converged), Q-QP 1061 (49/50), p-AL 654, p-QP 641 (50/50 each); every final path
+passed the check. Not the paper's ordering (Q faster than p, AL faster than QP): under this
+metric the p direction (the kernel-smoothed gradient of U) is linearised exactly by its
+smoothed metric, while the Q direction mixes a smoothed cost force with the particle's own
+penalty and its line search accepts shorter steps; with min pooling p-AL is nearly p-QP.
 """
 from __future__ import annotations
 
