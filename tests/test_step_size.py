@@ -235,3 +235,46 @@ def test_per_particle_line_search_leaves_a_hopeless_particle_in_place():
     assert accepted.tolist() == [True, False]
     np.testing.assert_allclose(X_new, [[0.5], [1.0]])
     assert info.accepted
+
+
+def test_rejected_step_keeps_the_step_size_it_started_from():
+    # Step 1: a non-finite objective everywhere -> rejected, particles stay put. Step 2 on
+    # U = x^2 / 2 (accepts eps <= 1) must start again from initial_step (the state init
+    # gave), not from the last trial of step 1 (0.1 / 2^39 ~ 2e-13: before the fix every
+    # later step started there and rounding noise could reject it again).
+    def hopeless(X, indices=None):
+        return np.full(X.shape[0], np.inf), None
+
+    X = np.array([[1.0]])
+    rule = BacktrackingLineSearch(initial_step=0.1, growth=2.0)
+    state = rule.init(X)
+    X_new, payload, after, info = rule.step(state, X, -X, hopeless, np.array([0.5]), -1.0,
+                                            1.0, _identity)
+    assert not info.accepted and payload is None and after == state
+    np.testing.assert_array_equal(X_new, X)
+    _, _, _, info = _shared_step(rule, after, X, -X, 1.0)
+    assert info.accepted and info.step_size == rule.initial_step and info.num_trials == 1
+
+
+def test_per_particle_rejection_keeps_that_particles_step_size():
+    # Particle 1 is hopeless in step 1 (non-finite at every trial); it keeps its incoming
+    # step size while particle 0's grows. In step 2 (U_i = x_i^2 / 2 for both) particle 1
+    # starts again from initial_step (before the fix: from ~1e-14).
+    def objective(Z, indices):
+        return np.where(indices == 1, np.inf, 0.5 * Z[:, 0] ** 2), None
+
+    X = np.array([[1.0], [1.0]])
+    rule = PerParticleLineSearch(initial_step=0.1, growth=2.0)
+    state = rule.init(X)
+    base = 0.5 * X[:, 0] ** 2
+    X, (accepted, _), state, _ = rule.step(state, X, -X, objective, base,
+                                           -np.ones(2), np.ones(2), _identity)
+    assert accepted.tolist() == [True, False]
+    np.testing.assert_array_equal(state.step_size, [rule.initial_step, rule.initial_step / 2])
+    quadratic, _ = _quadratic(np.ones(2))
+    base, _ = quadratic(X)
+    _, (accepted, _), state, _ = rule.step(state, X, -X, quadratic, base, -X[:, 0] ** 2,
+                                           X[:, 0] ** 2, _identity)
+    assert accepted.all()
+    np.testing.assert_array_equal(state.step_size,
+                                  [2 * rule.initial_step, rule.initial_step])

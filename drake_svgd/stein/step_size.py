@@ -51,7 +51,10 @@ class BacktrackingLineSearch:
 
     Each step starts from the last accepted size times ``growth`` (so the size can recover),
     halves it (``shrink``) until the acceptance test passes, and gives up after
-    ``max_trials`` (the particles then stay put and the step counts as rejected).
+    ``max_trials`` or below ``min_step`` (the particles then stay put and the step counts as
+    rejected). A rejected step returns the state it was given: the next step starts again
+    from the last accepted size times ``growth``. (Keeping the last trial's size instead left
+    every later step at ~``min_step``, where rounding noise rejects it again.)
     """
 
     name = "line_search"
@@ -101,7 +104,7 @@ class BacktrackingLineSearch:
             eps *= self.shrink
             if eps < self.min_step:
                 break
-        return X, None, LineSearchState(max(eps, self.min_step)), StepInfo(0.0, trial, False, 0.0)
+        return X, None, state, StepInfo(0.0, trial, False, 0.0)
 
 
 class PerParticleState(NamedTuple):
@@ -116,7 +119,8 @@ class PerParticleLineSearch(BacktrackingLineSearch):
     (near a barrier, on a steep penalty) then no longer sets the step of all the others;
     the direction is still the coupled Stein direction. Trials re-evaluate only the
     particles not yet accepted. The ``objective`` callable must accept a subset: it is
-    called as ``objective(X_subset, indices)``.
+    called as ``objective(X_subset, indices)``. A particle that no trial accepts keeps the
+    step size it started the step with (as the shared rule's rejected step).
     """
 
     name = "per_particle_line_search"
@@ -161,7 +165,8 @@ class PerParticleLineSearch(BacktrackingLineSearch):
             pending = pending[~ok]
             if pending.size == 0 or np.all(eps[pending] < self.min_step):
                 break
-        eps = np.maximum(eps, self.min_step)
+        # Rejected particles keep their incoming state, not the last (tiny) trial size.
+        eps = np.where(accepted, np.maximum(eps, self.min_step), state.step_size)
         info = StepInfo(float(np.median(eps)), trials, bool(accepted.any()), float("nan"))
         return X_new, (accepted, payloads), PerParticleState(eps), info
 
