@@ -367,12 +367,8 @@ def run_driver(problem: BatchedProblem, X0: np.ndarray, *, settings: SteinSettin
             # outer iterations would repeat the same inner problem.
             break
         params = formulation.update(params, E.equalities, E.inequalities, settings.pooling)
-        # Barrier parameters changed: the step state's memory is still a fine first guess,
-        # except after a rejected step, which leaves the line search at its minimum step
-        # (each later step would then try once and be rejected again). Restarted only with
-        # the stationarity test, so runs of the displacement test are unchanged.
-        if stat_tol is not None and not last_record.accepted:
-            step_state = step_rule.init(X)
+        # Barrier parameters changed: the step state's memory is still a fine first guess
+        # (a rejected step leaves it at the last accepted size, see step_size.py).
     if isinstance(problem, InequalityBox):
         E = _strip_box_rows(E, problem)
         problem = problem.inner
