@@ -352,3 +352,36 @@ def test_gauss_newton_and_stationarity_settings_are_checked():
         _run(problem, X0, cost_hessian=np.eye(3))
     with pytest.raises(ValueError, match="`stationarity_tolerance` must be positive"):
         _run(problem, X0, stationarity_tolerance=0.0)
+
+
+class _RejectOneStep(BacktrackingLineSearch):
+    """The shared line search, except that step ``reject_at`` sees a non-finite objective."""
+
+    def __init__(self, reject_at, **kwargs):
+        super().__init__(**kwargs)
+        self.reject_at, self.infos = reject_at, []
+
+    def step(self, state, X, phi, objective, *args, **kwargs):
+        if len(self.infos) + 1 == self.reject_at:
+            def objective(Z):
+                return np.full(Z.shape[0], np.inf), None
+        out = super().step(state, X, phi, objective, *args, **kwargs)
+        self.infos.append(out[3])
+        return out
+
+
+@pytest.mark.parametrize("stationarity", [None, 1e-30])
+def test_a_rejected_step_does_not_shrink_the_later_steps(stationarity):
+    # One particle on f = |x - (3, 0)|^2 / 2 (no kernel, no constraints): the curvature test
+    # accepts eps <= 1, so the steps double 0.1, 0.2, 0.4, 0.8 and stay at 0.8. Step 5 is
+    # rejected (every trial non-finite): it ends the inner loop and the run goes on. The
+    # step after it must again try 0.8 * 2 -> 0.8, not restart from the last trial of the
+    # rejected step (~1e-13, before the fix) -- with either inner-loop test.
+    rule = _RejectOneStep(reject_at=5, initial_step=0.1)
+    problem = CallbackProblem(2, _quadratic_cost([3.0, 0.0]))
+    _run(problem, np.zeros((1, 2)), kernel=IndependentKernel(), step_rule=rule, method="Q",
+         max_steps=8, stationarity_tolerance=stationarity)
+    accepted = [info.accepted for info in rule.infos]
+    assert accepted == [True] * 4 + [False] + [True] * 3
+    sizes = [info.step_size for info in rule.infos]
+    assert sizes[5] == sizes[3] == 0.8 and sizes[6] == 0.8
