@@ -78,6 +78,12 @@ class SvgdOptions:
         A moderate value keeps the shared penalty, and so the stiffness that sets the one
         shared step size, small: the particles it leaves outside are this close to the
         boundary, so moving them onto it changes the distribution by a negligible amount.
+    restore_infeasible : bool
+        Q and p: after the run, move the particles still violating by more than
+        ``tolerance`` onto the feasible set by per-particle Gauss-Newton steps (the hybrid's
+        finish, ``stein.restoration``; feasible particles are not moved). The hybrid always
+        does this (it is the method's last phase), whatever this flag says. The number
+        restored is ``result.restoration["num_restored"]``; the status is judged after it.
     feasibility_phase : bool
         For barriers: move infeasible initial particles strictly inside first (otherwise a
         log barrier with an infeasible start raises).
@@ -141,6 +147,7 @@ class SvgdOptions:
     initial_std: float = 1.0
     hybrid_max_penalty: float = 100.0
     hybrid_tolerance: float = 1e-2
+    restore_infeasible: bool = False
     feasibility_phase: bool = False
     preconditioner: Any = None
     cost_hessian: Any = None
@@ -166,6 +173,9 @@ class SvgdOptions:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"`{name}` must be a positive int, got {value!r}")
+        if not isinstance(self.restore_infeasible, bool):
+            raise ValueError(f"`restore_infeasible` must be True or False, got "
+                             f"{self.restore_infeasible!r}")
         if self.method not in METHODS:
             raise ValueError(f"`method` must be one of {METHODS}, got {self.method!r}")
         if isinstance(self.kernel, str) and self.kernel not in KERNELS:
@@ -206,6 +216,11 @@ class SvgdOptions:
         if self.box is not None:
             return self.box
         return {"Q": "project", "hybrid": "inequalities"}.get(self.method, "tanh")
+
+    @property
+    def restores(self) -> bool:
+        """Whether the run ends with the Gauss-Newton restoration (always for the hybrid)."""
+        return self.method == "hybrid" or self.restore_infeasible
 
     def replace(self, **changes) -> "SvgdOptions":
         return dataclasses.replace(self, **changes)

@@ -43,6 +43,11 @@ class SvgdResult:
     message : str
     history : list of dict, one per outer iteration (feasible fraction, max violation,
         step size, formulation parameters, ...)
+    restoration : dict or None, the final Gauss-Newton restoration (hybrid, or
+        ``restore_infeasible``): ``num_restored`` particles it started on, ``num_infeasible``
+        left after it, ``iterations``, ``num_evaluations``, ``max_violation``; nested under
+        ``"finish"`` beside ``"feasibility_phase"`` when a barrier's phase ran.
+    num_restored : int, ``restoration["num_restored"]`` (0 without a restoration)
     """
 
     particles: np.ndarray
@@ -148,7 +153,16 @@ class SvgdResult:
         result.set_x_val(x)
         return result
 
+    @property
+    def num_restored(self) -> int:
+        """Particles the final Gauss-Newton restoration started on (0 if there was none)."""
+        info = self.restoration or {}
+        info = info.get("finish", info) or {}
+        return int(info.get("num_restored", 0))
+
     def summary(self) -> str:
+        restored = (f", {self.num_restored} restored by Gauss-Newton"
+                    if self.num_restored else "")
         return (f"SVGD {self.status.value}: {self.message}; {len(self.costs)} particles, "
                 f"{self.num_gradient_steps} gradient steps, {self.num_outer_iterations} outer "
-                f"iterations, {self.wall_time:.2f} s")
+                f"iterations{restored}, {self.wall_time:.2f} s")

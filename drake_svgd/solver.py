@@ -179,11 +179,13 @@ def sample(problem: BatchedProblem, initial_guess=None,
             bar.close()
     particles, evaluation, violation = out.particles, out.evaluation, out.violation
     restoration = None
-    if options.method == "hybrid":
+    if options.restores:
+        # The hybrid always ends here; Q and p when ``restore_infeasible`` asks for it.
+        num_restored = int(np.sum(violation > options.tolerance))
         particles, info = restore_feasibility(problem, particles, tolerance=options.tolerance)
         evaluation = problem.evaluate(particles, gradients=False)
         violation = max_violation(evaluation, particles, problem.lower, problem.upper)
-        restoration = info._asdict()
+        restoration = {**info._asdict(), "num_restored": num_restored}
     if feasibility_info is not None:
         restoration = {"feasibility_phase": feasibility_info, "finish": restoration}
     all_feasible = bool(np.all(violation <= options.tolerance))

@@ -17,6 +17,7 @@ from drake_svgd.solver import SvgdSolver
 from reference_programs import (
     REFERENCE_BUILDERS,
     emd,
+    equality_program,
     gaussian_on_line_program,
     inequality_program,
     python_constraint_program,
@@ -431,3 +432,46 @@ def test_solver_interface_names():
     assert solver.solver_id().name() == SvgdSolver.id().name()
     assert solver.available() and solver.enabled()
 
+
+
+# --- restore_infeasible: the hybrid's Gauss-Newton finish for Q and p ---------------------
+
+@pytest.mark.parametrize("method", ["Q", "p"])
+def test_restore_infeasible_makes_every_particle_satisfy_the_program(method):
+    # 30 steps of a 20-particle run on the parabola/plane equalities stop with particles
+    # still outside (asserted below, so the test fails if the short run ever became feasible).
+    ref = equality_program()
+    options = SvgdOptions(method=method, num_particles=20, max_steps=30, seed=3)
+    plain = SvgdSolver().Solve(ref.prog, None, options)
+    left = ~np.array([ref.prog.CheckSatisfied(ref.prog.GetAllConstraints(), x, 1e-6)
+                      for x in plain.particles])
+    assert left.sum() > 0 and plain.restoration is None and plain.num_restored == 0
+    assert plain.status is SvgdStatus.INFEASIBLE_PARTICLES
+
+    result = SvgdSolver().Solve(ref.prog, None, options.replace(restore_infeasible=True))
+    assert all(ref.prog.CheckSatisfied(ref.prog.GetAllConstraints(), x, 1e-6)
+               for x in result.particles)
+    # Same seed, same run: it restores exactly the particles the plain run left outside,
+    # and moves no feasible one.
+    assert result.num_restored == int((~plain.feasible).sum()) > 0
+    assert result.restoration["num_infeasible"] == 0
+    np.testing.assert_array_equal(result.particles[plain.feasible],
+                                  plain.particles[plain.feasible])
+    assert f"{result.num_restored} restored by Gauss-Newton" in result.summary()
+    # Feasible now, but the 30-step budget did not let the loops converge: not success.
+    assert result.status is SvgdStatus.FEASIBLE_NOT_CONVERGED
+    assert result.num_gradient_steps == plain.num_gradient_steps
+
+
+def test_hybrid_reports_the_particles_it_restored():
+    ref = equality_program()
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(num_particles=20, max_steps=300))
+    assert result.restoration["num_restored"] == result.num_restored
+    assert result.restoration["num_restored"] >= result.restoration["num_infeasible"]
+
+
+@pytest.mark.parametrize("value", ["yes", 1, None])
+def test_restore_infeasible_must_be_a_bool(value):
+    with pytest.raises(ValueError, match=rf"`restore_infeasible` must be True or False, "
+                                         rf"got {value!r}"):
+        SvgdOptions(method="Q", restore_infeasible=value)
