@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drake_svgd.experiments.pose_estimation import (
-    CASES_BY_NAME, PAPER_CLAIMS, AnnealedAdam, BlockAdam, TimedKDTree, TimedKernel,
+    CASES_BY_NAME, PAPER_CLAIMS, AnnealedAdam, TimedKDTree, TimedKernel,
     count_modes, format_table, kde_mode, run_pose_estimation, yaw_uniformity)
 from drake_svgd.stein.se3_kernel import SE3Kernel
 
@@ -73,30 +73,6 @@ def test_particle_normalisation_keeps_the_direction_of_each_particle():
     d = phi * [1.0, 2.0]
     expected = 0.1 * d / np.sqrt(np.mean(d * d, axis=1, keepdims=True))
     np.testing.assert_allclose(X_new, expected, rtol=1e-6)  # eps = 1e-12 in the denominator
-
-
-def test_block_adam_normalises_each_block_of_each_particle():
-    # One second moment per particle and block: the first step is rate * d_b / rms(d_b)
-    # per block b of d = scale * phi, so a huge rotation pull cannot shrink the position
-    # step (as one norm per particle does).
-    rule = BlockAdam(blocks=(2, 1), step_size=0.1, scale=[1.0, 2.0, 3.0], eps=1e-12)
-    phi = np.array([[3.0, 4.0, 1e6], [-1e-3, 0.0, -2.0]])
-    X_new, _, _, _ = rule.step(rule.init(np.zeros((2, 3))), np.zeros((2, 3)), phi, None, None,
-                               0.0, 0.0, lambda Z: Z)
-    d = phi * [1.0, 2.0, 3.0]
-    rms = np.sqrt(np.mean(d[:, :2] ** 2, axis=1, keepdims=True))
-    # rtol: Adam's eps = 1e-12 against an rms of 7e-4 in particle 2 is 1.4e-9.
-    np.testing.assert_allclose(X_new[:, :2], 0.1 * d[:, :2] / rms, rtol=1e-8)
-    np.testing.assert_allclose(X_new[:, 2], 0.1 * np.sign(d[:, 2]), rtol=1e-9)
-    one_norm = AnnealedAdam(step_size=0.1, normalisation="particle", scale=[1.0, 2.0, 3.0])
-    X_one, _, _, _ = one_norm.step(one_norm.init(np.zeros((2, 3))), np.zeros((2, 3)), phi,
-                                   None, None, 0.0, 0.0, lambda Z: Z)
-    assert np.abs(X_one[0, :2]).max() < 1e-6 < np.abs(X_new[0, :2]).min()
-    with pytest.raises(ValueError, match=r"`blocks` \(3, 3\) cover 6 coordinates; the "
-                                         "particles have 3"):
-        BlockAdam(blocks=(3, 3)).init(np.zeros((2, 3)))
-    with pytest.raises(ValueError, match="`blocks` must be positive sizes"):
-        BlockAdam(blocks=(3, 0))
 
 
 def test_annealed_adam_bad_input_raises():

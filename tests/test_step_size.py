@@ -185,6 +185,70 @@ def test_adam_first_step_is_step_size_times_sign():
     assert state.t == 2
 
 
+
+def test_adam_block_normalisation_normalises_each_block_of_each_particle():
+    # blocks = (2, 1), t = 1: m_hat = phi and v_hat = the mean square of phi over each block,
+    # so the move is rate * phi / rms(block) (eps = 1e-12 is negligible here).
+    # Particle 0, phi = (3, 4, 12): block (3, 4) has rms sqrt((9 + 16) / 2) = 5 / sqrt(2),
+    #   move = 0.1 * (3, 4) * sqrt(2) / 5 = 0.1 sqrt(2) (0.6, 0.8); block (12,) -> 0.1 * 1.
+    # Particle 1, phi = (0, -2, -0.5): rms(0, -2) = sqrt(2) -> 0.1 (0, -sqrt(2)); (-0.5) -> -0.1.
+    # One norm per particle instead: rms(3, 4, 12) = sqrt(169 / 3) = 13 / sqrt(3), so the
+    # big third coordinate shrinks particle 0's first block to 0.1 sqrt(3) (3, 4) / 13.
+    rule = Adam(step_size=0.1, normalisation="block", blocks=(2, 1), eps=1e-12)
+    X = np.zeros((2, 3))
+    phi = np.array([[3.0, 4.0, 12.0], [0.0, -2.0, -0.5]])
+    state = rule.init(X)
+    assert state.v.shape == (2, 2)
+    X_new, _, state, _ = rule.step(state, X, phi, None, None, 0.0, 0.0, _identity)
+    r2 = np.sqrt(2.0)
+    expected = 0.1 * np.array([[0.6 * r2, 0.8 * r2, 1.0], [0.0, -r2, -1.0]])
+    np.testing.assert_allclose(X_new, expected, rtol=1e-10)
+    one_norm = Adam(step_size=0.1, normalisation="particle", eps=1e-12)
+    X_one, _, _, _ = one_norm.step(one_norm.init(X), X, phi, None, None, 0.0, 0.0, _identity)
+    np.testing.assert_allclose(X_one[0], 0.1 * np.sqrt(3.0) * phi[0] / 13.0, rtol=1e-10)
+    assert abs(X_one[0, 0] - X_new[0, 0]) > 0.04   # 0.0400 vs 0.0849
+    # Second step with the same phi: m_hat = phi, v_hat the same block means -> same move.
+    X2, _, state, _ = rule.step(state, X_new, phi, None, None, 0.0, 0.0, _identity)
+    np.testing.assert_allclose(X2 - X_new, expected, rtol=1e-10)
+
+
+def test_adam_block_normalisation_applies_the_scale_before_the_norm():
+    # d = scale * phi = (3, 8, 3e6) and (-1e-3, 0, -6): the position block moves by
+    # 0.1 d / rms(d_block) however big the third coordinate (one norm per particle would
+    # scale particle 0's first block by 0.1 / rms(d) ~ 6e-8).
+    rule = Adam(step_size=0.1, normalisation="block", blocks=(2, 1), scale=[1.0, 2.0, 3.0],
+                eps=1e-12)
+    phi = np.array([[3.0, 4.0, 1e6], [-1e-3, 0.0, -2.0]])
+    X_new, _, _, _ = rule.step(rule.init(np.zeros((2, 3))), np.zeros((2, 3)), phi, None, None,
+                               0.0, 0.0, _identity)
+    d = phi * [1.0, 2.0, 3.0]
+    rms = np.sqrt(np.mean(d[:, :2] ** 2, axis=1, keepdims=True))
+    # rtol: eps = 1e-12 against an rms of 7e-4 in particle 1 is 1.4e-9.
+    np.testing.assert_allclose(X_new[:, :2], 0.1 * d[:, :2] / rms, rtol=1e-8)
+    np.testing.assert_allclose(X_new[:, 2], 0.1 * np.sign(d[:, 2]), rtol=1e-9)
+
+
+def test_adam_block_normalisation_bad_input_raises():
+    with pytest.raises(ValueError, match=r"`blocks` \(3, 3\) cover 6 coordinates; the "
+                                         "particles have 5"):
+        Adam(normalisation="block", blocks=(3, 3)).init(np.zeros((2, 5)))
+    with pytest.raises(ValueError, match="`blocks` must be positive sizes; received"):
+        Adam(normalisation="block", blocks=(3, 0))
+    with pytest.raises(ValueError, match="`blocks` must be positive sizes; received"):
+        Adam(normalisation="block", blocks=())
+    with pytest.raises(ValueError, match="`blocks` goes with .* normalisation='block'; "
+                                         "received normalisation='block', blocks=None"):
+        Adam(normalisation="block")
+    with pytest.raises(ValueError, match="received normalisation='particle', blocks=\\(3, 3\\)"):
+        Adam(normalisation="particle", blocks=(3, 3))
+    with pytest.raises(ValueError, match="`normalisation` must be 'coordinate' or 'particle', "
+                                         "or 'block' with `blocks`; received 'global'"):
+        Adam(normalisation="global")
+    with pytest.raises(ValueError, match="`scale` has 2 entries; the particles have 3"):
+        Adam(normalisation="block", blocks=(2, 1), scale=[1.0, 1.0]).init(np.zeros((2, 3)))
+    rule = make_step_rule("adam", normalisation="block", blocks=(2, 1))
+    assert rule.init(np.zeros((4, 3))).v.shape == (4, 2)
+
 def test_per_particle_line_search_gives_each_particle_its_own_step():
     # Two particles, U_i = a_i x_i^2 / 2, phi_i = -a_i x_i, start eps = 1 (growth 1).
     # a_0 = 0.8: 1 <= 1/0.8 -> accepted at trial 1, eps_0 = 1.

@@ -28,14 +28,14 @@ Choices the paper leaves open, and why:
   warrants. In z it is broad: at the true x, y the density exp(-alpha f) (whole model, no
   subset noise) peaks with the model's top on the can's top (+8 mm for the 6 mm shorter
   model) and is still 0.44 of that at the table top, where the bound cuts it off.
-* The step rule: :class:`BlockAdam` (:func:`make_step_rule`). The objective changes
+* The step rule: the core's :class:`Adam` with ``normalisation="block"`` (:func:`make_step_rule`). The objective changes
   every step, so a line search would compare different functions; Adam scales the noisy
   Stein direction. A constant rate keeps every particle jittering by about the rate
   (measured: tilt ~1e-3 rad at rate 1e-2), so the rate is annealed geometrically (the
   stochastic-approximation schedule) down to 1e-7. Adam's second moment is one number per
   particle and block (position, rotation), not per coordinate (per-coordinate Adam
   concentrated the yaw) nor per particle (the growing upright penalty took the whole
-  step and froze the positions; see :class:`BlockAdam`). ``step_rule="adam"`` and ``"fixed"`` remain selectable; a fixed
+  step and froze the positions; see :func:`make_step_rule`). ``step_rule="adam"`` and ``"fixed"`` remain selectable; a fixed
   step must stay below ``1 / (2 c)`` of the growing penalty c, so it either crawls early
   or diverges late (measured: step 1e-5 became unstable at c = 2.6e5).
 * The SE(3) kernel's ``translation_weight = 1e4`` (1 cm counts like 1 rad). The final
@@ -75,7 +75,7 @@ from ..stein.se3_kernel import SE3Kernel, rotation_from_axis_angle
 from ..stein.step_size import Adam
 from .figures import save_figure
 
-__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam", "BlockAdam",
+__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam",
            "make_step_rule",
            "table_position_box", "near_position_box", "make_options",
            "restoration_violations", "EXTRA_CASES", "TimedKernel",
@@ -139,52 +139,6 @@ def AnnealedAdam(**parameters) -> Adam:
     smaller eps (1e-12) so the first step is exactly rate * sign even for tiny directions."""
     parameters.setdefault("eps", 1e-12)
     return Adam(**parameters)
-
-
-class BlockAdam(Adam):
-    """The core's Adam with one second moment per particle *and block* of coordinates.
-
-    ``blocks = (3, 3)``: position and rotation each get their own normalisation. With one
-    norm per particle (``normalisation="particle"``) the upright penalty's pull on the
-    rotation, which grows with the penalty (x4 every 15 steps), takes the whole step: the
-    positions froze after ~140 steps (measured at 60 particles from the table-wide start,
-    median x-y error stuck at 17 mm, z at 23 mm). Within a block the ratios between
-    coordinates survive, which keeps what per-particle normalisation was chosen for (per
-    coordinate, small systematic yaw components were blown up to full steps).
-    A core change would be ``Adam(normalisation="block", blocks=...)``.
-    """
-
-    def __init__(self, blocks: Sequence[int] = (3, 3), **parameters):
-        parameters["normalisation"] = "particle"
-        super().__init__(**parameters)
-        self.blocks = tuple(int(b) for b in blocks)
-        if not self.blocks or min(self.blocks) < 1:
-            raise ValueError(f"`blocks` must be positive sizes; received {blocks!r}")
-        self._columns = np.repeat(np.arange(len(self.blocks)), self.blocks)
-
-    def init(self, X: np.ndarray):
-        if sum(self.blocks) != X.shape[1]:
-            raise ValueError(f"`blocks` {self.blocks} cover {sum(self.blocks)} coordinates; "
-                             f"the particles have {X.shape[1]}")
-        state = super().init(X)
-        return state._replace(v=np.zeros((X.shape[0], len(self.blocks))))
-
-    def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
-             max_displacement=None):
-        from ..stein.step_size import AdamState, StepInfo
-        t = state.t + 1
-        if self.scale is not None:
-            phi = phi * self.scale
-        m = self.beta1 * state.m + (1 - self.beta1) * phi
-        square = np.stack([np.mean(phi[:, self._columns == b] ** 2, axis=1)
-                           for b in range(len(self.blocks))], axis=1)
-        v = self.beta2 * state.v + (1 - self.beta2) * square
-        m_hat = m / (1 - self.beta1 ** t)
-        v_hat = (v / (1 - self.beta2 ** t))[:, self._columns]
-        rate = self.rate(t)
-        move = rate * m_hat / (np.sqrt(v_hat) + self.eps)
-        return (project(X + move), None, AdamState(rate, m, v, t),
-                StepInfo(rate, 0, True, float("nan")))
 
 
 # --------------------------------------------------------------------------- timing
@@ -459,7 +413,7 @@ ADAM_SCALE = (0.5, 0.5, 0.5, 3.0, 3.0, 3.0)
 
 
 def make_step_rule(max_steps: int, step_size: float = 1e-2,
-                   final_step_size: float = 1e-7) -> "BlockAdam":
+                   final_step_size: float = 1e-7) -> Adam:
     """The experiment's step rule: rate held for 40 % of the budget, annealed to 90 %.
 
     Per-particle normalisation (one second moment per particle, not per coordinate): with
@@ -467,12 +421,17 @@ def make_step_rule(max_steps: int, step_size: float = 1e-2,
     direction, so small systematic yaw components of the penalty's pull are blown up to
     full steps; measured at 60 particles, the yaw's resultant length went from 0.18 at the
     start to 0.57 (concentrated), against 0.13 (uniform) with one norm per particle.
+    One norm per particle *and block* (``blocks=(3, 3)``: position, rotation): with a single
+    norm per particle the upright penalty's pull on the rotation, which grows with the
+    penalty (x4 every 15 steps), took the whole step and the positions froze after ~140
+    steps (measured at 60 particles from the table-wide start, median x-y error stuck at
+    17 mm, z at 23 mm); within a block the ratios between coordinates survive.
     """
     anneal_start = int(0.4 * max_steps)
-    return BlockAdam(blocks=(3, 3), step_size=step_size, final_step_size=final_step_size,
-                     anneal_start=anneal_start,
-                     anneal_steps=max(1, int(0.9 * max_steps) - anneal_start),
-                     scale=ADAM_SCALE, eps=1e-12)
+    return Adam(normalisation="block", blocks=(3, 3), step_size=step_size,
+                final_step_size=final_step_size, anneal_start=anneal_start,
+                anneal_steps=max(1, int(0.9 * max_steps) - anneal_start),
+                scale=ADAM_SCALE, eps=1e-12)
 
 
 def table_position_box(table_radius: float, table_height: float,

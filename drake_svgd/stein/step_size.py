@@ -211,7 +211,10 @@ class Adam:
     / anneal_steps, 0, 1)`` is the Robbins-Monro remedy (constant when ``final_step_size``
     is None). ``normalisation="particle"`` keeps one second moment per particle instead of
     per coordinate (per-coordinate scaling blows small systematic components up to full
-    steps); ``scale`` is a per-coordinate factor (a diagonal preconditioner).
+    steps); ``normalisation="block"`` keeps one per particle and block of consecutive
+    coordinates (``blocks=(3, 3)``: position and rotation of a pose), so a growing pull on
+    one block cannot shrink the others' steps, while the ratios within a block survive.
+    ``scale`` is a per-coordinate factor (a diagonal preconditioner).
     """
 
     name = "adam"
@@ -219,7 +222,8 @@ class Adam:
     def __init__(self, step_size: float = 1e-2, beta1: float = 0.9, beta2: float = 0.999,
                  eps: float = 1e-8, final_step_size: Optional[float] = None,
                  anneal_start: int = 0, anneal_steps: int = 1,
-                 normalisation: str = "coordinate", scale: Optional[Sequence[float]] = None):
+                 normalisation: str = "coordinate", scale: Optional[Sequence[float]] = None,
+                 blocks: Optional[Sequence[int]] = None):
         final = step_size if final_step_size is None else final_step_size
         for label, value in (("step_size", step_size), ("final_step_size", final)):
             if not (np.isfinite(value) and value > 0):
@@ -234,9 +238,20 @@ class Adam:
         if not (0 <= beta1 < 1 and 0 <= beta2 < 1 and eps > 0):
             raise ValueError("Adam needs 0 <= beta1, beta2 < 1 and eps > 0; received "
                              f"beta1={beta1!r}, beta2={beta2!r}, eps={eps!r}")
-        if normalisation not in ("coordinate", "particle"):
-            raise ValueError("`normalisation` must be 'coordinate' or 'particle'; received "
-                             f"{normalisation!r}")
+        if normalisation not in ("coordinate", "particle", "block"):
+            raise ValueError("`normalisation` must be 'coordinate' or 'particle', or 'block' "
+                             f"with `blocks`; received {normalisation!r}")
+        if (normalisation == "block") != (blocks is not None):
+            raise ValueError("`blocks` goes with (and only with) normalisation='block'; "
+                             f"received normalisation={normalisation!r}, blocks={blocks!r}")
+        self.blocks = None
+        if blocks is not None:
+            self.blocks = tuple(int(b) for b in blocks)
+            if not self.blocks or min(self.blocks) < 1:
+                raise ValueError(f"`blocks` must be positive sizes; received {blocks!r}")
+            starts = np.cumsum((0,) + self.blocks[:-1])
+            self._block_slices = [slice(int(a), int(a) + b) for a, b in zip(starts, self.blocks)]
+            self._block_of_column = np.repeat(np.arange(len(self.blocks)), self.blocks)
         self.step_size, self.final_step_size = float(step_size), float(final)
         self.anneal_start, self.anneal_steps = int(anneal_start), int(anneal_steps)
         self.beta1, self.beta2, self.eps = beta1, beta2, eps
@@ -255,21 +270,31 @@ class Adam:
         if self.scale is not None and self.scale.shape != (X.shape[1],):
             raise ValueError(f"`scale` has {self.scale.size} entries; the particles have "
                              f"{X.shape[1]} coordinates")
-        v = np.zeros_like(X) if self.normalisation == "coordinate" else np.zeros((X.shape[0], 1))
+        if self.blocks is not None and sum(self.blocks) != X.shape[1]:
+            raise ValueError(f"`blocks` {self.blocks} cover {sum(self.blocks)} coordinates; "
+                             f"the particles have {X.shape[1]}")
+        width = {"coordinate": X.shape[1], "particle": 1,
+                 "block": 0 if self.blocks is None else len(self.blocks)}[self.normalisation]
+        v = np.zeros((X.shape[0], width))
         return AdamState(self.step_size, np.zeros_like(X), v, 0)
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
         t = state.t + 1
-        if self.scale is not None and self.normalisation == "particle":
-            phi = phi * self.scale          # a diagonal preconditioner, then one norm
+        if self.scale is not None and self.normalisation != "coordinate":
+            phi = phi * self.scale          # a diagonal preconditioner, then one norm per block
         m = self.beta1 * state.m + (1 - self.beta1) * phi
         square = phi * phi
         if self.normalisation == "particle":
             square = square.mean(axis=1, keepdims=True)
+        elif self.normalisation == "block":    # mean square of each block, (n, len(blocks))
+            square = np.stack([square[:, block].mean(axis=1) for block in self._block_slices],
+                              axis=1)
         v = self.beta2 * state.v + (1 - self.beta2) * square
         m_hat = m / (1 - self.beta1 ** t)
         v_hat = v / (1 - self.beta2 ** t)
+        if self.normalisation == "block":
+            v_hat = v_hat[:, self._block_of_column]
         rate = self.rate(t)
         move = rate * m_hat / (np.sqrt(v_hat) + self.eps)
         if self.scale is not None and self.normalisation == "coordinate":
