@@ -55,6 +55,29 @@ def test_bad_values_raise_naming_the_option(field, value, match):
         SvgdOptions(**{field: value})
 
 
+def test_restore_infeasible_defaults_off_and_the_hybrid_always_restores():
+    assert SvgdOptions().restore_infeasible is False
+    assert not SvgdOptions(method="Q").restores and not SvgdOptions(method="p").restores
+    assert SvgdOptions(method="Q", restore_infeasible=True).restores
+    # The restoration is the hybrid's last phase: the flag does not turn it off.
+    assert SvgdOptions(method="hybrid").restores
+    assert SvgdOptions(method="hybrid", restore_infeasible=False).restores
+
+
+def test_restore_infeasible_rejects_a_non_bool():
+    with pytest.raises(ValueError, match=r"`restore_infeasible` must be True or False, "
+                                         r"got 'no'"):
+        SvgdOptions(method="p", restore_infeasible="no")
+
+
+def test_restore_infeasible_through_solver_options():
+    opts = SolverOptions()
+    opts.SetOption(SvgdSolver.id(), "method", "Q")
+    opts.SetOption(SvgdSolver.id(), "restore_infeasible", 1)   # int for a bool field
+    o = SvgdOptions.from_solver_options(opts)
+    assert o.restore_infeasible is True and o.restores
+
+
 def test_q_with_projection_is_fine():
     assert SvgdOptions(method="Q", box="project").resolved_box == "project"
 

@@ -257,8 +257,8 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
     """One SVGD run from its own initial draw; returns the row and the final particles.
 
     ``overrides["restore"]`` (popped): Gauss-Newton restoration of the particles still
-    infeasible at the end of the run (``stein.restoration.restore_feasibility``, the
-    minimum-norm correction; feasible particles are not moved). ``reference_alpha_f``:
+    infeasible at the end of the run (``SvgdOptions.restore_infeasible``, the hybrid's
+    minimum-norm finish; feasible particles are not moved). ``reference_alpha_f``:
     alpha f of reference draws, for the row's KS distance.
     """
     from scipy.stats import ks_2samp
@@ -271,26 +271,15 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
         overrides["preconditioner"] = jacobian_preconditioner(problem, X0)
     options = SvgdOptions(num_particles=num_particles, alpha=alpha, seed=seed, method=method,
                           formulation=formulation, max_steps=max_steps, tolerance=TOLERANCE,
-                          verbose=verbose, **overrides)
+                          verbose=verbose, restore_infeasible=restore, **overrides)
     start = time.perf_counter()
     result = SvgdSolver().Solve(problem.prog, X0, options)
     elapsed = time.perf_counter() - start
     steps, t_feasible = _steps_to_feasible(result.history)
     Q = np.array(result.particles)
     feasible, violations = result.feasible, result.violations
-    restored = 0
-    if restore and not feasible.all():
-        from ..program import ProgramAdapter
-        from ..stein.problem import max_violation
-        from ..stein.restoration import restore_feasibility
-        adapter = ProgramAdapter(problem.prog)
-        Q[~feasible], _ = restore_feasibility(adapter, Q[~feasible],
-                                              tolerance=0.1 * TOLERANCE)
-        restored = int((~feasible).sum())
-        violations = max_violation(adapter.evaluate(Q, gradients=False), Q, adapter.lower,
-                                   adapter.upper)
-        feasible = violations <= TOLERANCE
-        elapsed = time.perf_counter() - start
+    # The hybrid's own finish is not counted here: "restored" is the design's option.
+    restored = result.num_restored if restore and method != "hybrid" else 0
     if method == "hybrid" or restored:
         # Exact feasibility comes from the restoration after the last gradient step.
         steps, t_feasible = ((result.num_gradient_steps, elapsed) if feasible.all()
@@ -311,7 +300,7 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
                 median_rotation_error=float(np.median(errors[:, 0])),
                 median_position_error=float(np.median(errors[:, 1])),
                 status=(result.status.value if not restored else
-                        f"{result.status.value}, then {restored} restored"),
+                        f"{result.status.value} after {restored} restored"),
                 paper_steps=PAPER_STEPS.get(key),
                 paper_known=key in PAPER_STEPS, restored=restored,
                 alpha_f_mean=float(af.mean()),
