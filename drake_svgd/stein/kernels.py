@@ -136,24 +136,17 @@ def median_heuristic_from_particles(X: np.ndarray, factor: float = 1.0,
     return _bandwidth(_median(values.ravel()), n, factor)
 
 
-def _rbf_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
-    """K and [K @ X, K.sum(1)] built in cache-sized tiles of the upper triangle (X centred).
+def _exp_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
+    """Yield ``(i0, i1, j0, j1, T)``: the upper-triangle tiles of K = exp(-|x_i - x_j|^2 / h).
 
-    Each tile is exponentiated once and mirrored, so K is written once and exp runs on half
-    the entries; the exponent -||x_i - x_j||^2 / h is formed as (2/h) x_i.x_j - |x_i|^2/h
-    - |x_j|^2/h and clamped at 0 (rounding can make a tiny distance negative). With
-    ``dtype=float32`` the tiles, exp and K are single precision (exp is SIMD there, about 3x
-    faster here); the sums over tiles accumulate in double precision.
+    The exponent is formed as (2/h) x_i.x_j - |x_i|^2/h - |x_j|^2/h (X centred) and clamped
+    at 0 (rounding can make a tiny distance negative); each tile is exponentiated once.
+    ``T`` is a view of one reused buffer: use it before asking for the next tile.
     """
-    n, d = X.shape
+    n = X.shape[0]
     a = 2.0 / h
     Xt = X.astype(dtype, copy=False)
     s = (np.einsum("ij,ij->i", X, X) * (-1.0 / h)).astype(dtype)
-    XA = np.empty((n, d + 1), dtype=dtype)
-    XA[:, :d] = Xt
-    XA[:, d] = 1.0
-    KXA = np.zeros((n, d + 1))
-    K = np.empty((n, n), dtype=dtype)
     buf = np.empty(block * block, dtype=dtype)
     for i0 in range(0, n, block):
         i1 = min(i0 + block, n)
@@ -168,11 +161,28 @@ def _rbf_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
             if i0 == j0:
                 np.fill_diagonal(T, 0.0)
             np.exp(T, out=T)
-            K[i0:i1, j0:j1] = T
-            KXA[i0:i1] += T @ XA[j0:j1]
-            if j0 != i0:
-                K[j0:j1, i0:i1] = T.T
-                KXA[j0:j1] += T.T @ XA[i0:i1]
+            yield i0, i1, j0, j1, T
+
+
+def _rbf_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
+    """K and [K @ X, K.sum(1)] built in cache-sized tiles of the upper triangle (X centred).
+
+    Each tile (:func:`_exp_tiles`) is mirrored, so K is written once and exp runs on half
+    the entries. With ``dtype=float32`` the tiles, exp and K are single precision (exp is SIMD there, about 3x
+    faster here); the sums over tiles accumulate in double precision.
+    """
+    n, d = X.shape
+    XA = np.empty((n, d + 1), dtype=dtype)
+    XA[:, :d] = X
+    XA[:, d] = 1.0
+    KXA = np.zeros((n, d + 1))
+    K = np.empty((n, n), dtype=dtype)
+    for i0, i1, j0, j1, T in _exp_tiles(X, h, block, dtype):
+        K[i0:i1, j0:j1] = T
+        KXA[i0:i1] += T @ XA[j0:j1]
+        if j0 != i0:
+            K[j0:j1, i0:i1] = T.T
+            KXA[j0:j1] += T.T @ XA[i0:i1]
     return K, KXA
 
 
@@ -210,34 +220,17 @@ def _fused_rbf_pass_tiles(X: np.ndarray, h: float, B: np.ndarray, block: int,
                           dtype=np.float64):
     """``K @ B`` in one pass over the upper-triangle tiles of K, K never stored (X centred).
 
-    Each tile's exponent is formed and exponentiated once (as in :func:`_rbf_tiles`) and
-    used twice, ``T @ B_j`` and ``T.T @ B_i``; the memory is one tile plus (n, B's width),
+    Each tile (:func:`_exp_tiles`) is used twice, ``T @ B_j`` and ``T.T @ B_i``; the memory is one tile plus (n, B's width),
     so a step needs O(n * block) memory, not O(n^2) (let alone the n^2 d of a difference
     tensor). Sums over tiles accumulate in double precision.
     """
-    n, d = X.shape
-    a = 2.0 / h
-    Xt = X.astype(dtype, copy=False)
-    s = (np.einsum("ij,ij->i", X, X) * (-1.0 / h)).astype(dtype)
+    n = X.shape[0]
     Bt = np.ascontiguousarray(B, dtype=dtype)
     out = np.zeros((n, B.shape[1]))
-    buf = np.empty(block * block, dtype=dtype)
-    for i0 in range(0, n, block):
-        i1 = min(i0 + block, n)
-        for j0 in range(i0, n, block):
-            j1 = min(j0 + block, n)
-            T = buf[:(i1 - i0) * (j1 - j0)].reshape(i1 - i0, j1 - j0)
-            np.dot(Xt[i0:i1], Xt[j0:j1].T, out=T)
-            T *= a
-            T += s[i0:i1, None]
-            T += s[None, j0:j1]
-            np.minimum(T, 0.0, out=T)
-            if i0 == j0:
-                np.fill_diagonal(T, 0.0)
-            np.exp(T, out=T)
-            out[i0:i1] += T @ Bt[j0:j1]
-            if j0 != i0:
-                out[j0:j1] += T.T @ Bt[i0:i1]
+    for i0, i1, j0, j1, T in _exp_tiles(X, h, block, dtype):
+        out[i0:i1] += T @ Bt[j0:j1]
+        if j0 != i0:
+            out[j0:j1] += T.T @ Bt[i0:i1]
     return out
 
 
