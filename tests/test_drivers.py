@@ -339,7 +339,8 @@ def test_p_method_metric_is_the_linearisation_of_the_direction():
 
     phi0, E0 = phi(X)
     phi1, _ = phi(X + v)
-    step = _gauss_newton_direction(phi1 - phi0, 2.0, C, np.ones_like(X), E0.equality_jacobian,
+    A_cost = np.broadcast_to(2.0 * C, (X.shape[0],) + C.shape)
+    step = _gauss_newton_direction(phi1 - phi0, A_cost, E0.equality_jacobian,
                                    E0.inequality_jacobian, qp, params, E0, kernel(X).matrix,
                                    is_q=False)
     np.testing.assert_allclose(step, -np.tile(v, (5, 1)), rtol=1e-6, atol=1e-10)

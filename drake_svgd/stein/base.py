@@ -32,6 +32,7 @@ class SteinState(NamedTuple):
     step_state: Any
     stop_state: Any
     num_steps: int
+    curvature: Any = None     # the preconditioner's state (e.g. secant cost curvature)
 
 
 class StepInfo(NamedTuple):
@@ -75,9 +76,14 @@ class Direction(Protocol):
 
 
 class Preconditioner(Protocol):
-    """phi -> P phi, and the squared norm of the step in the metric the step rule uses."""
+    """phi -> P phi, and the squared norm of the step in the metric the step rule uses;
+    ``init``/``observe`` carry what it learns from the particles' steps (or None)."""
 
     def check(self, num_vars: int) -> None: ...
+
+    def init(self, n: int, d: int) -> Any: ...
+
+    def observe(self, state: Any, s: np.ndarray, y: np.ndarray, moved: np.ndarray) -> Any: ...
 
     def __call__(self, phi: np.ndarray, geometry: Geometry, context) -> Tuple[np.ndarray,
                                                                                np.ndarray]: ...

@@ -265,8 +265,13 @@ def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
             f"{bad.tolist()} (a barrier evaluated outside its domain?)")
     state = SteinState(particles=X, points=Y, evaluation=E, params=params,
                        step_state=parts.step_rule.init(X), stop_state=parts.stopping.init(),
-                       num_steps=0)
+                       num_steps=0, curvature=_preconditioner_init(parts.preconditioner, X))
     return state, run_, num_redrawn
+
+
+def _preconditioner_init(preconditioner, X: np.ndarray):
+    init_ = getattr(preconditioner, "init", None)
+    return init_(*X.shape) if callable(init_) else None
 
 
 def _kernel_evaluation(kernel, X: np.ndarray):
@@ -313,7 +318,7 @@ def build_step(run_: _Run):
                             _kernel_evaluation(parts.kernel, X))
         raw = parts.direction(geometry)
         context = CurvatureContext(alpha, parts.formulation, params, E,
-                                   parts.direction.smooths_curvature)
+                                   parts.direction.smooths_curvature, state.curvature)
         phi = parts.preconditioner(raw, geometry, context)
         if type(box) is Projection:
             # Projected direction (after P, which could turn it back through the bound): a
@@ -339,6 +344,7 @@ def build_step(run_: _Run):
         moved = np.any(X_new != X, axis=1)
         num_nonfinite = int(held.sum())
         Y_new = state.points
+        curvature = state.curvature
         if rule_info.accepted:
             if parts.resample is None:
                 Y_new, E_new = space.evaluate(X_new, gradients=True)
@@ -350,6 +356,11 @@ def build_step(run_: _Run):
                     Y_new = box.to_problem(X_new)
                     moved &= ~bad
                     num_nonfinite += int(bad.sum())
+                observe = getattr(parts.preconditioner, "observe", None)
+                if curvature is not None and callable(observe):
+                    with np.errstate(invalid="ignore", over="ignore"):
+                        y = alpha * (E_new.cost_gradient * box.derivative(X_new) - df)
+                    curvature = observe(curvature, X_new - X, y, moved & ~held)
                 E = E_new
             else:
                 # The next step draws a new objective first; evaluating on the old one here
@@ -363,7 +374,7 @@ def build_step(run_: _Run):
                         float(np.max(start_violation, initial=0.0)))
         stop_state, quiet = parts.stopping.update(state.stop_state, info, X_new)
         new_state = SteinState(X_new, Y_new, E, params, step_state, stop_state,
-                               state.num_steps + 1)
+                               state.num_steps + 1, curvature)
         return new_state, info, quiet
 
     return step

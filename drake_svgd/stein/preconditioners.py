@@ -8,6 +8,13 @@
   formulation's curvature in each residual), smoothed over neighbours by the kernel when the
   direction smooths its gradients (p method). A stiff penalty then costs no more steps than a
   soft one, and since every A_i is invertible the fixed points phi = 0 are unchanged.
+  The cost part is the constant Hessian of a linear/quadratic cost, or, for any other cost,
+  :class:`SecantCurvature`: a per-particle damped BFGS estimate of alpha D C D built from
+  each particle's own steps (the constraint part stays exact).
+
+A preconditioner may carry state across steps: ``init(n, d)`` gives it, ``observe(state, s,
+y, moved)`` updates it with each particle's step s and change y of alpha * grad f (particle
+space), and ``__call__`` reads it from ``context.state``.
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ import numpy as np
 from .base import Geometry
 from .kernels import _single_threaded_blas
 
-__all__ = ["Identity", "ConstantMetric", "GaussNewton", "CurvatureContext"]
+__all__ = ["Identity", "ConstantMetric", "GaussNewton", "SecantCurvature", "CurvatureContext"]
 
 
 class CurvatureContext(NamedTuple):
@@ -29,6 +36,7 @@ class CurvatureContext(NamedTuple):
     params: object
     evaluation: object
     smooth: bool            # average the metric over neighbours (p method)
+    state: object = None    # the preconditioner's own state (``init``/``observe``)
 
 
 def _check_spd(M: np.ndarray, d: int, option: str) -> np.ndarray:
@@ -39,7 +47,15 @@ def _check_spd(M: np.ndarray, d: int, option: str) -> np.ndarray:
     return M
 
 
-class Identity:
+class _Stateless:
+    def init(self, n: int, d: int) -> None:
+        return None
+
+    def observe(self, state, s, y, moved):
+        return state
+
+
+class Identity(_Stateless):
     name = "identity"
 
     def check(self, num_vars: int) -> None:
@@ -52,7 +68,7 @@ class Identity:
         return np.sum(phi * phi, axis=1)
 
 
-class ConstantMetric:
+class ConstantMetric(_Stateless):
     name = "constant"
 
     def __init__(self, matrix):
@@ -70,10 +86,58 @@ class ConstantMetric:
         return np.sum(phi * (phi @ self._inverse), axis=1)
 
 
+class SecantCurvature:
+    """Per-particle damped BFGS estimate B_i of alpha * Hessian(f) in particle space.
+
+    Each accepted step gives particle i a pair (s_i, y_i): its move and the change of
+    alpha * grad f. B_i starts at 0 (the metric is then the constraints' part alone); the
+    first pair with positive curvature sets B_i = (s^T y / s^T s) I, the curvature along the
+    step (y y^T / s^T y would overrate it where the cost's Hessian is indefinite or
+    off-diagonal); later pairs make the BFGS update with Powell's damping (y replaced by
+    theta y + (1 - theta) B s so that s^T y >= 0.2 s^T B s), which keeps every B_i positive
+    definite on a nonconvex cost. Only the cost is estimated: the penalty's Gauss-Newton part
+    is exact at every step.
+    """
+
+    name = "secant"
+    damping: float = 0.2
+
+    def init(self, n: int, d: int) -> np.ndarray:
+        return np.zeros((n, d, d))
+
+    def observe(self, B: np.ndarray, s: np.ndarray, y: np.ndarray, moved: np.ndarray
+                ) -> np.ndarray:
+        n, d = s.shape
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            Bs = np.einsum("nij,nj->ni", B, s)
+            sBs = np.sum(s * Bs, axis=1)
+            sy = np.sum(s * y, axis=1)
+            ss = np.sum(s * s, axis=1)
+            valid = (moved & np.isfinite(sy) & (ss > 0) & np.isfinite(y).all(axis=1))
+            first = valid & (sBs <= 0) & (sy > 0)
+            later = valid & (sBs > 0)
+            theta = np.where(sy >= self.damping * sBs, 1.0,
+                             (1 - self.damping) * sBs / np.where(sBs - sy > 0, sBs - sy, 1.0))
+            r = theta[:, None] * y + (1 - theta)[:, None] * Bs
+            sr = np.sum(s * r, axis=1)
+            later &= sr > 0
+            safe_sr = np.where(later, sr, 1.0)[:, None, None]
+            safe_sBs = np.where(later, sBs, 1.0)[:, None, None]
+            B_later = (B + r[:, :, None] * r[:, None, :] / safe_sr
+                       - Bs[:, :, None] * Bs[:, None, :] / safe_sBs)
+            B_first = (np.where(first, sy, 0.0) / np.where(first, ss, 1.0))[:, None, None] \
+                * np.eye(d)[None]
+        B_new = np.where(later[:, None, None], 0.5 * (B_later + np.swapaxes(B_later, 1, 2)),
+                         np.where(first[:, None, None], B_first, B))
+        ok = np.isfinite(B_new.reshape(n, -1)).all(axis=1)
+        return np.where(ok[:, None, None], B_new, B)
+
+
 class GaussNewton:
     """phi_i <- M_i^-1 phi_i with M_i the Gauss-Newton linearisation of phi_i (batched).
 
-    M_j = alpha D_j C D_j + J_j^T diag(L''_j) J_j is particle j's Gauss-Newton Hessian of U_j.
+    M_j = alpha D_j C D_j + J_j^T diag(L''_j) J_j is particle j's Gauss-Newton Hessian of U_j
+    (``cost_hessian`` C constant, or a :class:`SecantCurvature` estimate of its cost part).
     The Q method uses M_i (its penalty gradient is its own). In the p method every gradient
     passes through the kernel, so phi_i moves by -(1/n) sum_j k_ij M_j delta when particle i
     and its neighbours move by delta: that smoothed matrix is the metric (M_i alone lets a
@@ -84,19 +148,36 @@ class GaussNewton:
     name = "gauss_newton"
 
     def __init__(self, cost_hessian):
-        self.cost_hessian = np.asarray(cost_hessian, dtype=float)
+        if isinstance(cost_hessian, SecantCurvature):
+            self.secant: Optional[SecantCurvature] = cost_hessian
+            self.cost_hessian = None
+        else:
+            self.secant = None
+            self.cost_hessian = np.asarray(cost_hessian, dtype=float)
 
     def check(self, num_vars: int) -> None:
-        self.cost_hessian = _check_spd(self.cost_hessian, num_vars, "cost_hessian")
+        if self.secant is None:
+            self.cost_hessian = _check_spd(self.cost_hessian, num_vars, "cost_hessian")
+
+    def init(self, n: int, d: int):
+        return None if self.secant is None else self.secant.init(n, d)
+
+    def observe(self, state, s, y, moved):
+        return state if self.secant is None else self.secant.observe(state, s, y, moved)
 
     def __call__(self, phi, geometry: Geometry, context: CurvatureContext):
         # Small products: threaded BLAS made K @ (n, d^2) an order of magnitude slower on a
         # loaded 2-core machine, so one thread (as the kernel's tiles).
+        if self.secant is None:
+            d = geometry.map_derivative
+            A_cost = context.alpha * d[:, :, None] * self.cost_hessian[None] * d[:, None, :]
+        else:
+            A_cost = context.state
         with _single_threaded_blas():
             return gauss_newton_direction(
-                phi, context.alpha, self.cost_hessian, geometry.map_derivative,
-                geometry.equality_jacobian, geometry.inequality_jacobian, context.formulation,
-                context.params, context.evaluation, geometry.kernel.matrix, not context.smooth)
+                phi, A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
+                context.formulation, context.params, context.evaluation,
+                geometry.kernel.matrix, not context.smooth)
 
     def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray:
         # phi_i . A_i phi_i = phi_i . raw_i
@@ -118,11 +199,11 @@ def residual_curvature(formulation, params, E, delta: float = 1e-7):
     return np.nan_to_num(kh, posinf=0.0, neginf=0.0), np.nan_to_num(kg, posinf=0.0, neginf=0.0)
 
 
-def gauss_newton_direction(phi, alpha, C, dy_dx, Jh, Jg, formulation, params, E, K, is_q):
-    """M^-1 phi, batched; see :class:`GaussNewton` (``is_q``: no smoothing over neighbours)."""
+def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q):
+    """M^-1 phi, batched, with the cost part ``A_cost`` (n, d, d) given; see
+    :class:`GaussNewton` (``is_q``: no smoothing over neighbours)."""
     n, d = phi.shape
     kh, kg = residual_curvature(formulation, params, E)
-    A_cost = alpha * dy_dx[:, :, None] * C[None] * dy_dx[:, None, :]
     A_pen = np.zeros((n, d, d))
     for k, J in ((kh, Jh), (kg, Jg)):
         if J.shape[1]:
