@@ -112,10 +112,15 @@ class BindingKernel:
         ``k`` and ``m``.
     constant_jacobian : bool
         True when the Jacobian does not depend on ``z`` (linear kernels).
+    gradients_with_values : bool
+        True when one call gives the Jacobian with the values at about the cost of the
+        values (a batch function returns both; an AutoDiff ``Eval`` computes both in one
+        pass), so asking for gradients at line-search trials is nearly free.
     """
 
     kind = "base"
     constant_jacobian = False
+    gradients_with_values = False
     #: A constant term of the value that the kernel can leave out (``include_constant``):
     #: a cost's constant does not change exp(-alpha f) but swamps the differences a line
     #: search compares (1e15 + x^2 keeps about 0.1 of resolution on x^2).
@@ -497,6 +502,7 @@ class _GenericKernel(BindingKernel):
     """
 
     kind = "generic"
+    gradients_with_values = True
 
     def __init__(self, evaluator, name: str = ""):
         super().__init__(evaluator.num_vars(), evaluator.num_outputs())
@@ -670,6 +676,7 @@ def _check_batch_output(out, n: int, m: int, k: int, is_cost: bool, name: str):
 
 class _VectorizedKernel(BindingKernel):
     kind = "vectorized"
+    gradients_with_values = True
 
     def __init__(self, batch_func: Callable, num_vars: int, num_outputs: int, is_cost: bool,
                  name: str):

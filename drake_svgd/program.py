@@ -30,9 +30,8 @@ Expression costs/constraints, and a per-particle AutoDiff loop for everything el
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional
 
 import numpy as np
 from pydrake.solvers import (
@@ -47,7 +46,7 @@ from pydrake.symbolic import Variable
 from drake_svgd.evaluators import BindingKernel, make_kernel
 from drake_svgd.stein.problem import Evaluation
 
-__all__ = ["ProgramAdapter", "trial_gradients_pay"]
+__all__ = ["ProgramAdapter"]
 
 _UNSUPPORTED = (
     PositiveSemidefiniteConstraint,
@@ -105,18 +104,6 @@ def _as_slice(cols: np.ndarray):
     return cols
 
 
-def trial_gradients_pay(trials_per_gradient: float, value_seconds: float,
-                        gradient_seconds: float) -> bool:
-    """Whether line-search trials should compute the opaque bindings' gradients.
-
-    Per accepted step with r trials: values-only trials cost r v plus one gradient
-    evaluation g at the accepted point; trials with gradients cost r g (the accepted point
-    is the last trial, reused). So they pay when r g < r v + g.
-    """
-    r = trials_per_gradient
-    return r * gradient_seconds < r * value_seconds + gradient_seconds
-
-
 class ProgramAdapter:
     """Batched evaluation of a ``MathematicalProgram`` (implements ``BatchedProblem``).
 
@@ -128,18 +115,6 @@ class ProgramAdapter:
     parallel : drake_svgd.parallel.ExecutorEvaluation, optional
         Evaluates the per-particle (generic) bindings over an executor, particles split in
         chunks; checked against ``prog`` here. Everything vectorised stays in this process.
-    reuse_trial_gradients : {"auto", True, False}
-        Line-search trials ask for values only, and the accepted trial is then evaluated
-        again with gradients. For the per-particle AutoDiff (generic) bindings a trial can
-        instead compute the gradients too and keep the last result: the next gradient
-        evaluation at the very same particles reuses it. That pays when a gradient
-        evaluation costs g and a value-only one v with r trials per gradient evaluation and
-        r g < r v + g (see :func:`trial_gradients_pay`). ``"auto"`` times both on the run
-        itself (per particle) and decides each trial; True/False force it. Measured (same
-        run, ``bench/bench_parallel.py``): 1.65x faster whole runs on a Python-function
-        program (g/v about 1.4), slower on the arm program whose double path is cheap.
-        Call :meth:`clear_evaluation_cache` when the evaluators' own state changes (the
-        solver does, around ``before_step``).
     require_proper_target : bool
         Raise for an improper target (see Notes). False only to evaluate bindings of a
         program that is not sampled (tests, diagnostics).
@@ -156,6 +131,13 @@ class ProgramAdapter:
     cost_names : list of str
     initial_guess : (d,) array
         ``prog.GetInitialGuess``; NaN where unset.
+    gradients_are_free : bool
+        True when the program has per-particle bindings (a user's batch function, which
+        returns its Jacobian with its values; an AutoDiff ``Eval``, whose one pass gives
+        both): they dominate an evaluation, and the closed-form bindings are cheap either
+        way. A line search then evaluates its trials with gradients, and the driver takes
+        the accepted trial's evaluation for the next step instead of evaluating there
+        again (``stein.drivers.build_step``). Set it False to evaluate trials values-only.
 
     Raises
     ------
@@ -179,7 +161,6 @@ class ProgramAdapter:
     """
 
     def __init__(self, prog: MathematicalProgram, parallel=None,
-                 reuse_trial_gradients: Union[bool, str] = "auto",
                  require_proper_target: bool = True):
         if not isinstance(prog, MathematicalProgram):
             raise TypeError(f"ProgramAdapter expects a MathematicalProgram; got "
@@ -290,21 +271,12 @@ class ProgramAdapter:
         self.parallel = parallel
         if parallel is not None:
             parallel.attach(self)
-        if reuse_trial_gradients not in ("auto", True, False):
-            raise ValueError(f"`reuse_trial_gradients` must be 'auto', True or False, got "
-                             f"{reuse_trial_gradients!r}")
-        self.reuse_trial_gradients = reuse_trial_gradients
-        # Per-particle seconds of the opaque bindings (None: not yet measured) and counts.
-        self._seconds = {False: None, True: None}
-        self._calls = {False: 0, True: 0}
         self._opaque = ([(True, i) for i, e in enumerate(self._costs)
                          if e.kernel.kind == "generic"]
                         + [(False, i) for i, e in enumerate(self._constraints)
                            if e.kernel.kind == "generic"])
-        # This step's trials with gradients: their outputs, and row bytes -> (trial, row).
-        self._trial_store: List[dict] = []
-        self._trial_rows: Dict[bytes, tuple] = {}
-        self.num_cache_hits = 0            # particles served from a trial
+        self.gradients_are_free = any(e.kernel.gradients_with_values
+                                      for e in self._costs + self._constraints)
 
     def check_proper_target(self) -> None:
         """Raise for variables unbounded in the box and in no cost or constraint (see Notes)."""
@@ -367,11 +339,6 @@ class ProgramAdapter:
         best = int(np.argmin(np.where(np.isfinite(evaluation.cost), evaluation.cost, np.inf)))
         for evaluator, idx in self._visualizers:
             evaluator.Eval(points[best, idx])
-
-    def clear_evaluation_cache(self) -> None:
-        """Forget the trials' opaque-binding results (the evaluators changed)."""
-        self._trial_store = []
-        self._trial_rows = {}
 
     # ----------------------------------------------------------------------------------
     def _indices(self, binding) -> np.ndarray:
@@ -454,83 +421,22 @@ class ProgramAdapter:
             raise ValueError(f"X[{p}, {j}] (particle {p}, variable "
                              f"{self.decision_variables[j].get_name()}) is {X[p, j]}; "
                              f"expected finite particles")
-        return self._evaluate(X, gradients, check=True, use_cache=True)
+        return self._evaluate(X, gradients, check=True)
 
-    def _opaque_outputs(self, X: np.ndarray, gradients: bool, use_cache: bool) -> dict:
-        """Raw outputs of the generic bindings: from this step's trials, the executor, or here.
-
-        Trials are remembered row by row (a per-particle line search evaluates subsets),
-        so a gradient evaluation reuses every particle whose coordinates equal a trial's
-        and evaluates only the others.
-        """
+    def _opaque_outputs(self, X: np.ndarray, gradients: bool) -> dict:
+        """Raw outputs of the generic bindings, over the executor (when one is attached and
+        the particles are many enough to split), else here."""
         if not self._opaque:
             return {}
-        n = X.shape[0]
-        if use_cache and gradients and self._trial_rows:
-            found = [self._trial_rows.get(row.tobytes()) for row in X]
-            missing = np.array([i for i, f in enumerate(found) if f is None], dtype=int)
-            if missing.size < n:
-                fresh = self._evaluate_opaque(X[missing], True) if missing.size else {}
-                out = {}
-                for key in self._opaque:
-                    parts = [self._trial_store[f[0]][key] for f in found if f is not None]
-                    rows = [f[1] for f in found if f is not None]
-                    first = parts[0]
-                    vals = np.empty((n,) + first[0].shape[1:])
-                    J = np.empty((n,) + first[1].shape[1:])
-                    hit = np.array([i for i, f in enumerate(found) if f is not None])
-                    vals[hit] = np.stack([p[0][r] for p, r in zip(parts, rows)])
-                    J[hit] = np.stack([p[1][r] for p, r in zip(parts, rows)])
-                    if missing.size:
-                        vals[missing], J[missing] = fresh[key]
-                    out[key] = (vals, J)
-                self.num_cache_hits += n - missing.size
-                self._calls[True] += n
-                self.clear_evaluation_cache()
-                return out
-        with_gradients = gradients or (use_cache and self._trial_wants_gradients())
-        self._calls[gradients] += n
-        out = self._evaluate_opaque(X, with_gradients)
-        if use_cache and gradients:
-            self.clear_evaluation_cache()    # the next step's trials start afresh
-        elif use_cache and with_gradients:
-            if len(self._trial_store) >= 64:  # a rule that never asks for gradients
-                self.clear_evaluation_cache()
-            index = len(self._trial_store)
-            self._trial_store.append(out)
-            for r, row in enumerate(X):
-                self._trial_rows[row.tobytes()] = (index, r)
-        return out
-
-    def _evaluate_opaque(self, X: np.ndarray, gradients: bool) -> dict:
-        """The generic bindings at ``X``, over the executor or here; timed per particle."""
-        start = time.perf_counter()
-        out = None
-        if self.parallel is not None:
-            out = self.parallel.evaluate(X, gradients)
+        out = self.parallel.evaluate(X, gradients) if self.parallel is not None else None
         if out is None:
             out = {}
             for key in self._opaque:
                 e = (self._costs if key[0] else self._constraints)[key[1]]
                 out[key] = e.kernel(X[:, e.idx], gradients)
-        per_particle = (time.perf_counter() - start) / max(X.shape[0], 1)
-        old = self._seconds[gradients]
-        self._seconds[gradients] = (per_particle if old is None
-                                    else 0.7 * old + 0.3 * per_particle)
         return out
 
-    def _trial_wants_gradients(self) -> bool:
-        if self.reuse_trial_gradients != "auto":
-            return bool(self.reuse_trial_gradients)
-        v, g = self._seconds[False], self._seconds[True]
-        if v is None or g is None:
-            return False           # measure the value-only path first
-        # Particles evaluated in trials per particle evaluated with gradients.
-        trials = self._calls[False] / max(self._calls[True], 1)
-        return trial_gradients_pay(trials, v, g)
-
-    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
-                  use_cache: bool = False) -> Evaluation:
+    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:
         n, d = X.shape
         mh, mg = self.num_equalities, self.num_inequalities
         cost = np.zeros(n)
@@ -544,7 +450,7 @@ class ProgramAdapter:
             dcost = np.zeros((n, d))
             Jh = np.zeros((1 if constant else n, mh, d))
             Jg = np.zeros((1 if constant else n, mg, d))
-        remote = self._opaque_outputs(X, gradients, use_cache)
+        remote = self._opaque_outputs(X, gradients)
         for i, e in enumerate(self._costs):
             vals, J = self._eval_entry(e, X, gradients, check, remote.get((True, i)))
             cost += vals[:, 0]

@@ -47,19 +47,6 @@ def _check_interior(problem, X, formulation, names):
         "`start=(InteriorStart(),)`, or use formulation='relaxed_log_barrier'")
 
 
-def _clearing_cache(problem, before_step):
-    """``before_step`` changes the objective: the adapter's trial cache must not outlive it."""
-    clear = getattr(problem, "clear_evaluation_cache", None)
-    if before_step is None or clear is None:
-        return before_step
-
-    def wrapped(step_index):
-        clear()
-        before_step(step_index)
-        clear()
-    return wrapped
-
-
 def sample(problem: BatchedProblem, initial_guess=None,
            options: Optional[SvgdOptions] = None, *, program_guess=None,
            inequality_names=None, decision_variables=None) -> SvgdResult:
@@ -72,7 +59,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
-    parts = recipe.parts(options.alpha, resample=_clearing_cache(problem, options.before_step))
+    parts = recipe.parts(options.alpha, resample=options.before_step)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
                            initial_guess, options.num_particles, rng, options.initial_std,
                            program_guess)

@@ -158,13 +158,6 @@ def test_negative_feasibility_tolerance():
         ProgramAdapter(prog).check_satisfied(np.zeros((1, 2)), tol=-1.0)
 
 
-def test_reuse_trial_gradients_value():
-    prog, _ = disk_program()
-    with pytest.raises(ValueError, match="`reuse_trial_gradients` must be 'auto', True or "
-                                         "False, got 'yes'"):
-        ProgramAdapter(prog, reuse_trial_gradients="yes")
-
-
 @pytest.mark.filterwarnings("ignore:invalid value encountered in log")
 def test_nan_from_a_python_cost_ends_the_run_naming_it():
     prog, x = disk_program()

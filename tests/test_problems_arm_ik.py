@@ -242,17 +242,18 @@ def test_clearance_queries_agree_checker_vs_per_pair(prob):
     _assert_close(J, Jn)
 
 
-def test_row_cache_recomputes_only_new_rows_and_changes_nothing():
-    """Rows seen before come from the cache; results equal a fresh problem's."""
-    cached, fresh = make_arm_ik_problem(), make_arm_ik_problem()
-    Q1 = cached.random_q(10, seed=4)
-    Q2 = np.vstack([Q1[3:7], cached.random_q(3, seed=5), Q1[3:5]])  # 4 seen, 3 new, 2 dups
+def test_the_four_bindings_share_one_kinematics_pass_and_change_nothing():
+    """Cost, tilt and clearance at the same Q: one pass; another Q: a new one. The
+    results equal a fresh problem's (the kept pass is the same arrays)."""
+    kept, fresh = make_arm_ik_problem(), make_arm_ik_problem()
+    Q1 = kept.random_q(10, seed=4)
+    Q2 = np.vstack([Q1[3:7], kept.random_q(3, seed=5)])
     computed = []
-    inner = cached._kin._checker
-    cached._kin._checker = lambda Z: (computed.append(Z.shape[0]), inner(Z))[1]
-    cached.cost_batch(Q1)
-    out = [cached.cost_batch(Q2), cached.clearance_batch(Q2), cached.tilt_batch(Q2)]
-    assert computed == [10, 3]
+    inner = kept._kin._checker
+    kept._kin._checker = lambda Z: (computed.append(Z.shape[0]), inner(Z))[1]
+    kept.cost_batch(Q1)
+    out = [kept.cost_batch(Q2), kept.clearance_batch(Q2), kept.tilt_batch(Q2)]
+    assert computed == [10, 7]
     ref = [fresh.cost_batch(Q2), fresh.clearance_batch(Q2), fresh.tilt_batch(Q2)]
     for (v, J), (v0, J0) in zip(out, ref):
         np.testing.assert_array_equal(v, v0)

@@ -5,6 +5,7 @@ import pytest
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import BoundingBoxConstraint, MathematicalProgram
 
+from drake_svgd.evaluators import AddVectorizedCost
 from drake_svgd.program import ProgramAdapter
 from drake_svgd.stein.problem import BatchedProblem, max_violation
 
@@ -352,10 +353,10 @@ def test_adapter_ignores_visualization_callbacks():
     np.testing.assert_allclose(adapter.evaluate(np.ones((1, 2))).cost, [2.0])
 
 
-# ---- trial cache: a line-search trial's AutoDiff result serves the accepted point --------
+# ---- the accepted trial's evaluation serves the next step ---------------------------------
 def counting_program():
-    """A Python-function cost (generic path) that counts its AutoDiff calls, and a linear
-    (vectorised) constraint that must be recomputed every time."""
+    """A Python-function cost (generic path) that counts its AutoDiff and double calls,
+    and a linear constraint (closed form)."""
     calls = {"autodiff": 0, "double": 0, "scale": 1.0}
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
@@ -369,105 +370,63 @@ def counting_program():
     return prog, calls
 
 
-def test_trial_then_gradient_evaluation_at_the_same_particles_reuses_autodiff():
-    prog, calls = counting_program()
-    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
-    X = particles(2)
-    trial = adapter.evaluate(X, gradients=False)        # AutoDiff once per particle
-    assert calls == {"autodiff": N, "double": 0, "scale": 1.0}
-    full = adapter.evaluate(X.copy(), gradients=True)   # equal values, not the same array
-    assert calls["autodiff"] == N and adapter.num_cache_hits == N
-    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(X, gradients=True)
-    for field in ("cost", "inequalities", "cost_gradient", "inequality_jacobian"):
-        np.testing.assert_array_equal(getattr(full, field), getattr(fresh, field))
-    np.testing.assert_array_equal(trial.cost, fresh.cost)
+def test_gradients_are_free_with_per_particle_bindings_only():
+    prog, _ = counting_program()
+    assert ProgramAdapter(prog).gradients_are_free            # AutoDiff Eval
+    closed = MathematicalProgram()
+    x = closed.NewContinuousVariables(2, "x")
+    closed.AddQuadraticCost(x[0] ** 2 + x[1] ** 2)
+    closed.AddConstraint(x[0] + x[1] <= 1.0)
+    assert not ProgramAdapter(closed).gradients_are_free       # closed forms only
+    AddVectorizedCost(closed, lambda Z: (Z[:, 0], np.tile([1.0, 0.0], (Z.shape[0], 1))), x)
+    assert ProgramAdapter(closed).gradients_are_free           # a batch function
 
 
-def test_trial_cache_misses_on_other_particles_and_after_clearing():
-    prog, calls = counting_program()
-    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
-    X = particles(2)
-    adapter.evaluate(X, gradients=False)
-    moved = X.copy()
-    moved[3, 1] += 1e-12                                 # one coordinate, one ulp-ish away
-    adapter.evaluate(moved, gradients=True)              # every row but particle 3 reused
-    assert adapter.num_cache_hits == N - 1 and calls["autodiff"] == N + 1
-    E = adapter.evaluate(moved, gradients=True)          # the cache is spent: all afresh
-    assert adapter.num_cache_hits == N - 1 and calls["autodiff"] == 2 * N + 1
-    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(moved)
-    np.testing.assert_array_equal(E.cost_gradient, fresh.cost_gradient)
-    hits = adapter.num_cache_hits
-    adapter.evaluate(X, gradients=False)
-    adapter.clear_evaluation_cache()
-    calls["scale"] = 2.0                                 # the evaluator's state changed
-    E = adapter.evaluate(X, gradients=True)
-    assert adapter.num_cache_hits == hits
-    np.testing.assert_allclose(E.cost, 2.0 * (X[:, 0] ** 2 + 3.0 * X[:, 1]), rtol=1e-15)
+@pytest.mark.parametrize("step_rule", ["line_search", "per_particle_line_search"])
+def test_a_run_takes_the_accepted_trials_evaluation_and_moves_the_same(step_rule):
+    # With free gradients every trial is an AutoDiff evaluation and none is repeated at
+    # the accepted point; values-only trials (gradients_are_free=False) need one more
+    # evaluation per accepted step. The particles must be the same to the bit: the
+    # accepted trial's rows are the values the extra evaluation would compute.
+    from drake_svgd import SvgdOptions
+    from drake_svgd.solver import sample
+
+    options = SvgdOptions(num_particles=8, max_steps=12, seed=0, method="Q",
+                          step_rule=step_rule)
+    runs = {}
+    for free in (True, False):
+        prog, calls = counting_program()
+        adapter = ProgramAdapter(prog)
+        adapter.gradients_are_free = free
+        result = sample(adapter, None, options)
+        runs[free] = (result, dict(calls))
+    (free, free_calls), (paid, paid_calls) = runs[True], runs[False]
+    np.testing.assert_array_equal(free.particles, paid.particles)
+    assert free_calls["double"] == 8          # only the verdict at the end is values-only
+    assert paid_calls["double"] > 8
+    assert free.num_evaluations < paid.num_evaluations
 
 
-def test_subset_trials_serve_the_rows_they_evaluated():
-    # A per-particle line search evaluates the pending particles only, in two trials here
-    # (rows 0-3, then rows 4-5 moved); the gradient evaluation at the accepted particles
-    # reuses those 6 rows, in the original order, and evaluates row 6 alone.
-    prog, calls = counting_program()
-    adapter = ProgramAdapter(prog, reuse_trial_gradients=True)
-    X = particles(2)
-    adapter.evaluate(X[:4], gradients=False)
-    adapter.evaluate(X[4:6], gradients=False)
-    E = adapter.evaluate(X, gradients=True)
-    assert adapter.num_cache_hits == 6 and calls["autodiff"] == N
-    fresh = ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(X)
-    for field in ("cost", "cost_gradient", "inequalities", "inequality_jacobian"):
-        np.testing.assert_array_equal(getattr(E, field), getattr(fresh, field))
-
-
-def test_without_reuse_trials_evaluate_doubles():
-    prog, calls = counting_program()
-    ProgramAdapter(prog, reuse_trial_gradients=False).evaluate(particles(2), gradients=False)
-    assert calls["double"] == N and calls["autodiff"] == 0
-
-
-def test_solver_clears_the_trial_cache_before_each_before_step():
-    # A before_step that changes the evaluator's state: a stale trial result would give
-    # the accepted point the old cost's gradient. The cached and uncached runs must agree.
+def test_a_redrawn_objective_is_evaluated_afresh_after_each_before_step():
+    # A before_step that changes the evaluator's state: the accepted trial's evaluation
+    # is on the old objective, so the step after a redraw evaluates again; free and
+    # values-only trials must then agree.
     from drake_svgd import SvgdOptions
     from drake_svgd.solver import sample
 
     results = []
-    for reuse in ("auto", True, False):
+    for free in (True, False):
         prog, calls = counting_program()
 
         def before_step(i, calls=calls):
             calls["scale"] = 1.0 + 0.1 * (i % 3)
 
+        adapter = ProgramAdapter(prog)
+        adapter.gradients_are_free = free
         options = SvgdOptions(num_particles=8, max_steps=6, seed=0, method="Q",
                               before_step=before_step)
-        results.append(sample(ProgramAdapter(prog, reuse_trial_gradients=reuse), None,
-                              options).particles)
-    np.testing.assert_array_equal(results[0], results[2])
-    np.testing.assert_array_equal(results[1], results[2])
-
-
-def test_trial_gradients_pay_by_the_cost_model():
-    # r trials per gradient evaluation: values-only costs r v + g, with gradients r g.
-    # r = 2, v = 1: g = 1.9 -> 3.8 < 3.9 pays; g = 2.1 -> 4.2 > 4.1 does not (break-even
-    # g = r v / (r - 1) = 2). One trial per step (r = 1) always pays: g < v + g.
-    from drake_svgd.program import trial_gradients_pay
-    assert trial_gradients_pay(2.0, 1.0, 1.9)
-    assert not trial_gradients_pay(2.0, 1.0, 2.1)
-    assert trial_gradients_pay(1.0, 1.0, 50.0)
-
-
-def test_auto_reuse_measures_the_value_path_first():
-    prog, calls = counting_program()
-    adapter = ProgramAdapter(prog)                       # "auto"
-    X = particles(2)
-    adapter.evaluate(X, gradients=True)                  # times the gradient path
-    adapter.evaluate(X, gradients=False)                 # v unknown: values only
-    assert calls["double"] == N and calls["autodiff"] == N
-    with pytest.raises(ValueError, match="`reuse_trial_gradients` must be 'auto', True or "
-                                         "False"):
-        ProgramAdapter(prog, reuse_trial_gradients="always")
+        results.append(sample(adapter, None, options).particles)
+    np.testing.assert_array_equal(results[0], results[1])
 
 
 # --- exponential cone, PSD hint, huge boxes, improper targets ----------------------------

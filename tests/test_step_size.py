@@ -14,6 +14,7 @@ slope >= 0.
 import numpy as np
 import pytest
 
+from drake_svgd.stein.problem import Evaluation
 from drake_svgd.stein.step_size import (
     Adam,
     BacktrackingLineSearch,
@@ -265,12 +266,12 @@ def test_per_particle_line_search_gives_each_particle_its_own_step():
         calls.append(np.array(indices))
         return objective(Z, indices)
 
-    X_new, (accepted, _), state, info = rule.step(
+    X_new, _, state, info = rule.step(
         rule.init(X), X, phi, recording, base, np.sum(gradient(X) * phi, axis=1),
         np.sum(phi * phi, axis=1), _identity)
     np.testing.assert_allclose(state.step_size, [1.0, 1.0 / 16], rtol=1e-14)
     np.testing.assert_allclose(X_new[:, 0], [1 - 0.8, 1 - 10 / 16], rtol=1e-14)
-    assert accepted.all() and info.num_trials == 5
+    assert info.accepted and info.num_trials == 5
     # Only the pending particle is re-evaluated after the first trial.
     assert [c.tolist() for c in calls] == [[0, 1], [1], [1], [1], [1]]
     # The shared rule on the same problem takes one step for both, set by the stiff one.
@@ -293,12 +294,39 @@ def test_per_particle_line_search_leaves_a_hopeless_particle_in_place():
     X = np.array([[1.0], [1.0]])
     phi = -X
     rule = PerParticleLineSearch(initial_step=0.5, growth=1.0, max_trials=5)
-    X_new, (accepted, _), _, info = rule.step(
+    X_new, payload, _, info = rule.step(
         rule.init(X), X, phi, objective, 0.5 * X[:, 0] ** 2, np.array([-1.0, -1.0]),
         np.array([1.0, 1.0]), _identity)
-    assert accepted.tolist() == [True, False]
     np.testing.assert_allclose(X_new, [[0.5], [1.0]])
+    assert info.accepted and payload is None     # the objective gave no payload
+
+
+def test_per_particle_payload_rows_come_from_each_particles_accepted_trial():
+    # U_i = a_i x_i^2 / 2 as above (particle 0 accepted at trial 1, particle 1 at trial 5);
+    # the payload is an Evaluation whose cost records the trial point, so each row of the
+    # assembled payload must equal that particle's accepted point. A particle with a
+    # non-finite objective everywhere (2) is not covered: its row is NaN.
+    a = np.array([0.8, 10.0, 1.0])
+    objective, gradient = _quadratic(a)
+
+    def with_payload(Z, indices):
+        values, _ = objective(Z, indices)
+        values = np.where(indices == 2, np.inf, values)
+        return values, Evaluation(cost=Z[:, 0].copy(), equalities=np.zeros((Z.shape[0], 0)),
+                                  inequalities=np.zeros((Z.shape[0], 0)),
+                                  cost_gradient=np.ones((Z.shape[0], 1)) * indices[:, None])
+
+    X = np.ones((3, 1))
+    phi = -gradient(X)
+    rule = PerParticleLineSearch(initial_step=1.0, growth=1.0, max_trials=6)
+    base, _ = objective(X)
+    X_new, payload, _, info = rule.step(
+        rule.init(X), X, phi, with_payload, base, np.sum(gradient(X) * phi, axis=1),
+        np.sum(phi * phi, axis=1), _identity)
     assert info.accepted
+    np.testing.assert_array_equal(payload.cost[:2], X_new[:2, 0])
+    np.testing.assert_array_equal(payload.cost_gradient[:2, 0], [0.0, 1.0])
+    assert np.isnan(payload.cost[2]) and X_new[2, 0] == 1.0
 
 
 def test_rejected_step_keeps_the_step_size_it_started_from():
@@ -331,14 +359,15 @@ def test_per_particle_rejection_keeps_that_particles_step_size():
     rule = PerParticleLineSearch(initial_step=0.1, growth=2.0)
     state = rule.init(X)
     base = 0.5 * X[:, 0] ** 2
-    X, (accepted, _), state, _ = rule.step(state, X, -X, objective, base,
-                                           -np.ones(2), np.ones(2), _identity)
-    assert accepted.tolist() == [True, False]
+    X_start = X
+    X, _, state, _ = rule.step(state, X, -X, objective, base, -np.ones(2), np.ones(2),
+                               _identity)
+    assert (X != X_start)[:, 0].tolist() == [True, False]
     np.testing.assert_array_equal(state.step_size, [rule.initial_step, rule.initial_step / 2])
     quadratic, _ = _quadratic(np.ones(2))
     base, _ = quadratic(X)
-    _, (accepted, _), state, _ = rule.step(state, X, -X, quadratic, base, -X[:, 0] ** 2,
-                                           X[:, 0] ** 2, _identity)
-    assert accepted.all()
+    X_next, _, state, _ = rule.step(state, X, -X, quadratic, base, -X[:, 0] ** 2,
+                                    X[:, 0] ** 2, _identity)
+    assert np.all(X_next != X)
     np.testing.assert_array_equal(state.step_size,
                                   [2 * rule.initial_step, rule.initial_step])

@@ -164,8 +164,8 @@ def make_collision_checker(table_height: float = DEFAULT_TABLE_HEIGHT):
 
 
 # ----------------------------------------------------------------------------------------
-# Kinematics and clearance, one pass per particle set with a one-entry cache (cost,
-# residuals and clearance are evaluated at the same Z)
+# Kinematics and clearance, one pass per particle set (cost, residuals and clearance are
+# evaluated at the same Z: the last pass is kept)
 # ----------------------------------------------------------------------------------------
 #: Clearance queries. "checker": one ``SceneGraphCollisionChecker.CalcRobotClearance`` per
 #: particle (distances *and* their q-Jacobians computed in C++; the EE pose is then read
@@ -198,7 +198,6 @@ class _ArmEvaluation:
         self._zero = np.zeros(3)
         self._last_Q: Optional[np.ndarray] = None
         self._last: Optional[Tuple[np.ndarray, ...]] = None
-        self._buffers = None
         # Body index -> link row (-1: not an arm link), as an array: looking BodyIndex
         # objects up in a dict costs ~1 us each through pybind.
         self._link_of_body = np.full(plant.num_bodies(), -1, dtype=int)
@@ -232,64 +231,18 @@ class _ArmEvaluation:
         self.col_mask = np.tril(np.ones((self.num_links, self.nq), dtype=bool))
 
     def __call__(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
-        """All five arrays at the rows of ``Q``; rows seen recently are not recomputed.
+        """All five arrays at the rows of ``Q``, computed once for the four bindings.
 
-        Why per row: the line search evaluates trial points of the particles still pending,
-        and the next gradient evaluation is at the accepted trial points, so every one of
-        its rows was computed already (this halves the clearance queries of a Q step).
+        The cost, the two residuals and the clearance are evaluated at the same ``Q`` one
+        after the other, so the last call's arrays are kept (one entry).
         """
         if self._last_Q is not None and self._last_Q.shape == Q.shape and np.array_equal(
                 self._last_Q, Q):
             return self._last
-        n = Q.shape[0]
-        self._reserve(2 * n)
-        keys = [row.tobytes() for row in Q]
-        slots = self._slot_of
-        idx = np.array([slots.get(k, -1) for k in keys], dtype=int)
-        hit = idx >= 0
-        out = tuple(np.empty((n,) + buf.shape[1:]) for buf in self._buffers)
-        for o, buf in zip(out, self._buffers):
-            o[hit] = buf[idx[hit]]
-        if not hit.all():
-            position: Dict[bytes, int] = {}  # duplicate rows inside Q are computed once
-            miss = np.flatnonzero(~hit)
-            for i in miss:
-                position.setdefault(keys[i], len(position))
-            todo = np.empty(len(position), dtype=int)
-            for i in miss[::-1]:
-                todo[position[keys[i]]] = i
-            fresh = (self._checker if self.query == "checker" else self._pairs)(Q[todo])
-            where = np.array([position[keys[i]] for i in miss], dtype=int)
-            for o, arr in zip(out, fresh):
-                o[miss] = arr[where]
-            self._store([keys[i] for i in todo], fresh)
+        out = (self._checker if self.query == "checker" else self._pairs)(Q)
         self._last_Q = Q.copy()
         self._last = out
         return out
-
-    def _store(self, keys: list, fresh: Tuple[np.ndarray, ...]) -> None:
-        cap = self._buffers[0].shape[0]
-        put = (self._next + np.arange(len(keys))) % cap
-        self._next = int((self._next + len(keys)) % cap)
-        for slot, key in zip(put, keys):
-            old = self._key_in_slot[slot]
-            if old is not None:
-                self._slot_of.pop(old, None)
-            self._key_in_slot[slot] = key
-            self._slot_of[key] = int(slot)
-        for buf, arr in zip(self._buffers, fresh):
-            buf[put] = arr
-
-    def _reserve(self, capacity: int) -> None:
-        """(Re)allocate the row cache so one call's rows never evict each other."""
-        if getattr(self, "_buffers", None) is not None and self._buffers[0].shape[0] >= capacity:
-            return
-        cap, nq, L = max(int(capacity), 1024), self.nq, self.num_links
-        self._buffers = (np.empty((cap, 3, 3)), np.empty((cap, 3)), np.empty((cap, 6, nq)),
-                         np.empty((cap, L)), np.empty((cap, L, nq)))
-        self._key_in_slot: list = [None] * cap
-        self._slot_of: Dict[bytes, int] = {}
-        self._next = 0
 
     def _checker(self, Q: np.ndarray) -> Tuple[np.ndarray, ...]:
         n, nq, L = Q.shape[0], Q.shape[1], self.num_links

@@ -9,7 +9,8 @@ rule, the preconditioner, the inner-loop stopping test and the box handling. One
    not push through it;
 3. the step rule moves the particles along phi, testing trial points on
    sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
-4. the accepted particles are evaluated with gradients for the next step.
+4. the accepted particles' evaluation with gradients for the next step: the accepted
+   trial's own when the problem's gradients come free with its values, else a new one.
 
 A non-finite value or gradient is a fault of that particle only: a trial point where the
 objective is not finite is rejected for that particle (it stays, the others move), and a
@@ -97,6 +98,7 @@ class InequalityBox:
         d = problem.num_vars
         self.num_vars = d
         self.num_equalities = problem.num_equalities
+        self.gradients_are_free = bool(getattr(problem, "gradients_are_free", False))
         lo, up = np.asarray(problem.lower, float), np.asarray(problem.upper, float)
         self._lo_idx = np.flatnonzero(np.isfinite(lo))
         self._up_idx = np.flatnonzero(np.isfinite(up))
@@ -282,6 +284,7 @@ def _kernel_evaluation(kernel, X: np.ndarray):
 def build_step(run_: _Run):
     """``step(state) -> (state, info)``: one Stein step with the run's parts."""
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
+    free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
 
     def step(state: SteinState):
         X, E, params = state.particles, state.evaluation, state.params
@@ -327,13 +330,15 @@ def build_step(run_: _Run):
         slope = np.sum(grad_U * phi, axis=1)
 
         def objective(X_trial, indices=None):
-            _, E_t = space.evaluate(X_trial, gradients=False)
+            # The trial's evaluation is the payload: with free gradients it is the next
+            # step's evaluation when this trial is accepted.
+            _, E_t = space.evaluate(X_trial, gradients=free_gradients)
             p = params if indices is None else _take_params(params, indices)
             U_t, _, _ = run_.potential(E_t, box.log_det(X_trial)[0], p)
-            return np.where(np.isfinite(U_t), U_t, np.inf), None
+            return np.where(np.isfinite(U_t), U_t, np.inf), E_t
 
         max_disp = parts.trust_radius * np.sqrt(geometry.kernel.bandwidth)
-        X_new, _, step_state, rule_info = parts.step_rule.step(
+        X_new, E_trial, step_state, rule_info = parts.step_rule.step(
             state.step_state, X, phi, objective, np.where(held, np.inf, U), slope,
             phi_norm_sq, box.project, max_displacement=max_disp)
         moved = np.any(X_new != X, axis=1)
@@ -341,7 +346,10 @@ def build_step(run_: _Run):
         Y_new = state.points
         if rule_info.accepted:
             if parts.resample is None:
-                Y_new, E_new = space.evaluate(X_new, gradients=True)
+                if E_trial is not None and E_trial.has_gradients:
+                    Y_new, E_new = box.to_problem(X_new), E.where(moved, E_trial)
+                else:
+                    Y_new, E_new = space.evaluate(X_new, gradients=True)
                 bad = nonfinite_rows(E_new) & moved
                 if bad.any():     # e.g. a NaN gradient at exact contact: go back
                     X_new = X_new.copy()

@@ -22,6 +22,7 @@ __all__ = [
     "BatchedProblem",
     "CallbackProblem",
     "max_violation",
+    "stack_rows",
 ]
 
 
@@ -44,6 +45,65 @@ class Evaluation:
     @property
     def has_gradients(self) -> bool:
         return self.cost_gradient is not None
+
+    def take(self, rows) -> "Evaluation":
+        """The evaluation of the particles ``rows`` (an index array or a mask)."""
+        return Evaluation(*(_take(getattr(self, f), rows) for f in _FIELDS))
+
+    def where(self, rows: np.ndarray, other: "Evaluation") -> "Evaluation":
+        """This evaluation with the particles of the mask ``rows`` taken from ``other``."""
+        def pick(a, b):
+            if a is None or b is None:
+                return None
+            if _constant_rows(a) and _constant_rows(b) and np.array_equal(a[:1], b[:1]):
+                return a          # one broadcast row (a constant Jacobian): nothing to mix
+            out = np.array(a, copy=True)
+            out[rows] = b[rows]
+            return out
+        return Evaluation(*(pick(getattr(self, f), getattr(other, f)) for f in _FIELDS))
+
+
+_FIELDS = ("cost", "equalities", "inequalities", "cost_gradient", "equality_jacobian",
+           "inequality_jacobian")
+
+
+def _constant_rows(a: np.ndarray) -> bool:
+    """A row broadcast over the particles (stride 0), as constant Jacobians are returned."""
+    return a.ndim > 1 and a.shape[0] > 0 and a.strides[0] == 0
+
+
+def _take(a, rows):
+    if a is None:
+        return None
+    if _constant_rows(a):
+        return np.broadcast_to(a[0], (np.arange(a.shape[0])[rows].size,) + a.shape[1:])
+    return a[rows]
+
+
+def stack_rows(n: int, pieces) -> Optional[Evaluation]:
+    """One evaluation of ``n`` particles from ``(indices, evaluation)`` pieces.
+
+    A per-particle step rule accepts each particle at its own trial; the accepted points'
+    evaluation is assembled from the trials' rows. Rows no piece covers are NaN (the
+    caller keeps those particles' own evaluation); None when there is no piece.
+    """
+    pieces = [(np.asarray(i, dtype=int), E) for i, E in pieces if E is not None]
+    if not pieces:
+        return None
+
+    def stack(field):
+        arrays = [getattr(E, field) for _, E in pieces]
+        if any(a is None for a in arrays):
+            return None
+        if all(_constant_rows(a) or a.shape[0] == 0 for a in arrays) and any(
+                _constant_rows(a) for a in arrays):
+            first = next(a for a in arrays if _constant_rows(a))
+            return np.broadcast_to(first[0], (n,) + first.shape[1:])
+        out = np.full((n,) + arrays[0].shape[1:], np.nan)
+        for (indices, _), a in zip(pieces, arrays):
+            out[indices] = a
+        return out
+    return Evaluation(*(stack(f) for f in _FIELDS))
 
 
 @runtime_checkable
@@ -95,8 +155,11 @@ class CallbackProblem:
     """A :class:`BatchedProblem` from plain vectorised numpy callbacks.
 
     Each callback takes ``X`` (n, d) and returns ``(values, jacobian)``: the cost callback
-    ``(n,)`` and ``(n, d)``; the constraint callbacks ``(n, m)`` and ``(n, m, d)``.
+    ``(n,)`` and ``(n, d)``; the constraint callbacks ``(n, m)`` and ``(n, m, d)``. They
+    return the Jacobians whatever is asked, so gradients come free with the values.
     """
+
+    gradients_are_free = True
 
     num_vars: int
     cost: Callable[[np.ndarray], tuple]

@@ -5,11 +5,16 @@ A step rule is a pure object: ``init(X) -> state`` and
 
 * ``phi`` (n, d) is the update direction (Stein direction plus, in the Q method, -grad L);
 * ``objective(X_trial) -> (per_particle (n,), payload)`` evaluates the line-search objective
-  sum_j [-log p(z_j) + L(z_j)] per particle at projected trial particles and returns whatever
-  the driver wants to keep (values at the accepted point are reused, never recomputed);
+  sum_j [-log p(z_j) + L(z_j)] per particle at projected trial particles, with the trial's
+  evaluation as payload;
 * ``slope`` (n,): grad Phi_j . phi_j, the directional derivative of each particle's term at 0
   (a float, the sum, is accepted by the shared rule);
 * ``phi_norm_sq`` (n,): |phi_j|^2 in the step's metric (likewise).
+
+Like an optax update, the step returns the accepted trial's payload next to the new
+particles (None for rules that evaluate nothing), so the driver never evaluates an accepted
+point again when the payload already holds what the next step needs. Its rows describe the
+particles that moved; a particle the rule kept in place keeps its own evaluation.
 
 A trial point where a particle's objective is not finite is that particle's fault: the
 shared rule keeps it where it is and tests the others; the per-particle rule shrinks its
@@ -34,6 +39,7 @@ from typing import Any, Callable, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .problem import stack_rows
 from .registry import build_named
 
 __all__ = ["BacktrackingLineSearch", "PerParticleLineSearch", "FixedStep", "Adam", "STEP_RULES",
@@ -139,7 +145,8 @@ class PerParticleLineSearch(BacktrackingLineSearch):
     the direction is still the coupled Stein direction. Trials re-evaluate only the
     particles not yet accepted. The ``objective`` callable must accept a subset: it is
     called as ``objective(X_subset, indices)``. A particle that no trial accepts keeps the
-    step size it started the step with (as the shared rule's rejected step).
+    step size it started the step with (as the shared rule's rejected step). The payload
+    is assembled from the rows of each particle's accepted trial.
     """
 
     name = "per_particle_line_search"
@@ -179,7 +186,8 @@ class PerParticleLineSearch(BacktrackingLineSearch):
             done = pending[ok]
             X_new[done] = X_trial[ok]
             accepted[done] = True
-            payloads.append((done, ok, payload))
+            if payload is not None and done.size:
+                payloads.append((done, payload.take(ok)))
             eps[pending[~ok]] *= self.shrink
             pending = pending[~ok]
             if pending.size == 0 or np.all(eps[pending] < self.min_step):
@@ -187,7 +195,7 @@ class PerParticleLineSearch(BacktrackingLineSearch):
         # Rejected particles keep their incoming state, not the last (tiny) trial size.
         eps = np.where(accepted, np.maximum(eps, self.min_step), state.step_size)
         info = StepInfo(float(np.median(eps)), trials, bool(accepted.any()), float("nan"))
-        return X_new, (accepted, payloads), PerParticleState(eps), info
+        return X_new, stack_rows(n, payloads), PerParticleState(eps), info
 
 
 class FixedState(NamedTuple):
