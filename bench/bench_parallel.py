@@ -43,8 +43,8 @@ from drake_svgd.problems.arm_ik import make_arm_ik_problem  # noqa: E402
 from drake_svgd.program import ProgramAdapter  # noqa: E402
 from drake_svgd.solver import sample  # noqa: E402
 
-#: Serial variants of the line-search trials (``ProgramAdapter(reuse_trial_gradients=...)``;
-#: plain "serial" is the default, "auto").
+#: Serial variants of the line-search trials (``ProgramAdapter.gradients_are_free``; plain
+#: "serial" is the default: with gradients, the accepted trial's evaluation reused).
 TRIAL_VARIANTS = {"serial, trials values only": False, "serial, trials with gradients": True}
 
 
@@ -117,16 +117,17 @@ def run(workers: int = 2, arm_n: int = 60, python_n: int = 2000, steps: int = 4,
                     eval_times[k].append(time.perf_counter() - t)
                 for k in list(adapters) + list(TRIAL_VARIANTS):
                     opts = c["options"]
+                    solver = SvgdSolver()
                     if k in executors:
-                        opts = opts.replace(executor=executors[k], program_factory=c["factory"],
-                                            max_workers=workers)
+                        solver = SvgdSolver(executor=executors[k],
+                                            program_factory=c["factory"], max_workers=workers)
                     t = time.perf_counter()
                     if k in TRIAL_VARIANTS:
-                        adapter = ProgramAdapter(c["prog"],
-                                                 reuse_trial_gradients=TRIAL_VARIANTS[k])
+                        adapter = ProgramAdapter(c["prog"])
+                        adapter.gradients_are_free = TRIAL_VARIANTS[k]
                         r = sample(adapter, None, opts)
                     else:
-                        r = SvgdSolver().Solve(c["prog"], None, opts)
+                        r = solver.Solve(c["prog"], None, opts)
                     solve_times.setdefault(k, []).append(time.perf_counter() - t)
                     particles[k] = r.particles
             same = {k: bool(np.array_equal(particles[k], particles["serial"]))

@@ -22,8 +22,7 @@ KERNELS = ("rbf", "independent")
 BOX_CHOICES = ("project", "reflect", "tanh", "sigmoid", "sin", "inequalities")
 
 #: Fields that hold objects (parts, callables): not representable in pydrake SolverOptions.
-OBJECT_FIELDS = ("start", "finish", "preconditioner", "stopping", "before_step", "executor",
-                 "program_factory")
+OBJECT_FIELDS = ("start", "finish", "preconditioner", "stopping", "before_step")
 
 #: Fields of earlier versions and what replaces each.
 REMOVED_FIELDS = {
@@ -41,6 +40,10 @@ REMOVED_FIELDS = {
     "feasibility_phase": "start=(InteriorStart(),)",
     "cost_hessian": "preconditioner=GaussNewton(cost_hessian)",
     "stationarity_tolerance": "stopping=StationarityTest(tolerance=...)",
+    "executor": "SvgdSolver(executor=..., program_factory=...) (how the program is "
+                "evaluated is the solver's, not the algorithm's)",
+    "program_factory": "SvgdSolver(executor=..., program_factory=...)",
+    "max_workers": "SvgdSolver(executor=..., program_factory=..., max_workers=...)",
 }
 
 
@@ -80,11 +83,6 @@ class SvgdOptions:
     before_step : callable, optional
         ``before_step(step_index)`` before every gradient step, to redraw a stochastic
         objective (e.g. a point subset); pair it with ``step_rule="adam"`` or ``"fixed"``.
-    executor, program_factory, max_workers
-        Evaluate the per-particle (AutoDiff / Python-function) bindings in parallel over a
-        ``concurrent.futures.Executor``; each worker builds the program from the picklable
-        ``program_factory`` (checked against the solved program); ``max_workers`` (an int or
-        a pydrake ``Parallelism``) bounds the processes evaluating at once, this one included.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -108,9 +106,6 @@ class SvgdOptions:
     max_outer_iterations: Optional[int] = None
     initial_std: float = 1.0
     before_step: Any = None
-    executor: Any = None
-    program_factory: Any = None
-    max_workers: Optional[int] = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -158,26 +153,6 @@ class SvgdOptions:
                     raise ValueError(f"`{name}` must be a tuple of parts (callables such as "
                                      f"Restore()), got {value!r}")
                 object.__setattr__(self, name, tuple(value))
-        if self.executor is not None and not callable(getattr(self.executor, "submit", None)):
-            raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
-                             f"submit()), got {type(self.executor).__name__}")
-        if self.executor is not None and self.program_factory is None:
-            raise ValueError("`executor` needs `program_factory`: a MathematicalProgram cannot "
-                             "be pickled, so each worker builds its own copy from a picklable "
-                             "callable that returns it")
-        if self.program_factory is not None and not callable(self.program_factory):
-            raise ValueError(f"`program_factory` must be callable, got "
-                             f"{type(self.program_factory).__name__}")
-        if self.program_factory is not None and self.executor is None:
-            raise ValueError("`program_factory` is only used with `executor`; pass an executor "
-                             "or drop the factory")
-        if callable(getattr(self.max_workers, "num_threads", None)):
-            # pydrake.common.Parallelism, Drake's own governor: take its thread count.
-            object.__setattr__(self, "max_workers", int(self.max_workers.num_threads()))
-        if self.max_workers is not None and not (
-                _is_int(self.max_workers) and self.max_workers >= 1):
-            raise ValueError(f"`max_workers` must be a positive int or None, got "
-                             f"{self.max_workers!r}")
         if self.seed is not None and not (_is_int(self.seed) and self.seed >= 0):
             raise ValueError(f"`seed` must be a non-negative int or None, got {self.seed!r}")
 

@@ -52,10 +52,6 @@ def sample(problem: BatchedProblem, initial_guess=None,
            inequality_names=None, decision_variables=None) -> SvgdResult:
     """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed)."""
     options = options or SvgdOptions()
-    if options.executor is not None and getattr(problem, "parallel", None) is None:
-        raise ValueError("`executor` is used by SvgdSolver().Solve on a MathematicalProgram; "
-                         "sample() on a BatchedProblem evaluates in this process (give the "
-                         "problem a vectorised evaluate instead)")
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
@@ -166,7 +162,54 @@ class SvgdSolver:
     ``SvgdSolver().Solve(prog, initial_guess=None, solver_options=SvgdOptions(...))``
     returns an :class:`SvgdResult` with particles spread like exp(-alpha f) on the feasible
     set of ``prog``.
+
+    Parameters
+    ----------
+    executor : concurrent.futures.Executor, optional
+        Evaluate the per-particle (AutoDiff / Python-function) bindings in parallel over
+        it (``ProcessPoolExecutor``, ``distributed.Client.get_executor()``; not shut down
+        here). Everything vectorised stays in this process.
+    program_factory : callable, optional
+        Picklable, no arguments, returns the program being solved (or an object with a
+        ``prog``): a MathematicalProgram cannot be pickled, so each worker builds its own
+        copy, checked against the solved one. Required with ``executor``.
+    max_workers : int or pydrake ``Parallelism``, optional
+        The most processes evaluating at once, this one included (default: the pool's
+        size plus this process).
+
+    Why here and not in :class:`SvgdOptions`: the options describe the algorithm and stay
+    plain data (comparable, replaceable, readable from pydrake ``SolverOptions``); how the
+    program is evaluated is a property of the machine the solver object runs on, set once
+    and used for every ``Solve``, and changes no particle (a parallel run gives the serial
+    particles bit for bit). An ``ExecutorEvaluation`` is built per ``Solve`` because it is
+    checked against, and bound to, that one program.
     """
+
+    def __init__(self, executor=None, program_factory=None, max_workers=None):
+        if executor is not None and not callable(getattr(executor, "submit", None)):
+            raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
+                             f"submit()), got {type(executor).__name__}")
+        if executor is not None and program_factory is None:
+            raise ValueError("`executor` needs `program_factory`: a MathematicalProgram "
+                             "cannot be pickled, so each worker builds its own copy from a "
+                             "picklable callable that returns it")
+        if program_factory is not None and not callable(program_factory):
+            raise ValueError(f"`program_factory` must be callable, got "
+                             f"{type(program_factory).__name__}")
+        if program_factory is not None and executor is None:
+            raise ValueError("`program_factory` is only used with `executor`; pass an "
+                             "executor or drop the factory")
+        if callable(getattr(max_workers, "num_threads", None)):
+            # pydrake.common.Parallelism, Drake's own governor: take its thread count.
+            max_workers = int(max_workers.num_threads())
+        if max_workers is not None and not (
+                isinstance(max_workers, int) and not isinstance(max_workers, bool)
+                and max_workers >= 1):
+            raise ValueError(f"`max_workers` must be a positive int or None, got "
+                             f"{max_workers!r}")
+        self.executor = executor
+        self.program_factory = program_factory
+        self.max_workers = max_workers
 
     @staticmethod
     def id():
@@ -206,10 +249,10 @@ class SvgdSolver:
         from .program import ProgramAdapter
         options = self._options(solver_options, prog)
         parallel = None
-        if options.executor is not None:
+        if self.executor is not None:
             from .parallel import ExecutorEvaluation
-            parallel = ExecutorEvaluation(options.executor, options.program_factory,
-                                          options.max_workers)
+            parallel = ExecutorEvaluation(self.executor, self.program_factory,
+                                          self.max_workers)
         adapter = ProgramAdapter(prog, parallel=parallel)
         return sample(adapter, initial_guess, options, program_guess=adapter.initial_guess,
                       inequality_names=getattr(adapter, "inequality_names", None),

@@ -290,19 +290,19 @@ def test_eval_binding_of_a_foreign_binding(short_run):
 
 def test_factory_with_another_function():
     with ThreadPoolExecutor(1) as pool:
-        options = SvgdOptions(executor=pool, max_workers=2, **QUICK,
-                              program_factory=functools.partial(_disk_factory, 3.0))
+        solver = SvgdSolver(executor=pool, max_workers=2,
+                            program_factory=functools.partial(_disk_factory, 3.0))
         with pytest.raises(ValueError, match=r"constraint binding PyFunctionConstraint\[0\] "
                                              r"'disk' values differ at probe point 0"):
-            SvgdSolver().Solve(_disk_factory(), None, options)
+            solver.Solve(_disk_factory(), None, SvgdOptions(**QUICK))
 
 
 def test_factory_returning_something_else():
     with ThreadPoolExecutor(1) as pool:
         with pytest.raises(TypeError, match="must return a MathematicalProgram .* it returned "
                                             "list"):
-            SvgdSolver().Solve(_disk_factory(), None, SvgdOptions(
-                executor=pool, program_factory=list, **QUICK))
+            SvgdSolver(executor=pool, program_factory=list).Solve(
+                _disk_factory(), None, SvgdOptions(**QUICK))
 
 
 def test_executor_evaluation_arguments():

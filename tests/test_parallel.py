@@ -15,7 +15,6 @@ from pydrake.solvers import MathematicalProgram
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.parallel import ExecutorEvaluation
 from drake_svgd.program import ProgramAdapter
-from drake_svgd.solver import sample
 
 _MAIN_PID = os.getpid()
 
@@ -53,8 +52,8 @@ def serial_result():
 
 
 def test_process_pool_gives_the_serial_particles(pool, serial_result):
-    options = _options(executor=pool, program_factory=python_function_program)
-    result = SvgdSolver().Solve(python_function_program(), None, options)
+    solver = SvgdSolver(executor=pool, program_factory=python_function_program)
+    result = solver.Solve(python_function_program(), None, _options())
     assert result.num_gradient_steps == serial_result.num_gradient_steps
     assert np.array_equal(result.particles, serial_result.particles)
 
@@ -64,9 +63,9 @@ def test_dask_local_cluster_gives_the_serial_particles(serial_result):
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
-        options = _options(executor=client.get_executor(),
-                           program_factory=python_function_program)
-        result = SvgdSolver().Solve(python_function_program(), None, options)
+        solver = SvgdSolver(executor=client.get_executor(),
+                            program_factory=python_function_program)
+        result = solver.Solve(python_function_program(), None, _options())
     assert np.array_equal(result.particles, serial_result.particles)
 
 
@@ -117,45 +116,53 @@ def test_arm_problem_factory_with_prog_attribute(pool):
 
 def test_drake_parallelism_is_accepted_as_the_governor(pool):
     from pydrake.common import Parallelism
-    options = SvgdOptions(executor=pool, program_factory=python_function_program,
-                          max_workers=Parallelism(3))
-    assert options.max_workers == 3
+    solver = SvgdSolver(executor=pool, program_factory=python_function_program,
+                        max_workers=Parallelism(3))
+    assert solver.max_workers == 3
 
 
 def test_executor_without_factory_raises(pool):
     with pytest.raises(ValueError, match="`executor` needs `program_factory`"):
-        SvgdOptions(executor=pool)
+        SvgdSolver(executor=pool)
 
 
 def test_factory_without_executor_raises():
     with pytest.raises(ValueError, match="`program_factory` is only used with `executor`"):
-        SvgdOptions(program_factory=python_function_program)
+        SvgdSolver(program_factory=python_function_program)
 
 
 def test_non_executor_raises():
     with pytest.raises(ValueError, match=r"`executor` must be a concurrent.futures.Executor"):
-        SvgdOptions(executor=object(), program_factory=python_function_program)
+        SvgdSolver(executor=object(), program_factory=python_function_program)
 
 
 def test_bad_max_workers_raises(pool):
     with pytest.raises(ValueError, match="`max_workers` must be a positive int"):
-        SvgdOptions(executor=pool, program_factory=python_function_program, max_workers=0)
+        SvgdSolver(executor=pool, program_factory=python_function_program, max_workers=0)
+
+
+@pytest.mark.parametrize("field", ["executor", "program_factory", "max_workers"])
+def test_execution_settings_are_no_options(field):
+    # They moved to the solver object; the old option names the replacement.
+    with pytest.raises(TypeError, match=rf"no field `{field}` any more; use "
+                                        r"SvgdSolver\(executor=\.\.\., program_factory="):
+        SvgdOptions(**{field: None})
 
 
 def test_factory_with_other_variables_raises(pool):
-    options = _options(executor=pool, program_factory=functools.partial(
+    solver = SvgdSolver(executor=pool, program_factory=functools.partial(
         python_function_program, extra_variable=True))
     with pytest.raises(ValueError, match="does not match.*number of decision variables: "
                                          "the program has 2, the factory's has 3"):
-        SvgdSolver().Solve(python_function_program(), None, options)
+        solver.Solve(python_function_program(), None, _options())
 
 
 def test_factory_with_other_bindings_raises(pool):
-    options = _options(executor=pool, program_factory=functools.partial(
+    solver = SvgdSolver(executor=pool, program_factory=functools.partial(
         python_function_program, extra_constraint=True))
     with pytest.raises(ValueError, match="does not match.*constraint bindings: the program "
                                          "has 2, the factory's has 3"):
-        SvgdSolver().Solve(python_function_program(), None, options)
+        solver.Solve(python_function_program(), None, _options())
 
 
 def worker_dependent_program():
@@ -166,18 +173,18 @@ def worker_dependent_program():
 def test_factory_with_another_function_raises(pool):
     # Same variables, bindings, order and paths; only the disk's Python function differs.
     # The structural check passes, the values at the probe points do not.
-    options = _options(executor=pool, program_factory=functools.partial(
+    solver = SvgdSolver(executor=pool, program_factory=functools.partial(
         python_function_program, disk_weight=2.0))
     with pytest.raises(ValueError, match=r"does not match.*constraint binding "
                                          r"\S+\[0\] 'disk'.*differ.*probe point"):
-        SvgdSolver().Solve(python_function_program(), None, options)
+        solver.Solve(python_function_program(), None, _options())
 
 
 def test_factory_that_differs_in_a_worker_raises(pool):
     # The caller's copy matches; the worker's does not: caught in the worker.
-    options = _options(executor=pool, program_factory=worker_dependent_program)
+    solver = SvgdSolver(executor=pool, program_factory=worker_dependent_program)
     with pytest.raises(ValueError, match=r"\(in a worker process\).*'disk'.*probe point"):
-        SvgdSolver().Solve(python_function_program(), None, options)
+        solver.Solve(python_function_program(), None, _options())
 
 
 def test_probe_points_are_inside_the_box_and_deterministic():
@@ -193,20 +200,13 @@ def test_probe_points_are_inside_the_box_and_deterministic():
 
 
 def test_factory_returning_something_else_raises(pool):
-    options = _options(executor=pool, program_factory=dict)
+    solver = SvgdSolver(executor=pool, program_factory=dict)
     with pytest.raises(TypeError, match="must return a MathematicalProgram.*returned dict"):
-        SvgdSolver().Solve(python_function_program(), None, options)
+        solver.Solve(python_function_program(), None, _options())
 
 
 def test_unpicklable_factory_raises(pool):
     local_factory = lambda: python_function_program()  # noqa: E731  pickle cannot send it
-    options = _options(executor=pool, program_factory=local_factory)
+    solver = SvgdSolver(executor=pool, program_factory=local_factory)
     with pytest.raises(TypeError, match="could not be sent to the executor's workers"):
-        SvgdSolver().Solve(python_function_program(), None, options)
-
-
-def test_sample_on_a_batched_problem_rejects_an_executor(pool):
-    adapter = ProgramAdapter(python_function_program())
-    with pytest.raises(ValueError, match="sample\\(\\) on a BatchedProblem evaluates in this "
-                                         "process"):
-        sample(adapter, None, _options(executor=pool, program_factory=python_function_program))
+        solver.Solve(python_function_program(), None, _options())
