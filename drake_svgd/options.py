@@ -3,7 +3,10 @@
 A run is a recipe (``method``: a name in ``stein.methods.RECIPES`` or a ``Recipe``) plus the
 user's size, temperature and seed. The part fields (``formulation``, ``kernel``,
 ``step_rule``, ``preconditioner``, ``stopping``, ``box``, ``start``, ``finish``) and the
-budgets default to None, meaning "the recipe's"; a value given here replaces the recipe's.
+step budget default to None, meaning "the recipe's"; a value given here replaces the
+recipe's. The rest of a recipe (its schedule, its p-method settings) changes through
+``method=RECIPES[name].replace(...)``; how the program is evaluated (an executor) is the
+solver object's (``SvgdSolver(executor=...)``).
 """
 from __future__ import annotations
 
@@ -33,6 +36,9 @@ REMOVED_FIELDS = {
     "include_log_det": "method=RECIPES['p'].replace(include_log_det=...)",
     "pooling": "method=RECIPES['p'].replace(pooling=...)",
     "inner_max_steps": "method=RECIPES[name].replace(inner_max_steps=...)",
+    "max_outer_iterations": "method=RECIPES[name].replace(max_outer_iterations=...) (the "
+                            "outer loop's length belongs to the recipe's penalty schedule; "
+                            "the run's budget is `max_steps`)",
     "inner_tolerance": "stopping=DisplacementTest(tolerance=...)",
     "hybrid_max_penalty": "method=RECIPES['hybrid'].replace(penalty_cap=...)",
     "hybrid_tolerance": "method=RECIPES['hybrid'].replace(phase_tolerance=...)",
@@ -76,8 +82,8 @@ class SvgdOptions:
         ``Project(fn)``, ``InteriorStart()``); they never move a feasible particle.
     tolerance : float
         Max violation (equalities, inequalities, box) for a particle to count as feasible.
-    max_steps, max_outer_iterations : int, optional
-        Budgets of gradient steps in total and of outer iterations.
+    max_steps : int, optional
+        The budget of gradient steps in total.
     initial_std : float
         Standard deviation of the initial draw in unbounded coordinates.
     before_step : callable, optional
@@ -103,7 +109,6 @@ class SvgdOptions:
     finish: Any = None
     tolerance: float = 1e-6
     max_steps: Optional[int] = None
-    max_outer_iterations: Optional[int] = None
     initial_std: float = 1.0
     before_step: Any = None
     record_particles: bool = False
@@ -130,10 +135,8 @@ class SvgdOptions:
             value = getattr(self, name)
             if not (_is_number(value) and 0 < value < float("inf")):
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
-        for name in ("max_steps", "max_outer_iterations"):
-            value = getattr(self, name)
-            if value is not None and not (_is_int(value) and value >= 1):
-                raise ValueError(f"`{name}` must be a positive int, got {value!r}")
+        if self.max_steps is not None and not (_is_int(self.max_steps) and self.max_steps >= 1):
+            raise ValueError(f"`max_steps` must be a positive int, got {self.max_steps!r}")
         for name in ("record_particles", "verbose"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False, got {getattr(self, name)!r}")
@@ -163,7 +166,7 @@ class SvgdOptions:
         recipe = get_recipe(self.method)
         changes = {name: getattr(self, name) for name in
                    ("formulation", "kernel", "step_rule", "box", "start", "finish",
-                    "max_steps", "max_outer_iterations") if getattr(self, name) is not None}
+                    "max_steps") if getattr(self, name) is not None}
         if "formulation" in changes:
             changes["formulation_parameters"] = {}
         if "step_rule" in changes:

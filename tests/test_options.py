@@ -54,7 +54,6 @@ def test_fields_given_replace_the_recipes():
     ("tolerance", 0.0, r"`tolerance` must be a positive finite number, got 0.0"),
     ("initial_std", "1", r"`initial_std` must be a positive finite number, got '1'"),
     ("max_steps", 0, r"`max_steps` must be a positive int, got 0"),
-    ("max_outer_iterations", 1.5, r"`max_outer_iterations` must be a positive int"),
     ("seed", 1.0, r"`seed` must be a non-negative int or None, got 1.0"),
     ("seed", -1, r"`seed` must be a non-negative int or None, got -1"),
     ("method", "Q_method", r"`method` must be one of \('hybrid', 'Q', 'p'"),
@@ -76,6 +75,8 @@ def test_bad_values_raise_naming_the_option(field, value, match):
     ("cost_hessian", r"preconditioner=GaussNewton\(cost_hessian\)"),
     ("stationarity_tolerance", r"stopping=StationarityTest"),
     ("hybrid_max_penalty", r"method=RECIPES\['hybrid'\]\.replace\(penalty_cap"),
+    ("max_outer_iterations", r"method=RECIPES\[name\]\.replace\(max_outer_iterations="),
+    ("executor", r"SvgdSolver\(executor=\.\.\., program_factory=\.\.\.\)"),
 ])
 def test_removed_fields_name_their_replacement(field, replacement):
     with pytest.raises(TypeError, match=rf"no field `{field}` any more; use {replacement}"):
