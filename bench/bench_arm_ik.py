@@ -7,9 +7,9 @@ Lagrangian, ``run_cell`` from its own initial draw): steps and seconds until eve
 is feasible to 1e-6, the whole run, and the split of the run's time into
 
 * ``kinematics+clearance``: the one per-particle Drake loop (``CalcRobotClearance`` plus the
-  EE pose and Jacobian), timed around every call, with the rows it computed (a row is one
-  particle configuration not seen before: the per-row cache makes a line-search trial's
-  rows free for the next gradient evaluation);
+  EE pose and Jacobian), timed around every call, with the rows it computed (one per
+  particle per evaluation: the accepted trial's evaluation serves the next step, so an
+  accepted point is not computed again);
 * ``stein kernel``: the kernel and Stein direction, timed on the final particles x steps;
 * ``rest``: the vectorised SE(3) log / residual numpy, the adapter and the driver.
 

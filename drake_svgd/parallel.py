@@ -6,7 +6,8 @@ dominate a step; they are independent across particles. :class:`ExecutorEvaluati
 contiguous chunks of the particles to any executor with ``submit`` (a
 ``ProcessPoolExecutor`` on one machine, ``distributed.Client(...).get_executor()`` on a
 cluster) and reassembles the results in particle order, so a run gives bit-for-bit the
-particles of the serial run with the same seed.
+particles of the serial run with the same seed. A solver uses it when built as
+``SvgdSolver(executor=..., program_factory=..., max_workers=...)``.
 
 Why a program factory: a ``MathematicalProgram`` (and the plant or scene graph behind its
 evaluators) cannot be pickled. Each worker process builds its own copy once from
