@@ -3,7 +3,10 @@
 A run is a recipe (``method``: a name in ``stein.methods.RECIPES`` or a ``Recipe``) plus the
 user's size, temperature and seed. The part fields (``formulation``, ``kernel``,
 ``step_rule``, ``preconditioner``, ``stopping``, ``box``, ``start``, ``finish``) and the
-budgets default to None, meaning "the recipe's"; a value given here replaces the recipe's.
+step budget default to None, meaning "the recipe's"; a value given here replaces the
+recipe's. The rest of a recipe (its schedule, its p-method settings) changes through
+``method=RECIPES[name].replace(...)``; how the program is evaluated (an executor) is the
+solver object's (``SvgdSolver(executor=...)``).
 """
 from __future__ import annotations
 
@@ -22,8 +25,7 @@ KERNELS = ("rbf", "independent")
 BOX_CHOICES = ("project", "reflect", "tanh", "sigmoid", "sin", "inequalities")
 
 #: Fields that hold objects (parts, callables): not representable in pydrake SolverOptions.
-OBJECT_FIELDS = ("start", "finish", "preconditioner", "stopping", "before_step", "executor",
-                 "program_factory")
+OBJECT_FIELDS = ("start", "finish", "preconditioner", "stopping", "before_step")
 
 #: Fields of earlier versions and what replaces each.
 REMOVED_FIELDS = {
@@ -34,6 +36,9 @@ REMOVED_FIELDS = {
     "include_log_det": "method=RECIPES['p'].replace(include_log_det=...)",
     "pooling": "method=RECIPES['p'].replace(pooling=...)",
     "inner_max_steps": "method=RECIPES[name].replace(inner_max_steps=...)",
+    "max_outer_iterations": "method=RECIPES[name].replace(max_outer_iterations=...) (the "
+                            "outer loop's length belongs to the recipe's penalty schedule; "
+                            "the run's budget is `max_steps`)",
     "inner_tolerance": "stopping=DisplacementTest(tolerance=...)",
     "hybrid_max_penalty": "method=RECIPES['hybrid'].replace(penalty_cap=...)",
     "hybrid_tolerance": "method=RECIPES['hybrid'].replace(phase_tolerance=...)",
@@ -41,6 +46,10 @@ REMOVED_FIELDS = {
     "feasibility_phase": "start=(InteriorStart(),)",
     "cost_hessian": "preconditioner=GaussNewton(cost_hessian)",
     "stationarity_tolerance": "stopping=StationarityTest(tolerance=...)",
+    "executor": "SvgdSolver(executor=..., program_factory=...) (how the program is "
+                "evaluated is the solver's, not the algorithm's)",
+    "program_factory": "SvgdSolver(executor=..., program_factory=...)",
+    "max_workers": "SvgdSolver(executor=..., program_factory=..., max_workers=...)",
 }
 
 
@@ -73,18 +82,13 @@ class SvgdOptions:
         ``Project(fn)``, ``InteriorStart()``); they never move a feasible particle.
     tolerance : float
         Max violation (equalities, inequalities, box) for a particle to count as feasible.
-    max_steps, max_outer_iterations : int, optional
-        Budgets of gradient steps in total and of outer iterations.
+    max_steps : int, optional
+        The budget of gradient steps in total.
     initial_std : float
         Standard deviation of the initial draw in unbounded coordinates.
     before_step : callable, optional
         ``before_step(step_index)`` before every gradient step, to redraw a stochastic
         objective (e.g. a point subset); pair it with ``step_rule="adam"`` or ``"fixed"``.
-    executor, program_factory, max_workers
-        Evaluate the per-particle (AutoDiff / Python-function) bindings in parallel over a
-        ``concurrent.futures.Executor``; each worker builds the program from the picklable
-        ``program_factory`` (checked against the solved program); ``max_workers`` (an int or
-        a pydrake ``Parallelism``) bounds the processes evaluating at once, this one included.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -105,12 +109,8 @@ class SvgdOptions:
     finish: Any = None
     tolerance: float = 1e-6
     max_steps: Optional[int] = None
-    max_outer_iterations: Optional[int] = None
     initial_std: float = 1.0
     before_step: Any = None
-    executor: Any = None
-    program_factory: Any = None
-    max_workers: Optional[int] = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -135,10 +135,8 @@ class SvgdOptions:
             value = getattr(self, name)
             if not (_is_number(value) and 0 < value < float("inf")):
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
-        for name in ("max_steps", "max_outer_iterations"):
-            value = getattr(self, name)
-            if value is not None and not (_is_int(value) and value >= 1):
-                raise ValueError(f"`{name}` must be a positive int, got {value!r}")
+        if self.max_steps is not None and not (_is_int(self.max_steps) and self.max_steps >= 1):
+            raise ValueError(f"`max_steps` must be a positive int, got {self.max_steps!r}")
         for name in ("record_particles", "verbose"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False, got {getattr(self, name)!r}")
@@ -158,26 +156,6 @@ class SvgdOptions:
                     raise ValueError(f"`{name}` must be a tuple of parts (callables such as "
                                      f"Restore()), got {value!r}")
                 object.__setattr__(self, name, tuple(value))
-        if self.executor is not None and not callable(getattr(self.executor, "submit", None)):
-            raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
-                             f"submit()), got {type(self.executor).__name__}")
-        if self.executor is not None and self.program_factory is None:
-            raise ValueError("`executor` needs `program_factory`: a MathematicalProgram cannot "
-                             "be pickled, so each worker builds its own copy from a picklable "
-                             "callable that returns it")
-        if self.program_factory is not None and not callable(self.program_factory):
-            raise ValueError(f"`program_factory` must be callable, got "
-                             f"{type(self.program_factory).__name__}")
-        if self.program_factory is not None and self.executor is None:
-            raise ValueError("`program_factory` is only used with `executor`; pass an executor "
-                             "or drop the factory")
-        if callable(getattr(self.max_workers, "num_threads", None)):
-            # pydrake.common.Parallelism, Drake's own governor: take its thread count.
-            object.__setattr__(self, "max_workers", int(self.max_workers.num_threads()))
-        if self.max_workers is not None and not (
-                _is_int(self.max_workers) and self.max_workers >= 1):
-            raise ValueError(f"`max_workers` must be a positive int or None, got "
-                             f"{self.max_workers!r}")
         if self.seed is not None and not (_is_int(self.seed) and self.seed >= 0):
             raise ValueError(f"`seed` must be a non-negative int or None, got {self.seed!r}")
 
@@ -188,7 +166,7 @@ class SvgdOptions:
         recipe = get_recipe(self.method)
         changes = {name: getattr(self, name) for name in
                    ("formulation", "kernel", "step_rule", "box", "start", "finish",
-                    "max_steps", "max_outer_iterations") if getattr(self, name) is not None}
+                    "max_steps") if getattr(self, name) is not None}
         if "formulation" in changes:
             changes["formulation_parameters"] = {}
         if "step_rule" in changes:

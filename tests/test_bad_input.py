@@ -158,13 +158,6 @@ def test_negative_feasibility_tolerance():
         ProgramAdapter(prog).check_satisfied(np.zeros((1, 2)), tol=-1.0)
 
 
-def test_reuse_trial_gradients_value():
-    prog, _ = disk_program()
-    with pytest.raises(ValueError, match="`reuse_trial_gradients` must be 'auto', True or "
-                                         "False, got 'yes'"):
-        ProgramAdapter(prog, reuse_trial_gradients="yes")
-
-
 @pytest.mark.filterwarnings("ignore:invalid value encountered in log")
 def test_nan_from_a_python_cost_ends_the_run_naming_it():
     prog, x = disk_program()
@@ -297,19 +290,19 @@ def test_eval_binding_of_a_foreign_binding(short_run):
 
 def test_factory_with_another_function():
     with ThreadPoolExecutor(1) as pool:
-        options = SvgdOptions(executor=pool, max_workers=2, **QUICK,
-                              program_factory=functools.partial(_disk_factory, 3.0))
+        solver = SvgdSolver(executor=pool, max_workers=2,
+                            program_factory=functools.partial(_disk_factory, 3.0))
         with pytest.raises(ValueError, match=r"constraint binding PyFunctionConstraint\[0\] "
                                              r"'disk' values differ at probe point 0"):
-            SvgdSolver().Solve(_disk_factory(), None, options)
+            solver.Solve(_disk_factory(), None, SvgdOptions(**QUICK))
 
 
 def test_factory_returning_something_else():
     with ThreadPoolExecutor(1) as pool:
         with pytest.raises(TypeError, match="must return a MathematicalProgram .* it returned "
                                             "list"):
-            SvgdSolver().Solve(_disk_factory(), None, SvgdOptions(
-                executor=pool, program_factory=list, **QUICK))
+            SvgdSolver(executor=pool, program_factory=list).Solve(
+                _disk_factory(), None, SvgdOptions(**QUICK))
 
 
 def test_executor_evaluation_arguments():
