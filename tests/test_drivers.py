@@ -12,7 +12,7 @@ from drake_svgd.stein.formulations import (
 )
 from drake_svgd.stein.kernels import IndependentKernel, RBFKernel
 from drake_svgd.stein.methods import Recipe
-from drake_svgd.stein.preconditioners import GaussNewton, Identity
+from drake_svgd.stein.preconditioners import GaussNewton, Identity, SecantCurvature
 from drake_svgd.stein.problem import CallbackProblem
 from drake_svgd.stein.step_size import (
     BacktrackingLineSearch,
@@ -47,17 +47,19 @@ def _unit_disk(X):
 
 def _run(problem, X0, formulation=None, kernel=None, step_rule=None, method="Q", alpha=1.0,
          tolerance=1e-6, inner_tolerance=1e-4, stationarity_tolerance=None, cost_hessian=None,
-         box="project", pooling="min", record_particles=False, **budget):
+         box="project", pooling="min", record_particles=False, preconditioner=None, **budget):
     """``run`` with the parts built here: AL, RBF and the shared line search unless given;
     the displacement test, or the stationarity test when ``stationarity_tolerance`` is
-    set; the Gauss-Newton metric of ``cost_hessian`` when given; ``budget`` is
+    set; the Gauss-Newton metric of ``cost_hessian`` (or ``preconditioner``) when given;
+    ``budget`` is
     :class:`Budget`'s fields."""
     stopping = (DisplacementTest(inner_tolerance) if stationarity_tolerance is None
                 else StationarityTest(stationarity_tolerance))
     parts = Parts(direction=DIRECTIONS[method](),
                   formulation=formulation or AugmentedLagrangian(),
                   kernel=kernel or RBFKernel(), step_rule=step_rule or BacktrackingLineSearch(),
-                  preconditioner=Identity() if cost_hessian is None else GaussNewton(cost_hessian),
+                  preconditioner=preconditioner or (Identity() if cost_hessian is None
+                                                    else GaussNewton(cost_hessian)),
                   stopping=stopping, box=box, pooling=pooling)
     return run(problem, X0, parts, alpha=alpha, tolerance=tolerance, budget=Budget(**budget),
                record_particles=record_particles)
@@ -398,3 +400,56 @@ def test_a_rejected_step_does_not_shrink_the_later_steps(stationarity):
     assert accepted == [True] * 4 + [False] + [True] * 3
     sizes = [info.step_size for info in rule.infos]
     assert sizes[5] == sizes[3] == 0.8 and sizes[6] == 0.8
+
+
+def test_secant_curvature_satisfies_the_secant_equation_and_stays_positive_definite():
+    # An indefinite cost Hessian (eigenvalues 3 and -1): undamped pairs are satisfied exactly
+    # (B s = y), damped ones keep B positive definite; a particle that did not move keeps B.
+    rng = np.random.default_rng(0)
+    H = np.array([[1.0, 2.0], [2.0, 1.0]])
+    secant = SecantCurvature()
+    B = secant.init(3, 2)
+    moved = np.array([True, True, False])
+    for _ in range(30):
+        s = rng.normal(size=(3, 2))
+        y = s @ H
+        B_new = secant.observe(B, s, y, moved)
+        np.testing.assert_array_equal(B_new[2], 0.0)
+        for i in (0, 1):
+            sBs = s[i] @ B[i] @ s[i]
+            if sBs > 0 and s[i] @ y[i] >= secant.damping * sBs:
+                np.testing.assert_allclose(B_new[i] @ s[i], y[i], rtol=1e-8, atol=1e-10)
+            assert np.linalg.eigvalsh(B_new[i])[0] >= -1e-12 * np.abs(B_new[i]).max()
+        B = B_new
+
+
+def test_secant_curvature_starts_from_the_curvature_along_the_first_step():
+    # f = x0^2 + 50 x1^2 (Hessian diag(2, 100)); a first step along x0 sets B = 2 I (the
+    # curvature along the step), not y y^T / s^T y.
+    secant = SecantCurvature()
+    B = secant.observe(secant.init(1, 2), np.array([[0.1, 0.0]]), np.array([[0.2, 0.0]]),
+                       np.array([True]))
+    np.testing.assert_allclose(B[0], 2.0 * np.eye(2))
+
+
+def test_secant_metric_keeps_the_optimum_of_a_nonquadratic_cost():
+    # f = sum(x^4)/4 + sum(x^2)/2 with x0 + x1 >= 1, kernel off: every particle must reach
+    # the constrained optimum x0 = x1 = 1/2 (the metric changes the path, not the fixed
+    # point), and in fewer steps than plain gradient steps with the same stopping test.
+    def cost(X):
+        return np.sum(X ** 4 / 4 + X ** 2 / 2, axis=1), X ** 3 + X
+
+    def halfplane(X):
+        return (1.0 - X[:, 0] - X[:, 1])[:, None], np.tile([[[-1.0, -1.0]]], (X.shape[0], 1, 1))
+
+    problem = CallbackProblem(2, cost, inequalities=halfplane)
+    X0 = np.random.default_rng(1).uniform(-2, 0, size=(4, 2))
+    common = dict(formulation=QuadraticPenalty(initial_penalty=0.1, max_penalty=1e12),
+                  kernel=IndependentKernel(), method="Q", alpha=1.0, tolerance=1e-8,
+                  max_steps=20000, max_outer_iterations=60)
+    parts_kw = dict(stationarity_tolerance=1e-10, **common)
+    out = _run(problem, X0, preconditioner=GaussNewton(SecantCurvature()), **parts_kw)
+    assert out.inner_converged and np.all(out.violation <= 1e-8)
+    np.testing.assert_allclose(out.particles, 0.5, atol=1e-6)
+    plain = _run(problem, X0, inner_tolerance=1e-9, **common)
+    assert out.num_steps < plain.num_steps, (out.num_steps, plain.num_steps)

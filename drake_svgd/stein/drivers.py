@@ -320,8 +320,16 @@ def build_step(run_: _Run):
         geometry = Geometry(alpha * df, grad_L, grad_U, dy_dx, Jh, Jg,
                             _kernel_evaluation(parts.kernel, X))
         raw = parts.direction(geometry)
+        active = None
+        if type(box) is Projection:
+            # Coordinates on a bound that the direction pushes through (a fixed variable,
+            # lower = upper, always): the metric is solved on the others only (projected
+            # Newton), so the direction stays one of descent.
+            active = ((X <= box.lower) & (raw < 0)) | ((X >= box.upper) & (raw > 0))
+            raw = np.where(active, 0.0, raw)
         context = CurvatureContext(alpha, parts.formulation, params, E,
-                                   parts.direction.smooths_curvature, state.curvature)
+                                   parts.direction.smooths_curvature, state.curvature,
+                                   active)
         phi = parts.preconditioner(raw, geometry, context)
         if type(box) is Projection:
             # Projected direction (after P, which could turn it back through the bound): a

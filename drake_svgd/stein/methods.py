@@ -21,7 +21,7 @@ from .exact import MetropolisMoves
 from .finish import FeasibleStart, Reseed, Restore
 from .formulations import make_formulation
 from .kernels import IndependentKernel, RBFKernel
-from .preconditioners import ConstantMetric, GaussNewton, Identity
+from .preconditioners import ConstantMetric, GaussNewton, Identity, SecantCurvature
 from .step_size import make_step_rule
 from .stopping import DisplacementTest, RelativeStationarityTest, StationarityTest
 
@@ -219,18 +219,20 @@ RECIPES["manifold_hybrid"] = RECIPES["capped_p"].replace(
 
 
 def for_problem(recipe: Recipe, problem) -> Recipe:
-    """Resolve ``preconditioner="auto"``: the Gauss-Newton metric with the problem's constant
-    cost Hessian, and the Newton-decrement stationarity test that goes with it, when the
-    problem has one (every cost linear or quadratic) and it is positive definite; otherwise
-    no preconditioner and the recipe's own stopping test."""
+    """Resolve ``preconditioner="auto"``: the Gauss-Newton metric and the Newton-decrement
+    stationarity test that goes with it. Its cost part is the problem's constant cost
+    Hessian when it has one (every cost linear or quadratic) and it is positive definite,
+    otherwise a per-particle secant estimate (:class:`SecantCurvature`)."""
     if not (isinstance(recipe.preconditioner, str) and recipe.preconditioner == "auto"):
         return recipe
     hessian = getattr(problem, "constant_cost_hessian", None)
     H = hessian() if callable(hessian) else None
     if H is not None and np.all(np.isfinite(H)) and np.allclose(H, H.T) \
             and np.linalg.eigvalsh(H)[0] > 1e-12 * max(1.0, float(np.abs(H).max())):
-        return recipe.replace(preconditioner=GaussNewton(H), stopping=StationarityTest(1e-3))
-    return recipe.replace(preconditioner=None)
+        metric = GaussNewton(H)
+    else:
+        metric = GaussNewton(SecantCurvature())
+    return recipe.replace(preconditioner=metric, stopping=StationarityTest(1e-3))
 
 
 def get_recipe(method) -> Recipe:

@@ -37,6 +37,7 @@ class CurvatureContext(NamedTuple):
     evaluation: object
     smooth: bool            # average the metric over neighbours (p method)
     state: object = None    # the preconditioner's own state (``init``/``observe``)
+    active: object = None   # (n, d) coordinates held on a bound: not part of the solve
 
 
 def _check_spd(M: np.ndarray, d: int, option: str) -> np.ndarray:
@@ -177,7 +178,7 @@ class GaussNewton:
             return gauss_newton_direction(
                 phi, A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
                 context.formulation, context.params, context.evaluation,
-                geometry.kernel.matrix, not context.smooth)
+                geometry.kernel.matrix, not context.smooth, context.active)
 
     def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray:
         # phi_i . A_i phi_i = phi_i . raw_i
@@ -199,9 +200,11 @@ def residual_curvature(formulation, params, E, delta: float = 1e-7):
     return np.nan_to_num(kh, posinf=0.0, neginf=0.0), np.nan_to_num(kg, posinf=0.0, neginf=0.0)
 
 
-def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q):
+def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
+                           active=None):
     """M^-1 phi, batched, with the cost part ``A_cost`` (n, d, d) given; see
-    :class:`GaussNewton` (``is_q``: no smoothing over neighbours)."""
+    :class:`GaussNewton` (``is_q``: no smoothing over neighbours). Coordinates marked
+    ``active`` (n, d) are left out of the solve and get 0."""
     n, d = phi.shape
     kh, kg = residual_curvature(formulation, params, E)
     A_pen = np.zeros((n, d, d))
@@ -216,4 +219,12 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q)
     # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0).
     ridge = 1e-12 * np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
     M += (ridge + 1e-300)[:, None, None] * np.eye(d)[None]
+    if active is not None and active.any():
+        free = ~active
+        scale = np.maximum(np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1), 1e-300)
+        M = M * (free[:, :, None] & free[:, None, :])
+        M[active] = 0.0
+        idx = np.nonzero(active)
+        M[idx[0], idx[1], idx[1]] = scale[idx[0]]
+        phi = np.where(active, 0.0, phi)
     return np.linalg.solve(M, phi[..., None])[..., 0]
