@@ -52,6 +52,7 @@ from drake_svgd.diagnostics import mean_emd, noise_floor  # noqa: E402
 from drake_svgd.problems.exact_targets import exact_targets, moment_scores  # noqa: E402
 from drake_svgd.program import ProgramAdapter  # noqa: E402
 from drake_svgd.stein.discrepancy import problem_stein_discrepancy  # noqa: E402
+from drake_svgd.stein.finish import Reseed, Restore  # noqa: E402
 
 BOUND_TOLERANCE = 1e-6
 
@@ -169,6 +170,9 @@ def main(argv=None) -> int:
     ap.add_argument("--full", action="store_true", help="adds the d = 100 Gaussian")
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                     help="an SvgdOptions field for every run (repeatable)")
+    ap.add_argument("--svgd-phase", action="store_true",
+                    help="the default without its Metropolis finish "
+                         "(finish=(Restore(), Reseed())): what the SVGD phase alone gives")
     ap.add_argument("--references", type=int, default=3,
                     help="independent exact sets for the EMD and its noise floor")
     ap.add_argument("--null-sets", type=int, default=20,
@@ -179,6 +183,8 @@ def main(argv=None) -> int:
         os.path.dirname(os.path.abspath(__file__)), "results", "distributions.json"))
     args = ap.parse_args(argv)
     options = parse_options(args.option)
+    if args.svgd_phase:
+        options["finish"] = (Restore(), Reseed())
     SvgdOptions(**options)   # bad option names or values fail here, before any run
     dims = args.dims or ([2, 10, 100] if args.full else [2, 10])
 

@@ -13,8 +13,10 @@ from drake_svgd.program import ProgramAdapter
 from drake_svgd.stein.exact import (
     MetropolisMoves,
     init_chains,
+    log_folded_density,
     metropolis_move,
     project_along_normals,
+    reflect_into_box,
     run_chains,
     tangent_part,
     target_from_problem,
@@ -351,3 +353,86 @@ def test_module_does_not_import_pydrake():
     code = ("import sys, drake_svgd.stein.exact; "
             "sys.exit(int(any(m.split('.')[0] == 'pydrake' for m in sys.modules)))")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# ------------------------------------------------------------------- reflection at the box
+def test_folded_density_by_hand():
+    # N(-0.1, 1) folded at 0 onto [0, inf): at y = 0.2 the points folding there are 0.2 and
+    # -0.2, so the density is exp(-0.3^2 / 2) + exp(-0.1^2 / 2) (no upper face).
+    Y, M, s = np.array([[0.2]]), np.array([[-0.1]]), np.ones(1)
+    got = log_folded_density(Y, M, s, np.zeros(1), np.full(1, np.inf))
+    np.testing.assert_allclose(got, np.log(np.exp(-0.045) + np.exp(-0.005)), rtol=1e-14)
+    # In [0, 1] the image at the upper face is 2 - 0.2 = 1.8, 1.9 from the mean.
+    got = log_folded_density(Y, M, s, np.zeros(1), np.ones(1))
+    np.testing.assert_allclose(got, np.log(np.exp(-0.045) + np.exp(-0.005)
+                                           + np.exp(-1.9 ** 2 / 2)), rtol=1e-14)
+    # One fold only: -0.3 folds to 0.3 in [0, 1]; -1.5 would need a second fold.
+    Y, inside = reflect_into_box(np.array([[-0.3], [-1.5], [1.2]]), np.zeros(1), np.ones(1))
+    np.testing.assert_allclose(Y[[0, 2], 0], [0.3, 0.8])
+    assert inside.tolist() == [True, False, True]
+
+
+def _box_problem():
+    """f = 2 x1 + x2 on [0, 1] x [0, inf): x1 a rate-2 exponential cut at 1, x2 ~ Exp(1);
+    the Langevin drift pushes both toward their lower face."""
+    def cost(X):
+        return 2.0 * X[:, 0] + X[:, 1], np.tile([2.0, 1.0], (X.shape[0], 1))
+
+    return CallbackProblem(2, cost, lower=np.zeros(2), upper=np.array([1.0, np.inf]))
+
+
+def _box_exact(n, rng):
+    u = rng.uniform(size=(n, 2))
+    return np.c_[-np.log1p(-u[:, 0] * (1 - np.exp(-2.0))) / 2.0, -np.log1p(-u[:, 1])]
+
+
+def _box_bins(X):
+    return np.minimum((X[:, 0] * 4).astype(int), 3) * 4 + np.minimum(
+        (X[:, 1] * 2).astype(int), 3)
+
+
+def _box_chi2(run_X, rng, n):
+    expected = np.bincount(_box_bins(_box_exact(400_000, rng)), minlength=16) / 400_000 * n
+    counts = np.bincount(_box_bins(run_X), minlength=16)
+    return float(np.sum((counts - expected) ** 2 / expected))
+
+
+def test_reflected_langevin_moves_keep_a_box_law_stationary(monkeypatch):
+    from scipy.stats import chi2
+
+    import drake_svgd.stein.exact as exact
+
+    target = target_from_problem(_box_problem())
+    n = 20_000
+    X = _box_exact(n, np.random.default_rng(0))
+    run = run_chains(target, init_chains(target, X, 0.6), 1.0, 20, np.random.default_rng(1),
+                     proposal="langevin")
+    assert run.acceptance > 0.5
+    # 16 cells, chi2 with 15 dof below its 0.999 quantile (37.7; the reference's own noise
+    # adds 5 %).
+    assert _box_chi2(run.state.X, np.random.default_rng(2), n) < chi2.ppf(0.999, 15)
+    # The test has power: folding without the images' terms in the proposal density
+    # (a plain Gaussian ratio) piles particles on the faces and fails it by far.
+    monkeypatch.setattr(exact, "log_folded_density", lambda Y, M, s, lower, upper:
+                        -np.sum((Y - M) ** 2, axis=1) / (2.0 * s ** 2))
+    wrong = run_chains(target, init_chains(target, X, 0.6), 1.0, 20,
+                       np.random.default_rng(1), proposal="langevin")
+    assert _box_chi2(wrong.state.X, np.random.default_rng(2), n) > 10 * chi2.ppf(0.999, 15)
+
+
+def test_moves_dissolve_a_pile_on_the_bound_of_the_half_line():
+    target, problem = _adapter("half_line_exponential")
+    X0 = np.zeros((400, 1))                  # every particle on the face x = 0
+    X, report = MetropolisMoves(alpha=1.0, num_moves=50)(problem, X0, TOLERANCE,
+                                              np.random.default_rng(1))
+    # No spread to take a first step from (0.1 by default); the trial proposals find one
+    # of order 1, the scale of Exp(1), within a few doublings.
+    assert report["num_step_trials"] <= 8 and 0.5 < report["first_step_size"] < 4.0
+    assert np.mean(X[:, 0] <= 1e-6) == 0.0
+    # 400 particles: the mean of an i.i.d. Exp(1) set has sd 0.05, so 0.15 is 3 sd; the
+    # chains started at 0 add their own correlation. Rejecting at the face instead of
+    # reflecting, the same moves leave the mean at 0.85 (this seed).
+    assert abs(X.mean() - 1.0) < 0.15
+    X, _ = MetropolisMoves(alpha=1.0, num_moves=50, reflect=False)(
+        problem, X0, TOLERANCE, np.random.default_rng(1))
+    assert X.mean() < 0.9

@@ -121,6 +121,33 @@ def project_along_normals(equalities: Callable, Y0: np.ndarray, N: np.ndarray,
     return Y, ok
 
 
+def reflect_into_box(Z: np.ndarray, lower: np.ndarray, upper: np.ndarray
+                     ) -> Tuple[np.ndarray, np.ndarray]:
+    """Each coordinate of ``Z`` (n, d) folded once at the face it crossed (``z < l`` to
+    ``2 l - z``, ``z > u`` to ``2 u - z``), and whether each row then lies in the box (a row
+    that would need a second fold, ``z`` outside ``[2 l - u, 2 u - l]``, is not)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        Y = np.where(Z < lower, 2.0 * lower - Z, np.where(Z > upper, 2.0 * upper - Z, Z))
+        inside = np.all((Y >= lower) & (Y <= upper), axis=1)
+    return Y, inside
+
+
+def log_folded_density(Y: np.ndarray, M: np.ndarray, s: np.ndarray, lower: np.ndarray,
+                       upper: np.ndarray) -> np.ndarray:
+    """log of the density at ``Y`` (n, d) of ``N(M, s^2 I)`` folded once into the box (up to
+    a constant shared by every row with the same ``s``): per coordinate, the Gaussian summed
+    over the points that fold onto ``y``, which are ``y``, ``2 l - y`` and ``2 u - y`` (the
+    last two where the face is finite)."""
+    s2 = 2.0 * s[:, None] ** 2
+    terms = [-(Y - M) ** 2 / s2]
+    with np.errstate(invalid="ignore", over="ignore"):
+        for face in (lower, upper):
+            finite = np.broadcast_to(np.isfinite(face), Y.shape)
+            image = np.where(finite, 2.0 * np.where(np.isfinite(face), face, 0.0) - Y, 0.0)
+            terms.append(np.where(finite, -(image - M) ** 2 / s2, -np.inf))
+    return np.sum(np.logaddexp.reduce(np.stack(terms), axis=0), axis=1)
+
+
 # -------------------------------------------------------------------------------- target
 class Point(NamedTuple):
     """What a move needs at ``n`` points: cost f (n,), its gradient (n, d) or None, the
@@ -140,7 +167,9 @@ class ConstrainedTarget(NamedTuple):
     ``point(Z) -> Point``; ``equalities(Z) -> (h (n, m), J (n, m, d))`` (the projection's
     Newton steps need only these); ``violation(Z) -> (n,)`` the max constraint violation
     (which start points are eligible); ``num_vars``, ``num_equalities``; ``has_gradient``
-    when ``point`` returns the cost gradient (for the Langevin proposal).
+    when ``point`` returns the cost gradient (for the Langevin proposal); ``lower`` and
+    ``upper`` (d,) the box, at which a move without equalities reflects (None: the box is
+    left to ``point``'s rejection).
     """
 
     point: Callable[[np.ndarray], Point]
@@ -149,6 +178,8 @@ class ConstrainedTarget(NamedTuple):
     num_vars: int
     num_equalities: int
     has_gradient: bool
+    lower: Optional[np.ndarray] = None
+    upper: Optional[np.ndarray] = None
 
 
 def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
@@ -181,7 +212,7 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
         return np.where(np.isfinite(v), v, np.inf)
 
     return ConstrainedTarget(point, equalities, violation, d, int(problem.num_equalities),
-                             True)
+                             True, lower, upper)
 
 
 def target_from_callables(equalities: Callable, cost: Callable, allowed: Callable,
@@ -288,15 +319,17 @@ def init_chains(target: ConstrainedTarget, X: np.ndarray, step) -> ChainState:
 def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
                     rng: np.random.Generator, proposal: str = "random_walk",
                     projection_tolerance: float = 1e-10, max_newton: int = 30,
-                    reverse_tolerance: float = 1e-3, active: Optional[np.ndarray] = None
-                    ) -> Tuple[ChainState, MoveInfo]:
+                    reverse_tolerance: float = 1e-3, active: Optional[np.ndarray] = None,
+                    reflect: bool = True) -> Tuple[ChainState, MoveInfo]:
     """One Metropolis-adjusted move of every particle (see the module docstring).
 
     ``proposal`` is ``"random_walk"`` or ``"langevin"`` (resolved, not ``"auto"``);
     ``reverse_tolerance`` is the reverse projection's allowed miss of the start point, in
     units of the particle's step size; ``active`` (n,) bool marks the particles that move
-    (the others are left as they are). The random draws are the same whatever ``active``
-    is, so a seeded ``rng`` gives the same chain.
+    (the others are left as they are); ``reflect`` folds a proposal without equalities back
+    into the target's box (:func:`reflect_into_box`, with the folded proposal density in the
+    ratio) instead of rejecting it. The random draws are the same whatever ``active`` is, so
+    a seeded ``rng`` gives the same chain.
     """
     X, P, s = state.X, state.point, state.step
     n, d = X.shape
@@ -305,14 +338,21 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     log_u = np.log(rng.uniform(size=n))
     active = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     s2 = s[:, None] ** 2
+    box = (reflect and not m and target.lower is not None
+           and bool(np.any(np.isfinite(target.lower)) or np.any(np.isfinite(target.upper))))
     if proposal == "langevin":
         with np.errstate(invalid="ignore", over="ignore"):
             mean_x = X - 0.5 * s2 * alpha * P.gradient
             Y = mean_x + s[:, None] * xi
         ok = active.copy()
     else:
+        mean_x = X
         V = s[:, None] * xi
         Y, ok = X + V, active.copy()
+    if box:
+        Y, inside = reflect_into_box(Y, target.lower, target.upper)
+        ok &= inside
+    elif proposal != "langevin":
         if m:
             rows = np.flatnonzero(active)
             V[rows] = tangent_part(P.jacobian[rows], V[rows])
@@ -328,6 +368,13 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     with np.errstate(invalid="ignore", over="ignore"):
         if proposal == "langevin":
             mean_y = Y - 0.5 * s2 * alpha * np.where(ok[:, None], Q.gradient, 0.0)
+        else:
+            mean_y = Y
+        if box:
+            log_q = (log_folded_density(X, mean_y, s, target.lower, target.upper)
+                     - log_folded_density(Y, mean_x, s, target.lower, target.upper))
+            W = None
+        elif proposal == "langevin":
             log_q = (np.sum((Y - mean_x) ** 2, 1) - np.sum((X - mean_y) ** 2, 1)) / (2 * s2[:, 0])
             W = None
         else:
@@ -356,6 +403,34 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     distance = np.where(accept, np.linalg.norm(Y - X, axis=1), 0.0)
     return ChainState(X_new, P_new, s), MoveInfo(accept, probability, distance,
                                                  reverse_rejected)
+
+
+def search_step_size(target: ConstrainedTarget, state: ChainState, alpha: float,
+                     rng: np.random.Generator, proposal: str, target_acceptance: float,
+                     active: Optional[np.ndarray] = None, reflect: bool = True,
+                     max_doublings: int = 12, **move_options) -> Tuple[float, int]:
+    """A first step size shared by every particle, grown before the moves on trial
+    proposals that move nothing: doubled while the particles' mean acceptance probability
+    stays above ``target_acceptance`` (the doubling half of Hoffman & Gelman 2014, Alg. 4,
+    pooled over the particles); the geometric mean of the last two tried.
+
+    A set that has collapsed (SVGD's under-spread in dimension, a pile on a face) gives a
+    first step from too little spread, which the burn-in's shrinking gains grow too slowly;
+    a step 2^k too short costs k + 1 batched evaluations here. It never shrinks the step:
+    particles on an inequality's face reject half the proposals at any step, and halving
+    for them would stop every chain; a step too long is left to the burn-in. Returns the
+    step and the number of trials."""
+    active = (np.ones(state.X.shape[0], dtype=bool) if active is None
+              else np.asarray(active, dtype=bool))
+    step = float(np.median(state.step[active]))
+    for tries in range(1, max_doublings + 1):
+        _, info = metropolis_move(target, state._replace(step=np.full_like(state.step, step)),
+                                  alpha, rng, proposal, active=active, reflect=reflect,
+                                  **move_options)
+        if not float(np.mean(info.probability[active])) > target_acceptance:
+            return (float(step / np.sqrt(2.0)) if tries > 1 else step), tries
+        step *= 2.0
+    return step / 2.0, max_doublings
 
 
 def adapt_step_size(step: np.ndarray, probability: np.ndarray, target_acceptance: float,
@@ -388,10 +463,10 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
                rng: np.random.Generator, burn_in: int = 0, proposal: str = "random_walk",
                target_acceptance: float = 0.4, projection_tolerance: float = 1e-10,
                max_newton: int = 30, active: Optional[np.ndarray] = None,
-               record_every: Optional[int] = None) -> ChainRun:
+               record_every: Optional[int] = None, reflect: bool = True) -> ChainRun:
     """``num_moves`` moves of every chain, the step size adapted during the first ``burn_in``
     of them (:func:`adapt_step_size`) and fixed after; ``record_every`` k keeps the particles
-    every k moves (and the start)."""
+    every k moves (and the start); ``reflect`` as in :func:`metropolis_move`."""
     if not (isinstance(num_moves, (int, np.integer)) and num_moves >= 0):
         raise ValueError(f"`num_moves` must be an int >= 0, got {num_moves!r}")
     if not (isinstance(burn_in, (int, np.integer)) and 0 <= burn_in <= num_moves):
@@ -405,7 +480,8 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     num_reverse_rejected = 0
     for t in range(num_moves):
         state, info = metropolis_move(target, state, alpha, rng, proposal,
-                                      projection_tolerance, max_newton, active=active)
+                                      projection_tolerance, max_newton, active=active,
+                                      reflect=reflect)
         moved = info.accepted[active]
         if t < burn_in:
             burn_rate.append(moved.mean() if moved.size else np.nan)
@@ -451,8 +527,17 @@ class MetropolisMoves:
         0.4 for the random walk and 0.55 for Langevin by default (near their optima for a
         Gaussian target in a few to many dimensions, 0.23-0.44 and 0.57).
     step_size : float, optional
-        The first step size of every particle; from the particles' spread by default
-        (:func:`initial_step_size`).
+        The first step size of every particle; by default from the particles' spread
+        (:func:`initial_step_size`), then doubled on trial proposals while the mean
+        acceptance probability stays above ``target_acceptance`` (``search_step``,
+        :func:`search_step_size`).
+    search_step : bool
+        Grow the first step by that search (only without ``step_size``).
+    reflect : bool
+        Without equalities, fold a proposal that leaves the box back into it (with the folded
+        proposal density in the ratio, so the move stays exact) instead of rejecting it: a
+        particle on a face then moves as freely as one inside. With equalities the box is by
+        rejection.
     projection_tolerance : float, optional
         ``max |h|`` the projection's Newton iterations reach; ``1e-3 * tolerance`` (at least
         1e-12) by default, so a moved particle satisfies the equalities well within the
@@ -471,6 +556,8 @@ class MetropolisMoves:
     step_size: Optional[float] = None
     projection_tolerance: Optional[float] = None
     max_newton: int = 30
+    reflect: bool = True
+    search_step: bool = True
     name = "metropolis"
 
     def __post_init__(self):
@@ -546,10 +633,17 @@ class MetropolisMoves:
         step = (self.step_size if self.step_size is not None else
                 initial_step_size(start[eligible], d - target.num_equalities, proposal))
         state = init_chains(target, start, step)
+        num_trials = 0
+        if self.step_size is None and self.search_step:
+            step, num_trials = search_step_size(
+                target, state, self.alpha, rng, proposal, accept_goal, active=eligible,
+                reflect=self.reflect, projection_tolerance=projection_tolerance,
+                max_newton=self.max_newton)
+            state = state._replace(step=np.full(n, step))
         run = run_chains(target, state, self.alpha, int(self.num_moves), rng, burn_in=burn_in,
                          proposal=proposal, target_acceptance=accept_goal,
                          projection_tolerance=projection_tolerance,
-                         max_newton=self.max_newton, active=eligible)
+                         max_newton=self.max_newton, active=eligible, reflect=self.reflect)
         X_new = np.where(eligible[:, None], run.state.X, X)
         # Every accepted point is in the support; this guards the contract regardless.
         worse = target.violation(X_new) > np.maximum(tolerance, target.violation(X))
@@ -563,5 +657,7 @@ class MetropolisMoves:
                        "max_move_distance": float(moved.max()),
                        "mean_accepted_step": run.mean_accepted_distance,
                        "median_step_size": float(np.median(run.state.step[eligible])),
+                       "first_step_size": float(np.median(state.step[eligible])),
+                       "num_step_trials": num_trials,
                        "num_reverse_rejected": run.num_reverse_rejected,
                        "num_reverted": int(worse.sum())}
