@@ -201,6 +201,7 @@ class SvgdResult:
     num_redrawn: int = 0
     _index: Dict[int, int] = field(default_factory=dict, repr=False)
     _trust: Any = field(default=None, repr=False)
+    _problem: Any = field(default=None, repr=False)
 
     def __post_init__(self):
         if self.decision_variables is not None and not self._index:
@@ -377,6 +378,35 @@ class SvgdResult:
                              "run that made it")
         return self._trust(curvature=curvature)
 
+    def trust_summary(self, num_moves: int = 20, seed: int = 0):
+        """A cheap verdict on the particles from exact moves
+        (:class:`~drake_svgd.stein.discrepancy.MoveTrust`, rule in
+        :func:`~drake_svgd.stein.discrepancy.move_trust`).
+
+        When the run ended with Metropolis-adjusted moves (the default's finish), free: the
+        final set under the fixed-step moves the finish already made (acceptance, squared
+        jump against the spread per coordinate, effective size, particles that never moved,
+        drift of the moments). Otherwise ``num_moves`` such moves from the result's
+        particles are made now, on a copy (about ``num_moves`` batched evaluations of the
+        program with gradients, seeded by ``seed``), and judge the particles as they are:
+        a set the moves carry elsewhere was not the target's.
+        """
+        reports = [r for r in (self.restoration or {}).get("finish", [])
+                   if r.get("trust") is not None]
+        if reports:
+            return reports[-1]["trust"]
+        if self._problem is None:
+            raise ValueError("this result was built without its problem; trust_summary() "
+                             "needs the run that made it")
+        from .stein.exact import MetropolisMoves
+        _, report = MetropolisMoves(alpha=self.options.alpha, num_moves=num_moves)(
+            self._problem, self.particles, self.tolerance, np.random.default_rng(seed))
+        if report.get("start_trust") is None:
+            from .stein.discrepancy import move_trust
+            return move_trust(self.particles, self.particles, np.zeros(len(self.costs)),
+                              float("nan"), 0)
+        return report["start_trust"]
+
     def summary(self) -> str:
         notes = []
         if self.num_restored:
@@ -388,6 +418,10 @@ class SvgdResult:
             notes.append(f"{self.num_nonfinite} particle-steps held back at non-finite values")
         if self.num_redrawn:
             notes.append(f"{self.num_redrawn} initial particles moved off non-finite values")
+        trust = [r["trust"] for r in (self.restoration or {}).get("finish", [])
+                 if r.get("trust") is not None]
+        if trust:
+            notes.append("moves " + ("trusted" if trust[-1].trusted else "NOT trusted"))
         extra = "".join(f", {note}" for note in notes)
         return (f"SVGD {self.status.value}: {self.message}; {len(self.costs)} particles, "
                 f"{self.num_gradient_steps} gradient steps, {self.num_outer_iterations} outer "

@@ -99,7 +99,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
         restoration=moves, stop_reason=out.stop_reason,
         num_rejected_steps=out.num_rejected_steps, num_nonfinite=out.num_nonfinite,
         num_redrawn=out.num_redrawn,
-        _trust=functools.partial(_trust, problem, particles, options.alpha))
+        _trust=functools.partial(_trust, problem, particles, options.alpha), _problem=problem)
 
 
 def _trust(problem, particles, alpha, curvature=False):

@@ -14,6 +14,7 @@ from drake_svgd.stein.discrepancy import (
     SIGNIFICANCE,
     face_weights,
     mean_curvature,
+    move_trust,
     stein_discrepancy,
     tangent_normals,
 )
@@ -205,3 +206,45 @@ def test_bootstrap_p_value_is_calibrated_on_exact_draws():
         X = rng.standard_normal((50, 2))
         p.append(stein_discrepancy(X, -X, rng=np.random.default_rng(k)).p_value)
     assert 2 <= int(np.sum(np.array(p) < 0.05)) <= 20
+
+
+# ------------------------------------------------------------ the cheap verdict from moves
+def test_move_trust_by_hand():
+    # Two particles that swap places: the last set's variance is 1, each squared jump 4,
+    # so the jump ratio is 4 / (2 * 1) = 2 (anti-correlated ends) and the effective size
+    # saturates at n; the moments did not move.
+    first, last = np.array([[0.0], [2.0]]), np.array([[2.0], [0.0]])
+    trust = move_trust(first, last, np.ones(2), 1.0, 5)
+    np.testing.assert_allclose(trust.jump_ratio, [2.0])
+    assert trust.effective_size == 2.0 and trust.mean_drift == 0.0
+    assert trust.spread_drift == 0.0 and trust.trusted
+    # Nothing moved: no verdict but "not trusted", with the reasons.
+    trust = move_trust(first, first, np.zeros(2), 0.0, 5)
+    assert not trust.trusted and trust.never_moved == 1.0
+    assert any("did not mix" in r for r in trust.reasons)
+    assert any("never moved" in r for r in trust.reasons)
+
+
+def _ar1_moves(X, rho, rng):
+    """An exact N(0, I)-preserving move with start-end correlation rho."""
+    return rho * X + np.sqrt(1 - rho ** 2) * rng.standard_normal(X.shape)
+
+
+@pytest.mark.parametrize("d", [2, 10, 50])
+def test_move_trust_passes_a_stationary_set_and_flags_a_collapsed_one(d):
+    rng = np.random.default_rng(0)
+    n = 100
+    # A move that keeps N(0, I) (correlation 0.3 between start and end) leaves an exact set
+    # trusted in 20 seeds: the drifts' limit, 4 i.i.d. standard errors, is well above the
+    # largest of d coordinates for two sets that are even positively correlated.
+    for _ in range(20):
+        X = rng.standard_normal((n, d))
+        trust = move_trust(X, _ar1_moves(X, 0.3, rng), np.ones(n), 0.5, 20)
+        assert trust.trusted, trust.reasons
+    # The same move from a set with variance 0.45 (SVGD's collapse at d = 10, n = 100)
+    # brings its variance to 0.95: log 2.1 = 0.75 per coordinate, 3.7 standard errors in
+    # one coordinate and 3.7 sqrt(d) in the total variance.
+    X = np.sqrt(0.45) * rng.standard_normal((n, d))
+    trust = move_trust(X, _ar1_moves(X, 0.3, rng), np.ones(n), 0.5, 20)
+    assert not trust.trusted and trust.spread_drift > 4.0
+    assert any("spread drifted" in r for r in trust.reasons)

@@ -84,6 +84,11 @@ __all__ = [
     "mean_curvature",
     "SIGNIFICANCE",
     "IMQ_BETA",
+    "MoveTrust",
+    "move_trust",
+    "MIXING_LIMIT",
+    "DRIFT_LIMIT",
+    "STUCK_LIMIT",
 ]
 
 #: Exponent of the inverse multiquadric kernel (Gorham & Mackey's beta in (-1, 0)).
@@ -389,3 +394,118 @@ def problem_stein_discrepancy(problem, X: np.ndarray, alpha: float, *,
                              curvature=kappa, inequalities=ev.inequalities,
                              inequality_jacobian=ev.inequality_jacobian,
                              lower=problem.lower, upper=problem.upper, **kwargs)
+
+
+# --------------------------------------------------------- trust from exact moves (cheap)
+#: The verdict's thresholds (:func:`move_trust`): the moves forgot at least 30 % of where
+#: they started in every coordinate (jump ratio 1 - correlation >= 0.3; its estimate from
+#: 100 particles has a standard deviation of about 0.1, and the smallest of d coordinates
+#: is taken), the set's per-coordinate mean and log variance moved by less than
+#: ``DRIFT_LIMIT`` i.i.d. standard errors between the start and the end of those moves, and
+#: at most ``STUCK_LIMIT`` of the particles never moved.
+MIXING_LIMIT = 0.3
+DRIFT_LIMIT = 4.0
+STUCK_LIMIT = 0.1
+
+
+class MoveTrust(NamedTuple):
+    """A cheap verdict from Metropolis-adjusted moves that leave the target invariant: a set
+    drawn from the target keeps its law under them, so if the moves carried the set
+    somewhere else, the set was not (yet) the target's.
+
+    ``acceptance`` the moves' acceptance rate; ``jump_ratio`` (d,) per coordinate, the mean
+    over particles of the squared jump from the first to the last set, over twice the last
+    set's variance (1 - the start-end correlation for a stationary set: 0 for chains that
+    did not move, about 1 for chains whose ends are independent of their starts);
+    ``effective_size`` n times the smallest jump ratio r as r / (2 - r), the i.i.d. size of
+    a set of AR(1)-correlated pairs (a proxy: how many of the particles are independent of
+    where the moves began); ``never_moved`` the fraction of particles no move was accepted
+    for (infeasible starts included); ``mean_drift``, ``spread_drift`` the largest change
+    over coordinates of the mean and of the log variance (and of the log total variance)
+    between the first and the last set, in i.i.d. standard errors (sqrt(2 var / n);
+    sqrt(2 (kurtosis - 1) / n), over n d_eff draws for the total); ``trusted`` the
+    verdict of :func:`move_trust`; ``reasons`` what failed, in words; ``num_moves`` the
+    moves compared.
+    """
+
+    acceptance: float
+    jump_ratio: np.ndarray
+    effective_size: float
+    never_moved: float
+    mean_drift: float
+    spread_drift: float
+    trusted: bool
+    reasons: tuple
+    num_moves: int
+
+    def __str__(self) -> str:
+        verdict = "trusted" if self.trusted else "NOT trusted (" + "; ".join(self.reasons) + ")"
+        return (f"{verdict}: acceptance {self.acceptance:.2f}, jump ratio "
+                f"{float(np.min(self.jump_ratio, initial=np.inf)):.2f} (smallest coordinate), "
+                f"effective size {self.effective_size:.0f}, never moved "
+                f"{self.never_moved:.0%}, drift of mean {self.mean_drift:.1f} / spread "
+                f"{self.spread_drift:.1f} standard errors over {self.num_moves} moves")
+
+
+def move_trust(first: np.ndarray, last: np.ndarray, num_accepted: np.ndarray,
+               acceptance: float, num_moves: int) -> MoveTrust:
+    """The :class:`MoveTrust` of ``num_moves`` exact moves that took ``first`` (n, d) to
+    ``last`` (n, d) with ``num_accepted`` (n,) accepted moves per particle.
+
+    The rule: ``trusted`` when the smallest jump ratio is at least :data:`MIXING_LIMIT` (the
+    moves went far enough for the drift to mean something), both drifts are below
+    :data:`DRIFT_LIMIT` (the set kept its law), and at most :data:`STUCK_LIMIT` of the
+    particles never moved. The standard errors are those of independent sets; the two sets
+    compared are positively correlated, which shrinks the drift of a stationary set, so the
+    limit errs toward trusting less often falsely.
+    """
+    first = np.asarray(first, float)
+    last = np.asarray(last, float)
+    n, d = last.shape
+    never_moved = float(np.mean(np.asarray(num_accepted) == 0)) if n else 1.0
+    if n < 2 or num_moves == 0:
+        return MoveTrust(float(acceptance), np.zeros(d), 0.0, never_moved, float("inf"),
+                         float("inf"), False, ("no moves to judge from",), int(num_moves))
+    var_last = last.var(axis=0)
+    var_first = first.var(axis=0)
+    spread = var_last > 0        # a coordinate constant in the last set has nothing to mix
+    jump = np.ones(d)
+    jump[spread] = np.mean((last - first)[:, spread] ** 2, axis=0) / (2.0 * var_last[spread])
+    smallest = float(np.min(jump, initial=1.0))
+    r = min(max(smallest, 0.0), 1.0)
+    effective = n * r / (2.0 - r)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_drift = np.abs(last.mean(axis=0) - first.mean(axis=0)) / np.sqrt(
+            (var_first + var_last) / n)
+        # The standard error of a log sample variance is sqrt((kurtosis - 1) / n) (Gaussian:
+        # sqrt(2 / n)); the kurtosis from the last set, at least a Gaussian's.
+        centred = last - last.mean(axis=0)
+        kurtosis = np.where(spread, np.mean(centred ** 4, axis=0) / var_last ** 2, 3.0)
+        kurtosis = np.maximum(kurtosis, 3.0)
+        spread_drift = np.abs(np.log(var_last / var_first)) / np.sqrt(2 * (kurtosis - 1) / n)
+        # The total variance pools the coordinates: its log has the standard error of
+        # n * d_eff draws, d_eff = (sum lambda)^2 / sum lambda^2 over the last set's
+        # covariance eigenvalues (d for an isotropic set, 1 for a set on a line).
+        eigenvalues = np.clip(np.linalg.eigvalsh(np.atleast_2d(np.cov(last.T, bias=True))),
+                              0.0, None)
+        d_eff = (np.sum(eigenvalues) ** 2 / np.sum(eigenvalues ** 2)
+                 if np.sum(eigenvalues) > 0 else 1.0)
+        total_drift = np.abs(np.log(np.sum(var_last) / np.sum(var_first))) / np.sqrt(
+            2 * (np.mean(kurtosis) - 1) / (n * d_eff))
+        spread_drift = np.append(spread_drift, total_drift)
+    mean_drift = float(np.max(np.nan_to_num(mean_drift, nan=0.0, posinf=np.inf), initial=0.0))
+    # 0 / 0 (constant in both sets) is no drift; a spread grown from none is infinite.
+    spread_drift = float(np.max(np.nan_to_num(spread_drift, nan=0.0, posinf=np.inf),
+                                initial=0.0))
+    reasons = []
+    if smallest < MIXING_LIMIT:
+        reasons.append(f"the moves did not mix (jump ratio {smallest:.2f} < {MIXING_LIMIT})")
+    if mean_drift >= DRIFT_LIMIT:
+        reasons.append(f"the mean drifted {mean_drift:.1f} standard errors under exact moves")
+    if spread_drift >= DRIFT_LIMIT:
+        reasons.append(f"the spread drifted {spread_drift:.1f} standard errors under exact "
+                       "moves")
+    if never_moved > STUCK_LIMIT:
+        reasons.append(f"{never_moved:.0%} of the particles never moved")
+    return MoveTrust(float(acceptance), jump, float(effective), never_moved, mean_drift,
+                     spread_drift, not reasons, tuple(reasons), int(num_moves))

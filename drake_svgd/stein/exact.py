@@ -46,6 +46,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from .discrepancy import move_trust
 from .problem import BatchedProblem, max_violation
 
 __all__ = [
@@ -448,7 +449,8 @@ class ChainRun(NamedTuple):
     ``(num_records, n, d)`` (the start first; empty when not recording), the acceptance
     rate over the burn-in and over the fixed-step moves (NaN when there were none), each
     particle's number of accepted fixed-step moves (n,), the mean distance of an accepted
-    move, and how many moves the reverse-projection check rejected."""
+    move, how many moves the reverse-projection check rejected, the particles when the
+    fixed-step moves began (n, d), and each particle's accepted burn-in moves (n,)."""
 
     state: ChainState
     samples: np.ndarray
@@ -457,6 +459,8 @@ class ChainRun(NamedTuple):
     num_accepted: np.ndarray
     mean_accepted_distance: float
     num_reverse_rejected: int
+    start_of_sampling: Optional[np.ndarray] = None
+    num_accepted_burn_in: Optional[np.ndarray] = None
 
 
 def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_moves: int,
@@ -477,8 +481,12 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     samples = [state.X.copy()] if record_every else []
     burn_rate, rate, distances = [], [], []
     num_accepted = np.zeros(n, dtype=int)
+    num_accepted_burn_in = np.zeros(n, dtype=int)
     num_reverse_rejected = 0
+    start_of_sampling = state.X.copy()
     for t in range(num_moves):
+        if t == burn_in:
+            start_of_sampling = state.X.copy()
         state, info = metropolis_move(target, state, alpha, rng, proposal,
                                       projection_tolerance, max_newton, active=active,
                                       reflect=reflect)
@@ -488,6 +496,7 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
             step = np.where(active, adapt_step_size(state.step, info.probability,
                                                     target_acceptance, t), state.step)
             state = state._replace(step=step)
+            num_accepted_burn_in += info.accepted
         else:
             rate.append(moved.mean() if moved.size else np.nan)
             num_accepted += info.accepted
@@ -500,7 +509,9 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
                     float(np.mean(burn_rate)) if burn_rate else float("nan"),
                     float(np.mean(rate)) if rate else float("nan"), num_accepted,
                     float(accepted_distances.mean()) if accepted_distances.size else 0.0,
-                    num_reverse_rejected)
+                    num_reverse_rejected,
+                    start_of_sampling if burn_in < num_moves else state.X.copy(),
+                    num_accepted_burn_in)
 
 
 # ---------------------------------------------------------------------------- finish part
@@ -649,7 +660,17 @@ class MetropolisMoves:
         worse = target.violation(X_new) > np.maximum(tolerance, target.violation(X))
         X_new[worse] = X[worse]
         moved = np.linalg.norm(X_new - X, axis=1)
+        sampling = int(self.num_moves) - burn_in
+        accepted = np.where(eligible & ~worse, run.num_accepted, 0)
+        accepted_all = accepted + np.where(eligible & ~worse, run.num_accepted_burn_in, 0)
+        all_rate = (np.sum(accepted_all) / max(eligible.sum() * int(self.num_moves), 1))
+        first = np.where(eligible[:, None] & ~worse[:, None], run.start_of_sampling, X)
         return X_new, {**report,
+                       # The final set under the fixed-step moves, and the set they started
+                       # from under all of them (stein.discrepancy.move_trust).
+                       "trust": move_trust(first, X_new, accepted, run.acceptance, sampling),
+                       "start_trust": move_trust(X, X_new, accepted_all, float(all_rate),
+                                                 int(self.num_moves)),
                        "num_moved": int(np.sum(moved > 0)),
                        "acceptance_rate": run.acceptance,
                        "burn_in_acceptance_rate": run.burn_in_acceptance,
