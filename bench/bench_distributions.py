@@ -20,6 +20,10 @@ particles against the exact law:
   noise floor (mean EMD between those exact sets): an exact sampler scores about the floor;
 * the trust measure (``drake_svgd.stein.discrepancy``): KSD ratio to an i.i.d. sample's
   (about 1 for i.i.d. quality) and its bootstrap p-value; ``trusted`` when p >= 0.01;
+* the cheap verdict from exact moves (``result.trust_summary()``,
+  ``drake_svgd.stein.discrepancy.move_trust``): free after the default's Metropolis finish,
+  20 moves otherwise; ``moves ok`` its verdict, ``drift`` the larger of its mean and spread
+  drifts in standard errors (limit 4), ``jump`` its smallest jump ratio;
 * the result's status and wall time.
 
 An ``exact`` row under each target scores one exact set the same way (what a perfect
@@ -114,6 +118,16 @@ def run_target(target, n: int, options: dict, num_references: int, seed: int = 0
            "status": result.status.name, "steps": int(result.num_gradient_steps),
            "wall_s": wall}
     row.update(score(target, prog, X, num_references, seed))
+    t = time.perf_counter()
+    moves = result.trust_summary()
+    row.update({"moves_trusted": bool(moves.trusted),
+                "moves_drift": max(moves.mean_drift, moves.spread_drift),
+                "moves_jump": float(np.min(moves.jump_ratio, initial=np.inf)),
+                "moves_effective_size": moves.effective_size,
+                "moves_acceptance": moves.acceptance,
+                "moves_never_moved": moves.never_moved,
+                "moves_reasons": list(moves.reasons),
+                "moves_seconds": time.perf_counter() - t})
     return row
 
 
@@ -150,15 +164,20 @@ def exact_row(target, n: int, num_references: int, num_null_sets: int,
 
 def markdown(rows: List[dict]) -> str:
     lines = ["| target | method | d | n | var ratio | mean err | on bound | EMD | EMD floor "
-             "| KSD ratio | KSD p | trusted | status | steps | wall s |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|"]
+             "| KSD ratio | KSD p | trusted | moves ok | drift | jump | status | steps "
+             "| wall s |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|---|---:"
+             "|---:|"]
     for r in rows:
+        moves = ("-", "-", "-") if "moves_trusted" not in r else (
+            "yes" if r["moves_trusted"] else "NO", f"{r['moves_drift']:.1f}",
+            f"{r['moves_jump']:.2f}")
         lines.append(
             f"| {r['target']} | {r['method']} | {r['d']} | {r['n']} | {r['variance_ratio']:.2f} "
             f"| {r['mean_error']:.3f} | {r['on_bound']:.2f} | {r['emd']:.3f} "
             f"| {r['emd_floor']:.3f} | {r['ksd_ratio']:.2f} | {r['ksd_p_value']:.3f} "
-            f"| {'yes' if r['trusted'] else 'NO'} | {r['status']} | {r['steps']} "
-            f"| {r['wall_s']:.1f} |")
+            f"| {'yes' if r['trusted'] else 'NO'} | {moves[0]} | {moves[1]} | {moves[2]} "
+            f"| {r['status']} | {r['steps']} | {r['wall_s']:.1f} |")
     return "\n".join(lines)
 
 
@@ -206,6 +225,8 @@ def main(argv=None) -> int:
           f"{len(svgd)} SVGD rows; exact rows: "
           f"{sum(r['trusted'] for r in rows if r['method'] == 'exact')} of "
           f"{sum(r['method'] == 'exact' for r in rows)}")
+    print(f"trusted by the moves (result.trust_summary()): "
+          f"{sum(r['moves_trusted'] for r in svgd)} of {len(svgd)} SVGD rows")
     nulls = [r for r in rows if r["method"] == "exact"]
     if nulls:
         print("exact sets flagged (false alarms, 1 % expected): " + ", ".join(

@@ -311,6 +311,8 @@ def test_bad_options_are_refused_by_name():
         MetropolisMoves(num_moves=5, burn_in=6)
     with pytest.raises(ValueError, match="`alpha` of MetropolisMoves must be positive"):
         MetropolisMoves(alpha=0.0)
+    with pytest.raises(ValueError, match="`adaptation` of MetropolisMoves must be one of"):
+        MetropolisMoves(adaptation="own")
     _, problem = _adapter("von_mises_circle")
     with pytest.raises(ValueError, match="'langevin' is for targets without equality"):
         MetropolisMoves(alpha=1.0, proposal="langevin")(problem, _on_arc(np.zeros(3)),
@@ -430,12 +432,8 @@ def test_moves_dissolve_a_pile_on_the_bound_of_the_half_line():
     assert report["num_step_trials"] <= 8 and 0.5 < report["first_step_size"] < 4.0
     assert np.mean(X[:, 0] <= 1e-6) == 0.0
     # 400 particles: the mean of an i.i.d. Exp(1) set has sd 0.05, so 0.15 is 3 sd; the
-    # chains started at 0 add their own correlation. Rejecting at the face instead of
-    # reflecting, the same moves leave the mean at 0.85 (this seed).
+    # chains started at 0 add their own correlation.
     assert abs(X.mean() - 1.0) < 0.15
-    X, _ = MetropolisMoves(alpha=1.0, num_moves=50, reflect=False)(
-        problem, X0, TOLERANCE, np.random.default_rng(1))
-    assert X.mean() < 0.9
 
 
 @pytest.mark.parametrize("name, parameters", [

@@ -26,13 +26,23 @@ The move, with ``J(x)`` the equality Jacobian (m, d) and ``s`` a particle's step
   Langevin move ``y = x - (s^2 / 2) alpha grad f(x) + s xi`` with its asymmetric proposal
   densities in the ratio (``proposal="langevin"``, the default there: its step shrinks like
   ``d^(-1/6)`` instead of ``d^(-1/2)``).
-* **Inequalities and the box by rejection**: a proposal with ``g(y) > 0``, outside the box,
-  or a non-finite value has target density 0 and is rejected.
+* **Inequalities by rejection**: a proposal with ``g(y) > 0``, outside the box (with
+  equalities), or a non-finite value has target density 0 and is rejected.
 
-Each particle has its own step size, adapted during a burn-in (Robbins-Monro on log s toward
-a target acceptance probability, using each move's acceptance probability rather than its
-0/1 outcome, which is less noisy) and then fixed: only the fixed-step moves leave the target
-exactly invariant, so the sample is asymptotically exact in the number of moves after burn-in.
+The first step is grown on trial proposals while the set accepts more than the goal (a set
+piled at one point has no spread to scale it from). The step is then adapted during a
+burn-in (Robbins-Monro on log s toward a target acceptance probability, using each move's
+acceptance probability rather than its 0/1 outcome, which is less noisy; one step shared by
+all particles by default) and then fixed: only the fixed-step moves leave the target
+exactly invariant, so the sample is asymptotically exact in the number of moves after
+burn-in.
+
+Without equalities a proposal that leaves the box is folded back into it once per face
+(:func:`reflect_into_box`), and the ratio uses the folded proposal density
+(:func:`log_folded_density`, the Gaussian summed over the points that fold onto the same
+place); a proposal that would need a second fold is rejected. The fold keeps detailed
+balance, and a particle on a face moves as freely as one inside, where rejection at the
+face would leave the particles SVGD's projection stacked there nearly still.
 
 The core works on a :class:`ConstrainedTarget` (three batched callables), built from a
 :class:`~drake_svgd.stein.problem.BatchedProblem` by :func:`target_from_problem` or from
@@ -51,6 +61,7 @@ from .problem import BatchedProblem, max_violation
 
 __all__ = [
     "PROPOSALS",
+    "ADAPTATIONS",
     "Point",
     "ConstrainedTarget",
     "ChainState",
@@ -69,6 +80,7 @@ __all__ = [
 ]
 
 PROPOSALS = ("auto", "random_walk", "langevin")
+ADAPTATIONS = ("shared", "per_particle")
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -467,10 +479,20 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
                rng: np.random.Generator, burn_in: int = 0, proposal: str = "random_walk",
                target_acceptance: float = 0.4, projection_tolerance: float = 1e-10,
                max_newton: int = 30, active: Optional[np.ndarray] = None,
-               record_every: Optional[int] = None, reflect: bool = True) -> ChainRun:
+               record_every: Optional[int] = None, reflect: bool = True,
+               adaptation: str = "shared") -> ChainRun:
     """``num_moves`` moves of every chain, the step size adapted during the first ``burn_in``
     of them (:func:`adapt_step_size`) and fixed after; ``record_every`` k keeps the particles
-    every k moves (and the start); ``reflect`` as in :func:`metropolis_move`."""
+    every k moves (and the start); ``reflect`` as in :func:`metropolis_move`.
+
+    ``adaptation="shared"`` adapts one step for all chains on their mean acceptance
+    probability, so a chain's step barely depends on where that chain is (each burn-in move
+    then nearly keeps the target). ``"per_particle"`` adapts each chain's step on its own
+    acceptance: from a collapsed set the chains near the centre take longer steps and the
+    set spreads out sooner, but a chain in a region of low acceptance (near a face, in a
+    tail) keeps a shorter step after the burn-in and lags behind."""
+    if adaptation not in ADAPTATIONS:
+        raise ValueError(f"`adaptation` must be one of {ADAPTATIONS}, got {adaptation!r}")
     if not (isinstance(num_moves, (int, np.integer)) and num_moves >= 0):
         raise ValueError(f"`num_moves` must be an int >= 0, got {num_moves!r}")
     if not (isinstance(burn_in, (int, np.integer)) and 0 <= burn_in <= num_moves):
@@ -493,7 +515,9 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
         moved = info.accepted[active]
         if t < burn_in:
             burn_rate.append(moved.mean() if moved.size else np.nan)
-            step = np.where(active, adapt_step_size(state.step, info.probability,
+            probability = (np.full(n, np.mean(info.probability[active]))
+                           if adaptation == "shared" and active.any() else info.probability)
+            step = np.where(active, adapt_step_size(state.step, probability,
                                                     target_acceptance, t), state.step)
             state = state._replace(step=step)
             num_accepted_burn_in += info.accepted
@@ -544,6 +568,10 @@ class MetropolisMoves:
         :func:`search_step_size`).
     search_step : bool
         Grow the first step by that search (only without ``step_size``).
+    adaptation : str
+        ``"shared"`` (one step adapted on the particles' mean acceptance during the
+        burn-in) or ``"per_particle"`` (each particle's on its own); see
+        :func:`run_chains`.
     reflect : bool
         Without equalities, fold a proposal that leaves the box back into it (with the folded
         proposal density in the ratio, so the move stays exact) instead of rejecting it: a
@@ -569,6 +597,7 @@ class MetropolisMoves:
     max_newton: int = 30
     reflect: bool = True
     search_step: bool = True
+    adaptation: str = "shared"
     name = "metropolis"
 
     def __post_init__(self):
@@ -587,6 +616,9 @@ class MetropolisMoves:
         if self.target_acceptance is not None and not 0 < self.target_acceptance < 1:
             raise ValueError(f"`target_acceptance` of MetropolisMoves must be in (0, 1), got "
                              f"{self.target_acceptance!r}")
+        if self.adaptation not in ADAPTATIONS:
+            raise ValueError(f"`adaptation` of MetropolisMoves must be one of {ADAPTATIONS}, "
+                             f"got {self.adaptation!r}")
         if self.step_size is not None and not (np.isfinite(self.step_size)
                                                and self.step_size > 0):
             raise ValueError(f"`step_size` of MetropolisMoves must be positive, got "
@@ -654,7 +686,8 @@ class MetropolisMoves:
         run = run_chains(target, state, self.alpha, int(self.num_moves), rng, burn_in=burn_in,
                          proposal=proposal, target_acceptance=accept_goal,
                          projection_tolerance=projection_tolerance,
-                         max_newton=self.max_newton, active=eligible, reflect=self.reflect)
+                         max_newton=self.max_newton, active=eligible, reflect=self.reflect,
+                         adaptation=self.adaptation)
         X_new = np.where(eligible[:, None], run.state.X, X)
         # Every accepted point is in the support; this guards the contract regardless.
         worse = target.violation(X_new) > np.maximum(tolerance, target.violation(X))
