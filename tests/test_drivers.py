@@ -402,25 +402,33 @@ def test_a_rejected_step_does_not_shrink_the_later_steps(stationarity):
     assert sizes[5] == sizes[3] == 0.8 and sizes[6] == 0.8
 
 
-def test_secant_curvature_satisfies_the_secant_equation_and_stays_positive_definite():
-    # An indefinite cost Hessian (eigenvalues 3 and -1): undamped pairs are satisfied exactly
-    # (B s = y), damped ones keep B positive definite; a particle that did not move keeps B.
+def test_secant_curvature_satisfies_the_secant_equation_and_stays_bounded():
+    # An indefinite cost Hessian (eigenvalues 3 and -1): a used pair is satisfied exactly
+    # (B s = y); a pair with y far from s (cosine < 0.1, negative curvature included) is
+    # skipped; B stays positive semidefinite with eigenvalues <= |H| / cosine = 30 (the
+    # bound of the cautious update); a particle that did not move keeps its B.
     rng = np.random.default_rng(0)
     H = np.array([[1.0, 2.0], [2.0, 1.0]])
     secant = SecantCurvature()
     B = secant.init(3, 2)
     moved = np.array([True, True, False])
-    for _ in range(30):
+    used = 0
+    for _ in range(200):
         s = rng.normal(size=(3, 2))
         y = s @ H
         B_new = secant.observe(B, s, y, moved)
         np.testing.assert_array_equal(B_new[2], 0.0)
         for i in (0, 1):
-            sBs = s[i] @ B[i] @ s[i]
-            if sBs > 0 and s[i] @ y[i] >= secant.damping * sBs:
+            cos = s[i] @ y[i] / np.linalg.norm(s[i]) / np.linalg.norm(y[i])
+            if cos >= secant.cosine and s[i] @ B[i] @ s[i] > 0:
                 np.testing.assert_allclose(B_new[i] @ s[i], y[i], rtol=1e-8, atol=1e-10)
-            assert np.linalg.eigvalsh(B_new[i])[0] >= -1e-12 * np.abs(B_new[i]).max()
+                used += 1
+            elif cos < secant.cosine:
+                np.testing.assert_array_equal(B_new[i], B[i])
+            eig = np.linalg.eigvalsh(B_new[i])
+            assert eig[0] >= -1e-9 * max(1.0, eig[-1]) and eig[-1] <= 30.0 + 1e-9, eig
         B = B_new
+    assert used > 50      # most random pairs pass the cosine test (~70 % for this H)
 
 
 def test_secant_curvature_starts_from_the_curvature_along_the_first_step():

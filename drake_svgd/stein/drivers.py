@@ -376,7 +376,12 @@ def build_step(run_: _Run):
                 if curvature is not None and callable(observe):
                     with np.errstate(invalid="ignore", over="ignore"):
                         y = alpha * (E_new.cost_gradient * box.derivative(X_new) - df)
-                    curvature = observe(curvature, X_new - X, y, moved & ~held)
+                    step = X_new - X
+                    # A step near rounding level says nothing about curvature (y would be
+                    # the gradient's rounding noise over |s|).
+                    informative = moved & ~held & (np.linalg.norm(step, axis=1) > 1e-8 * (
+                        1.0 + np.linalg.norm(X, axis=1)))
+                    curvature = observe(curvature, step, y, informative)
                 E = E_new
             else:
                 # The next step draws a new objective first; evaluating on the old one here

@@ -9,7 +9,7 @@
   direction smooths its gradients (p method). A stiff penalty then costs no more steps than a
   soft one, and since every A_i is invertible the fixed points phi = 0 are unchanged.
   The cost part is the constant Hessian of a linear/quadratic cost, or, for any other cost,
-  :class:`SecantCurvature`: a per-particle damped BFGS estimate of alpha D C D built from
+  :class:`SecantCurvature`: a per-particle cautious BFGS estimate of alpha D C D built from
   each particle's own steps (the constraint part stays exact).
 
 A preconditioner may carry state across steps: ``init(n, d)`` gives it, ``observe(state, s,
@@ -88,20 +88,25 @@ class ConstantMetric(_Stateless):
 
 
 class SecantCurvature:
-    """Per-particle damped BFGS estimate B_i of alpha * Hessian(f) in particle space.
+    """Per-particle cautious BFGS estimate B_i of alpha * Hessian(f) in particle space.
 
     Each accepted step gives particle i a pair (s_i, y_i): its move and the change of
     alpha * grad f. B_i starts at 0 (the metric is then the constraints' part alone); the
-    first pair with positive curvature sets B_i = (s^T y / s^T s) I, the curvature along the
-    step (y y^T / s^T y would overrate it where the cost's Hessian is indefinite or
-    off-diagonal); later pairs make the BFGS update with Powell's damping (y replaced by
-    theta y + (1 - theta) B s so that s^T y >= 0.2 s^T B s), which keeps every B_i positive
-    definite on a nonconvex cost. Only the cost is estimated: the penalty's Gauss-Newton part
-    is exact at every step.
+    first usable pair sets B_i = (s^T y / s^T s) I, the curvature along the step; later ones
+    make the BFGS update. A pair is used only when y is within ``arccos(cosine)`` of s
+    (s^T y >= cosine |s| |y|): then the curvature the update adds, |y|^2 / s^T y, is at most
+    |y| / (cosine |s|) <= |Hessian| / cosine, so B_i stays positive definite and bounded on a
+    nonconvex cost (Powell's damping instead lets it grow without bound where the Hessian is
+    strongly indefinite). Only the cost is estimated: the penalty's Gauss-Newton part is
+    exact at every step.
     """
 
     name = "secant"
-    damping: float = 0.2
+
+    def __init__(self, cosine: float = 0.1):
+        if not 0.0 < cosine < 1.0:
+            raise ValueError(f"`cosine` must be in (0, 1), got {cosine}")
+        self.cosine = cosine
 
     def init(self, n: int, d: int) -> np.ndarray:
         return np.zeros((n, d, d))
@@ -114,17 +119,14 @@ class SecantCurvature:
             sBs = np.sum(s * Bs, axis=1)
             sy = np.sum(s * y, axis=1)
             ss = np.sum(s * s, axis=1)
-            valid = (moved & np.isfinite(sy) & (ss > 0) & np.isfinite(y).all(axis=1))
-            first = valid & (sBs <= 0) & (sy > 0)
-            later = valid & (sBs > 0)
-            theta = np.where(sy >= self.damping * sBs, 1.0,
-                             (1 - self.damping) * sBs / np.where(sBs - sy > 0, sBs - sy, 1.0))
-            r = theta[:, None] * y + (1 - theta)[:, None] * Bs
-            sr = np.sum(s * r, axis=1)
-            later &= sr > 0
-            safe_sr = np.where(later, sr, 1.0)[:, None, None]
+            yy = np.sum(y * y, axis=1)
+            usable = (moved & np.isfinite(sy) & np.isfinite(yy) & (ss > 0)
+                      & (sy >= self.cosine * np.sqrt(ss * yy)) & (sy > 0))
+            first = usable & ~(sBs > 0)
+            later = usable & (sBs > 0)
+            safe_sy = np.where(later, sy, 1.0)[:, None, None]
             safe_sBs = np.where(later, sBs, 1.0)[:, None, None]
-            B_later = (B + r[:, :, None] * r[:, None, :] / safe_sr
+            B_later = (B + y[:, :, None] * y[:, None, :] / safe_sy
                        - Bs[:, :, None] * Bs[:, None, :] / safe_sBs)
             B_first = (np.where(first, sy, 0.0) / np.where(first, ss, 1.0))[:, None, None] \
                 * np.eye(d)[None]
@@ -216,12 +218,15 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
         return np.asarray(K @ A.reshape(n, -1), dtype=float).reshape(n, d, d) / n
 
     M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
-    # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0).
-    ridge = 1e-12 * np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
-    M += (ridge + 1e-300)[:, None, None] * np.eye(d)[None]
+    # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0); a particle
+    # with no curvature yet (a secant estimate before its first pair, no constraint
+    # curvature) takes a plain step (M_i = I).
+    largest = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
+    ridge = np.where(largest > 0, 1e-12 * largest, 1.0)
+    M += ridge[:, None, None] * np.eye(d)[None]
     if active is not None and active.any():
         free = ~active
-        scale = np.maximum(np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1), 1e-300)
+        scale = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
         M = M * (free[:, :, None] & free[:, None, :])
         M[active] = 0.0
         idx = np.nonzero(active)
