@@ -98,8 +98,8 @@ def bench_split(problems, X, repeats, inner=5):
     H = problems["vectorised"].acceleration_hessian()
     K = kernel(X).matrix
     fns["Gauss-Newton metric (M_i, batched solve)"] = lambda: _gauss_newton_direction(
-        G, np.broadcast_to(1000.0 * H, (X.shape[0],) + H.shape), E.equality_jacobian, E.inequality_jacobian, al, params,
-        E, K, True)
+        G, np.broadcast_to(1000.0 * H, (X.shape[0],) + H.shape), E.equality_jacobian,
+        E.inequality_jacobian, al, params, E, K, True)
     best = {k: np.inf for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():

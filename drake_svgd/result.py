@@ -180,6 +180,8 @@ class SvgdResult:
         left after it, ``iterations``, ``num_evaluations``, ``max_violation``; nested under
         ``"finish"`` beside ``"feasibility_phase"`` when a barrier's phase ran.
     num_restored : int, ``restoration["num_restored"]`` (0 without a restoration)
+    recipe : the ``Recipe`` the run used, its "auto" parts resolved for this program (which
+        metric and which stopping test)
     """
 
     particles: np.ndarray
@@ -199,6 +201,7 @@ class SvgdResult:
     num_rejected_steps: int = 0
     num_nonfinite: int = 0
     num_redrawn: int = 0
+    recipe: Any = None
     _index: Dict[int, int] = field(default_factory=dict, repr=False)
     _trust: Any = field(default=None, repr=False)
     _problem: Any = field(default=None, repr=False)

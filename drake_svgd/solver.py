@@ -81,7 +81,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
         decision_variables=decision_variables, num_evaluations=out.num_evaluations,
         restoration=moves, stop_reason=out.stop_reason,
         num_rejected_steps=out.num_rejected_steps, num_nonfinite=out.num_nonfinite,
-        num_redrawn=out.num_redrawn,
+        num_redrawn=out.num_redrawn, recipe=recipe,
         _trust=functools.partial(_trust, problem, particles, options.alpha), _problem=problem)
 
 

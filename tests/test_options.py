@@ -178,16 +178,18 @@ def test_solver_options_path_gives_the_same_result_as_svgd_options():
 
 
 def test_the_default_takes_the_gauss_newton_metric_where_the_cost_gives_one():
-    # A quadratic cost with Hessian 2 I: the metric is GaussNewton(2 I) and the inner test the
-    # Newton decrement; a linear cost has no positive definite Hessian: no preconditioner and
-    # the recipe's own test. A problem without the hook (CallbackProblem) is left as it is.
+    # A quadratic cost with Hessian 2 I: the metric is GaussNewton(2 I); a linear cost has
+    # no positive definite Hessian, and a problem without the hook (CallbackProblem) none
+    # that it reports: the secant estimate. The inner test is the Newton decrement with
+    # either metric, the scale-free relative test with the user's own preconditioner, and
+    # a user's stopping test is kept.
     from pydrake.solvers import MathematicalProgram
 
     from drake_svgd.program import ProgramAdapter
     from drake_svgd.stein.methods import for_problem
-    from drake_svgd.stein.preconditioners import GaussNewton
+    from drake_svgd.stein.preconditioners import GaussNewton, Identity, SecantCurvature
     from drake_svgd.stein.problem import CallbackProblem
-    from drake_svgd.stein.stopping import RelativeStationarityTest
+    from drake_svgd.stein.stopping import DisplacementTest, RelativeStationarityTest
 
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
@@ -201,8 +203,12 @@ def test_the_default_takes_the_gauss_newton_metric_where_the_cost_gives_one():
     y = linear.NewContinuousVariables(2, "y")
     linear.AddLinearCost(y[0] + y[1])
     linear.AddBoundingBoxConstraint(-1, 1, y)
-    recipe = for_problem(RECIPES["hybrid"], ProgramAdapter(linear))
-    assert recipe.preconditioner is None
-    assert isinstance(recipe.stopping, RelativeStationarityTest)
     plain = CallbackProblem(2, lambda X: (np.sum(X, axis=1), np.ones_like(X)))
-    assert for_problem(RECIPES["hybrid"], plain).preconditioner is None
+    for problem in (ProgramAdapter(linear), plain):
+        recipe = for_problem(RECIPES["hybrid"], problem)
+        assert isinstance(recipe.preconditioner.secant, SecantCurvature)
+        assert isinstance(recipe.stopping, StationarityTest)
+    own = for_problem(RECIPES["hybrid"].replace(preconditioner=Identity()), plain)
+    assert isinstance(own.stopping, RelativeStationarityTest)
+    kept = SvgdOptions(stopping=DisplacementTest(1e-5)).recipe
+    assert for_problem(kept, plain).stopping == DisplacementTest(1e-5)

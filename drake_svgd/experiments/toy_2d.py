@@ -18,7 +18,6 @@ from ..diagnostics import emd, mean_emd, noise_floor
 from ..options import SvgdOptions
 from ..problems.toy_2d import make_toy_2d_problem, rejection_sample
 from ..stein.finish import InteriorStart
-from ..stein.methods import get_recipe
 from ..stein.stopping import StationarityTest
 from .figures import save_figure, snapshot_picks
 
@@ -226,7 +225,7 @@ def _run_cell(method: str, formulation: str, num_particles: int, alpha: float, s
                        float(result.violations.max()), int(result.num_gradient_steps),
                        int(result.num_outer_iterations), solved - start,
                        time.perf_counter() - solved, result.status.value, snapshots,
-                       _describe_test(options.stopping or get_recipe(method).stopping))
+                       _describe_test(result.recipe.stopping))
 
 
 def _describe_test(test) -> str:

@@ -77,6 +77,9 @@ class Recipe:
         return dataclasses.replace(self, **changes)
 
     def parts(self, alpha: float, resample=None) -> Parts:
+        if any(isinstance(v, str) and v == "auto" for v in (self.preconditioner, self.stopping)):
+            # Not resolved for a problem (``for_problem``): the problem-free choice.
+            return for_problem(self, None).parts(alpha, resample)
         parameters = dict(self.formulation_parameters)
         if (self.penalty_cap is not None and isinstance(self.formulation, str)
                 and "max_penalty" not in parameters):
@@ -141,22 +144,21 @@ _CAPPED_P = Recipe("capped_p", direction="p", box="inequalities", penalty_cap=10
 RECIPES = {
     # The default: the capped p method with hard bounds (projection: a cost that falls
     # outside the box cannot pull particles out of it), a start on the feasible set when
-    # (almost) no initial particle is feasible, a scale-free stopping test (the mean squared
-    # direction 1e-6 of its largest), and a finish that restores the particles left
-    # outside, re-seeds the ones restoration cannot reach (reported in the result), and
-    # makes 50 Metropolis-adjusted constrained moves per particle: they dissolve what the
-    # projections stacked on bounds and boundaries and undo SVGD's under-spread in higher
-    # dimension, and never leave a particle infeasible. When every cost is linear or quadratic
-    # with a positive definite Hessian (IK to a nominal pose, Gaussian targets), each particle
-    # steps along its Gauss-Newton metric and the inner loop stops on the Newton decrement
-    # (``for_problem`` resolves ``preconditioner="auto"``).
+    # (almost) no initial particle is feasible, each particle stepping along its Gauss-Newton
+    # metric (the cost's exact Hessian where every cost is linear or quadratic with a positive
+    # definite Hessian, a per-particle secant estimate otherwise; the constraints' part exact)
+    # with the inner loop stopping on the Newton decrement (``for_problem`` resolves both
+    # "auto"s), and a finish that restores the particles left outside, re-seeds the ones
+    # restoration cannot reach (reported in the result), and makes 50 Metropolis-adjusted
+    # constrained moves per particle: they dissolve what the projections stacked on bounds
+    # and boundaries and undo SVGD's under-spread in higher dimension, and never leave a
+    # particle infeasible.
     "hybrid": _CAPPED_P.replace(
         name="hybrid", box="project", start=(FeasibleStart(),), preconditioner="auto",
-        stopping=RelativeStationarityTest(1e-6),
-        finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
+        stopping="auto", finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
         description="the default: capped p method, hard bounds, feasible start where "
-                    "needed, Gauss-Newton metric where the cost has a constant SPD Hessian, "
-                    "stationarity test, restoration, re-seeding, 50 Metropolis-adjusted "
+                    "needed, Gauss-Newton metric (exact or secant cost curvature), Newton-"
+                    "decrement test, restoration, re-seeding, 50 Metropolis-adjusted "
                     "constrained moves"),
     "Q": Recipe("Q", direction="Q", description="paper Alg. 1: per-particle parameters, the "
                 "box by projection"),
@@ -219,20 +221,30 @@ RECIPES["manifold_hybrid"] = RECIPES["capped_p"].replace(
 
 
 def for_problem(recipe: Recipe, problem) -> Recipe:
-    """Resolve ``preconditioner="auto"``: the Gauss-Newton metric and the Newton-decrement
-    stationarity test that goes with it. Its cost part is the problem's constant cost
-    Hessian when it has one (every cost linear or quadratic) and it is positive definite,
-    otherwise a per-particle secant estimate (:class:`SecantCurvature`)."""
-    if not (isinstance(recipe.preconditioner, str) and recipe.preconditioner == "auto"):
+    """Resolve the recipe's ``"auto"`` parts for ``problem``.
+
+    ``preconditioner="auto"``: the Gauss-Newton metric, its cost part the problem's constant
+    cost Hessian when it has one (every cost linear or quadratic) and it is positive
+    definite, otherwise a per-particle secant estimate (:class:`SecantCurvature`).
+    ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-3)`` with that
+    metric, the scale-free ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
+    """
+    preconditioner = recipe.preconditioner
+    if isinstance(preconditioner, str) and preconditioner == "auto":
+        hessian = getattr(problem, "constant_cost_hessian", None)
+        H = hessian() if callable(hessian) else None
+        if H is not None and np.all(np.isfinite(H)) and np.allclose(H, H.T) \
+                and np.linalg.eigvalsh(H)[0] > 1e-12 * max(1.0, float(np.abs(H).max())):
+            preconditioner = GaussNewton(H)
+        else:
+            preconditioner = GaussNewton(SecantCurvature())
+    stopping = recipe.stopping
+    if isinstance(stopping, str) and stopping == "auto":
+        stopping = (StationarityTest(1e-3) if isinstance(preconditioner, GaussNewton)
+                    else RelativeStationarityTest(1e-6))
+    if preconditioner is recipe.preconditioner and stopping is recipe.stopping:
         return recipe
-    hessian = getattr(problem, "constant_cost_hessian", None)
-    H = hessian() if callable(hessian) else None
-    if H is not None and np.all(np.isfinite(H)) and np.allclose(H, H.T) \
-            and np.linalg.eigvalsh(H)[0] > 1e-12 * max(1.0, float(np.abs(H).max())):
-        metric = GaussNewton(H)
-    else:
-        metric = GaussNewton(SecantCurvature())
-    return recipe.replace(preconditioner=metric, stopping=StationarityTest(1e-3))
+    return recipe.replace(preconditioner=preconditioner, stopping=stopping)
 
 
 def get_recipe(method) -> Recipe:
