@@ -84,7 +84,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     toy.add_argument("--workers", type=int, default=None,
                      help="processes running the cells (default: the number of CPUs; 1 runs "
                           "them one after another in this process)")
-    toy.add_argument("--verbose", action="store_true", help="progress bars")
+    toy.add_argument("--verbose", action="store_true",
+                     help="a progress line per cell every few seconds")
     toy.set_defaults(func=_toy2d)
     # Each experiment module has add_arguments(parser) and run_cli(args) -> int. Only the
     # chosen command's module is imported (the listing needs none), and an ImportError in

@@ -1,5 +1,6 @@
 """The 2D experiment: every paper cell is reported, and the default method is accurate and
 exactly feasible. Quick size by default; ``pytest --full`` runs the paper's 2000 particles."""
+import io
 import json
 
 import numpy as np
@@ -8,7 +9,9 @@ import pytest
 from drake_svgd.experiments.toy_2d import (
     DEFAULT_CELLS,
     PAPER_EMD,
+    ProgressLines,
     cell_options,
+    expected_cost,
     format_table,
     run_toy_2d,
 )
@@ -73,12 +76,51 @@ def test_cells_in_worker_processes_give_the_serial_numbers():
         assert len(serial.snapshots[key]) == len(pooled.snapshots[key])
         for x, y in zip(serial.snapshots[key], pooled.snapshots[key]):
             np.testing.assert_array_equal(x, y)
-    for lines in logs.values():  # a line per cell as it finishes, then the total
-        assert len(lines) == len(cells) + 1
+    for lines in logs.values():  # a line per cell as it finishes, the total, the schedule
+        assert len(lines) == len(cells) + 2
         for (method, formulation) in cells:
             assert sum(f" {method} " in line and formulation in line and "EMD" in line
                        and "steps" in line for line in lines) == 1
-        assert "3 cells in" in lines[-1]
+        assert "3 cells in" in lines[-2] and lines[-1].startswith("  worker 0: ")
+    assert logs[2][-1].count("worker ") == 2 and logs[1][-1].count("worker ") == 1
+    # The schedule names every cell once, each on a worker, in a window inside the run, and
+    # two cells on one worker never overlap.
+    for report, workers in ((serial, 1), (pooled, 2)):
+        assert sorted(e["cell"] for e in report.schedule) == sorted(f"{m}/{f}" for m, f in cells)
+        assert {e["worker"] for e in report.schedule} <= set(range(workers))
+        for w in range(workers):
+            mine = sorted((e["start"], e["end"]) for e in report.schedule if e["worker"] == w)
+            # (times rounded to 10 ms)
+            assert all(0 <= a <= b <= report.wall_time + 0.01 for a, b in mine)
+            assert all(b <= c for (_, b), (c, _) in zip(mine, mine[1:]))
+    assert all(r.cpu_time > 0 for r in pooled.rows)
+
+
+def test_progress_lines_turn_a_bar_into_whole_lines():
+    # A bar's redraws (after a carriage return) become lines after the cell's label: with
+    # an interval no redraw reaches, only the first and the bar's last state (when it
+    # closes with a newline); plain text passes through as it is.
+    out = io.StringIO()
+    stream = ProgressLines("p/log_barrier", out, interval=1e9)
+    for k in range(5):
+        stream.write(f"\rSVGD p: {k}/4   ")
+    stream.write("\n")
+    stream.write("a warning\n")
+    assert out.getvalue().splitlines() == ["  p/log_barrier: SVGD p: 0/4",
+                                           "  p/log_barrier: SVGD p: 4/4", "a warning"]
+    every = io.StringIO()
+    stream = ProgressLines("Q/log_barrier", every, interval=0.0)
+    for k in range(3):
+        stream.write(f"\rSVGD Q: {k}/2")
+    assert every.getvalue().splitlines() == [f"  Q/log_barrier: SVGD Q: {k}/2" for k in range(3)]
+
+
+def test_the_pool_starts_the_longest_cells_first():
+    costs = [expected_cost(m, f) for m, f in DEFAULT_CELLS]
+    longest = max(costs)
+    assert {c for c, cost in zip(DEFAULT_CELLS, costs) if cost == longest} == {
+        ("p", "augmented_lagrangian"), ("p", "relaxed_log_barrier"), ("p", "quadratic_penalty")}
+    assert expected_cost("no_such_method", "log_barrier") == 1.0
 
 
 def test_workers_must_be_positive():

@@ -5,8 +5,11 @@ alpha = 1 and the box [-2, 2]^2 are our choices (the paper states neither).
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +26,8 @@ from ..stein.stopping import StationarityTest
 from .figures import save_figure, snapshot_picks
 
 __all__ = ["PAPER_EMD", "DEFAULT_CELLS", "Toy2dRow", "Toy2dReport", "run_toy_2d",
-           "format_table", "plot_toy_2d", "cell_options", "CELL_STOPPING"]
+           "format_table", "format_schedule", "plot_toy_2d", "cell_options", "CELL_STOPPING",
+           "expected_cost", "ProgressLines"]
 
 #: EMDs the paper reports with 2000 particles (Section IV).
 PAPER_EMD: Dict[Tuple[str, str], float] = {
@@ -65,6 +69,7 @@ class Toy2dRow:
     status: str
     paper_emd: Optional[float]
     inner_test: str = ""
+    cpu_time: float = 0.0
 
 
 @dataclass
@@ -76,11 +81,14 @@ class Toy2dReport:
     reference: np.ndarray = field(repr=False)
     snapshots: Dict[str, List[np.ndarray]] = field(repr=False, default_factory=dict)
     figure: Optional[str] = None
+    schedule: List[dict] = field(default_factory=list)
+    wall_time: float = 0.0
 
     def to_json(self) -> dict:
         return {"num_particles": self.num_particles, "alpha": self.alpha,
                 "noise_floor": self.noise_floor, "rows": [asdict(r) for r in self.rows],
-                "figure": self.figure}
+                "figure": self.figure, "wall_time": self.wall_time,
+                "schedule": self.schedule}
 
 
 def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets: int = 4,
@@ -98,7 +106,9 @@ def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets
     program itself (a MathematicalProgram cannot be pickled) and scores its cell against
     the reference sets; the noise floor's pairs are computed there too. Every solve and
     EMD runs with BLAS on one thread (here as in the workers), so the numbers do not
-    depend on ``workers``. ``log`` gets one line per cell as it finishes and a total.
+    depend on ``workers``. ``log`` gets one line per cell as it finishes, a total, and the
+    pool's schedule (which worker ran which cell when; also in the report and its JSON).
+    ``verbose`` adds each cell's progress, a line every few seconds.
     The workers are spawned, so a script calling this with ``workers > 1`` keeps its work
     under ``if __name__ == "__main__"`` (each worker imports the script that started it).
     """
@@ -109,25 +119,26 @@ def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets
         raise ValueError("`num_reference_sets` needs at least two independent sets (the "
                          "noise floor is the EMD between them)")
     start = time.perf_counter()
+    started = time.time()
     rng = np.random.default_rng(10_000 + seed)
     references = [rejection_sample(num_particles, rng, alpha) for _ in range(num_reference_sets)]
     pairs = [(i, j) for i in range(len(references)) for j in range(i + 1, len(references))]
     settings = (num_particles, alpha, seed, max_steps, make_figure, verbose)
     results: Dict[Tuple[str, str], _CellResult] = {}
 
-    def report_cell(cell: _CellResult, floor: float) -> None:
+    def report_cell(cell: _CellResult) -> None:
         results[(cell.method, cell.formulation)] = cell
         if log is not None:
             log(f"  [{len(results)}/{len(cells)}] {cell.method:6s} {cell.formulation:21s} "
-                f"EMD {cell.emd:.3f} ({cell.emd / floor:.2f}x floor) feasible "
-                f"{cell.feasible_fraction:.3f} steps {cell.gradient_steps} "
-                f"{cell.wall_time:.1f} s solve + {cell.emd_time:.1f} s EMD")
+                f"EMD {cell.emd:.3f} feasible {cell.feasible_fraction:.3f} steps "
+                f"{cell.gradient_steps} {cell.wall_time:.1f} s solve + {cell.emd_time:.1f} s "
+                f"EMD ({cell.cpu_time:.1f} s CPU)")
 
     if workers == 1:
         with _one_blas_thread():
-            floor = noise_floor(references)
             for method, formulation in cells:
-                report_cell(_run_cell(method, formulation, *settings, references), floor)
+                report_cell(_run_cell(method, formulation, *settings, references))
+            floor = noise_floor(references)
     else:
         import multiprocessing
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -136,21 +147,22 @@ def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets
         with ProcessPoolExecutor(min(workers, len(cells) or 1),
                                  mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_init_worker) as pool:
-            # The floor's pairs first (they are short and every progress line needs the
-            # floor), then the cells, the long ones first so no worker is left with one
-            # long cell at the end.
-            floor_futures = [pool.submit(emd, references[i], references[j]) for i, j in pairs]
-            order = sorted(cells, key=lambda c: -_EXPECTED_COST.get(
-                tuple(c), _EXPECTED_COST.get(c[0], 1.0)))
+            # Longest first (LPT): the p cells that run their whole budget start at once
+            # and the short cells fill in behind them; the noise floor's pairs, the
+            # shortest jobs, come last, where a worker would otherwise wait for the other.
+            order = sorted(cells, key=lambda c: -expected_cost(*c))
             pending = {pool.submit(_run_cell, m, f, *settings, references) for m, f in order}
-            floor = float(np.mean([f.result() for f in floor_futures]))
+            floor_futures = [pool.submit(emd, references[i], references[j]) for i, j in pairs]
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
-                    report_cell(future.result(), floor)
+                    report_cell(future.result())
+            floor = float(np.mean([f.result() for f in floor_futures]))
     rows = [results[c].row(floor) for c in cells]
     snapshots = {f"{m}/{f}": results[(m, f)].snapshots for m, f in cells}
-    report = Toy2dReport(num_particles, alpha, floor, rows, references[0], snapshots)
+    report = Toy2dReport(num_particles, alpha, floor, rows, references[0], snapshots,
+                         schedule=_schedule([results[c] for c in cells], started),
+                         wall_time=time.perf_counter() - start)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -159,16 +171,49 @@ def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets
         (out / "toy_2d.json").write_text(json.dumps(report.to_json(), indent=2))
         (out / "toy_2d.md").write_text(format_table(report))
     if log is not None:
-        log(f"  {len(cells)} cells in {time.perf_counter() - start:.1f} s on {workers} "
+        log(f"  {len(cells)} cells in {report.wall_time:.1f} s on {workers} "
             f"worker{'s' if workers > 1 else ''} (solves {sum(r.wall_time for r in rows):.1f} s, "
-            f"EMDs {sum(results[c].emd_time for c in cells):.1f} s)")
+            f"EMDs {sum(results[c].emd_time for c in cells):.1f} s, CPU "
+            f"{sum(r.cpu_time for r in rows):.1f} s); noise floor {floor:.3f}")
+        log("  " + format_schedule(report.schedule))
     return report
 
 
-#: Relative cost of a cell (p runs its whole step budget but converges in a fifth of it with
-#: the log barrier, the hybrid runs about two thirds of it, Q a tenth to a fifth), to start
-#: the long cells first in the pool.
-_EXPECTED_COST = {"p": 3.0, ("p", "log_barrier"): 0.5, "hybrid": 2.0, "Q": 1.0}
+#: CPU seconds of each cell at 2000 particles (2 shared cores): the p cells run their
+#: whole 2000-step budget but for the log barrier (about 370 steps), the default about 1540
+#: steps, Q 190-420 steps. Only the order matters: the pool starts the long cells first.
+_EXPECTED_COST = {"p": 27.0, ("p", "log_barrier"): 5.0, "hybrid": 20.0, "Q": 3.0,
+                  ("Q", "log_barrier"): 6.0, ("Q", "relaxed_log_barrier"): 6.0}
+
+
+def expected_cost(method: str, formulation: str) -> float:
+    """A cell's expected cost, for the pool's longest-first order (unknown cells: 1)."""
+    return _EXPECTED_COST.get((method, formulation), _EXPECTED_COST.get(method, 1.0))
+
+
+def _schedule(cells: Sequence["_CellResult"], started: float) -> List[dict]:
+    """Which worker ran each cell, from when to when (seconds from the job's start)."""
+    workers = {pid: k for k, pid in enumerate(sorted({c.worker for c in cells},
+                                                     key=lambda p: min(c.started for c in cells
+                                                                       if c.worker == p)))}
+    return [{"cell": f"{c.method}/{c.formulation}", "worker": workers[c.worker],
+             "start": round(c.started - started, 2), "end": round(c.finished - started, 2)}
+            for c in sorted(cells, key=lambda c: c.started)]
+
+
+def format_schedule(schedule: Sequence[dict]) -> str:
+    """One line per worker: its cells in order, busy time, and its wait for the last cell."""
+    if not schedule:
+        return "no cells"
+    end = max(e["end"] for e in schedule)
+    lines = []
+    for w in sorted({e["worker"] for e in schedule}):
+        mine = [e for e in schedule if e["worker"] == w]
+        busy = sum(e["end"] - e["start"] for e in mine)
+        lines.append(f"worker {w}: " + ", ".join(
+            f"{e['cell']} {e['start']:.0f}-{e['end']:.0f} s" for e in mine)
+            + f" (busy {busy:.0f} s, idle at the end {end - mine[-1]['end']:.0f} s)")
+    return "\n  ".join(lines)
 
 
 class _CellResult(NamedTuple):
@@ -186,12 +231,17 @@ class _CellResult(NamedTuple):
     status: str
     snapshots: List[np.ndarray]
     inner_test: str
+    cpu_time: float           # the process's CPU seconds for the solve and the EMDs
+    started: float            # time.time() at the cell's start and end, and the process
+    finished: float           # that ran it: the pool's schedule
+    worker: int
 
     def row(self, floor: float) -> Toy2dRow:
         return Toy2dRow(self.method, self.formulation, self.emd, self.emd / floor,
                         self.feasible_fraction, self.max_violation, self.gradient_steps,
                         self.outer_iterations, self.wall_time, self.status,
-                        PAPER_EMD.get((self.method, self.formulation)), self.inner_test)
+                        PAPER_EMD.get((self.method, self.formulation)), self.inner_test,
+                        self.cpu_time)
 
 
 def cell_options(method: str, formulation: str, num_particles: int, alpha: float, seed: int,
@@ -211,13 +261,22 @@ def cell_options(method: str, formulation: str, num_particles: int, alpha: float
 def _run_cell(method: str, formulation: str, num_particles: int, alpha: float, seed: int,
               max_steps: int, record_particles: bool, verbose: bool,
               references: Sequence[np.ndarray]) -> _CellResult:
-    """Build the program, solve one cell and score it against ``references``."""
+    """Build the program, solve one cell and score it against ``references``.
+
+    With ``verbose`` the solver's progress bar is written as a line every few seconds,
+    prefixed by the cell (two workers share one terminal or log)."""
     from ..solver import SvgdSolver
+    started, cpu = time.time(), time.process_time()
     problem = make_toy_2d_problem(alpha)
     options = cell_options(method, formulation, num_particles, alpha, seed, max_steps,
                            record_particles, verbose)
     start = time.perf_counter()
-    result = SvgdSolver().Solve(problem.prog, None, options)
+    if verbose:
+        with contextlib.redirect_stderr(ProgressLines(f"{method}/{formulation}",
+                                                      sys.stderr)):
+            result = SvgdSolver().Solve(problem.prog, None, options)
+    else:
+        result = SvgdSolver().Solve(problem.prog, None, options)
     solved = time.perf_counter()
     score = mean_emd(result.particles, references)
     snapshots = [h["particles"] for h in result.history if "particles" in h] + [
@@ -226,7 +285,51 @@ def _run_cell(method: str, formulation: str, num_particles: int, alpha: float, s
                        float(result.violations.max()), int(result.num_gradient_steps),
                        int(result.num_outer_iterations), solved - start,
                        time.perf_counter() - solved, result.status.value, snapshots,
-                       _describe_test(options.stopping or get_recipe(method).stopping))
+                       _describe_test(options.stopping or get_recipe(method).stopping),
+                       time.process_time() - cpu, started, time.time(), os.getpid())
+
+
+class ProgressLines(io.TextIOBase):
+    """A stream for a progress bar that writes whole lines: the bar's latest state at most
+    every ``interval`` seconds and its last one, each after ``label``.
+
+    A bar redraws itself after a carriage return, which a log file keeps as one endless
+    line and two processes on one terminal overwrite in turn; text that is not a redraw
+    (a warning) passes through unchanged.
+    """
+
+    def __init__(self, label: str, stream, interval: float = 5.0):
+        super().__init__()
+        self.label, self.stream, self.interval = label, stream, float(interval)
+        self._last = -np.inf
+        self._pending = ""
+        self._in_bar = False
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        head, *redraws = text.split("\r")
+        if head:
+            if self._in_bar and not head.strip():
+                self._emit()              # the bar closes: its last state, as one line
+            else:
+                self.stream.write(head)
+            self._in_bar = False
+        for redraw in redraws:
+            state = redraw.rstrip()
+            self._in_bar = bool(state)
+            if state:
+                self._pending = state
+                if redraw.endswith("\n") or time.perf_counter() - self._last >= self.interval:
+                    self._emit()
+        self.stream.flush()
+        return len(text)
+
+    def _emit(self) -> None:
+        if self._pending:
+            self.stream.write(f"  {self.label}: {self._pending}\n")
+            self._last, self._pending = time.perf_counter(), ""
 
 
 def _describe_test(test) -> str:
