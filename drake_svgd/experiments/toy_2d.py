@@ -70,6 +70,7 @@ class Toy2dRow:
     paper_emd: Optional[float]
     inner_test: str = ""
     cpu_time: float = 0.0
+    emd_time: float = 0.0
 
 
 @dataclass
@@ -241,7 +242,7 @@ class _CellResult(NamedTuple):
                         self.feasible_fraction, self.max_violation, self.gradient_steps,
                         self.outer_iterations, self.wall_time, self.status,
                         PAPER_EMD.get((self.method, self.formulation)), self.inner_test,
-                        self.cpu_time)
+                        self.cpu_time, self.emd_time)
 
 
 def cell_options(method: str, formulation: str, num_particles: int, alpha: float, seed: int,
@@ -350,9 +351,18 @@ def _one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
+#: POT imports every array library it finds for its backends (JAX alone takes seconds on
+#: this machine); the EMDs here are on numpy arrays, so a worker skips them.
+_POT_BACKENDS_OFF = ("POT_BACKEND_DISABLE_JAX", "POT_BACKEND_DISABLE_PYTORCH",
+                     "POT_BACKEND_DISABLE_TENSORFLOW", "POT_BACKEND_DISABLE_CUPY")
+
+
 def _init_worker() -> None:
-    """Pool initializer: pin this worker's BLAS to one thread for its whole life."""
+    """Pool initializer: pin this worker's BLAS to one thread for its whole life, and let
+    its first EMD import POT without the array libraries it does not use."""
     _BLAS_LIMIT.append(_one_blas_thread())
+    for key in _POT_BACKENDS_OFF:
+        os.environ.setdefault(key, "1")
 
 
 def format_table(report: Toy2dReport) -> str:
