@@ -66,6 +66,7 @@ def _plan(full: bool) -> Dict[str, List[str]]:
                             "--plot", os.path.join(RESULTS, "time_to_quality.png")],
         "exactness": ["--json", _json("exactness")],
         "memory": (["--n", "200"] if full else ["--n", "50"]) + ["--json", _json("memory")],
+        "toy_2d": ["--n", "2000" if full else "300", "--json", _json("toy_2d")],
     }
     if full:
         plan["trajectory"] = ["--json", _json("trajectory")]
@@ -75,7 +76,7 @@ def _plan(full: bool) -> Dict[str, List[str]]:
 
 
 #: Benchmarks that the quick suite runs only when named with ``--only`` (they take minutes).
-ON_REQUEST_WHEN_QUICK = ("drake_programs", "time_to_quality")
+ON_REQUEST_WHEN_QUICK = ("drake_programs", "time_to_quality", "toy_2d")
 
 
 def _load(name: str):

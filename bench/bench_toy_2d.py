@@ -94,7 +94,7 @@ def step_split(method: str, formulation: str, n: int, warm_steps: int, steps: in
     return split
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=300, help="particles of the whole job")
     parser.add_argument("--steps", type=int, default=None,
@@ -139,7 +139,7 @@ def main(argv=None) -> dict:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
-    return out
+    return 0
 
 
 if __name__ == "__main__":

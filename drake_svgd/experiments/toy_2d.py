@@ -180,10 +180,10 @@ def run_toy_2d(num_particles: int = 2000, alpha: float = 1.0, num_reference_sets
     return report
 
 
-#: CPU seconds of each cell at 2000 particles (2 shared cores): the p cells run their
-#: whole 2000-step budget but for the log barrier (about 370 steps), the default about 1540
-#: steps, Q 190-420 steps. Only the order matters: the pool starts the long cells first.
-_EXPECTED_COST = {"p": 27.0, ("p", "log_barrier"): 5.0, "hybrid": 20.0, "Q": 3.0,
+#: CPU seconds of each cell at 2000 particles, with its EMDs: the p cells run their whole
+#: 2000-step budget but for the log barrier (about 370 steps), the default about 1540 steps,
+#: Q 190-420 steps. Only the order matters: the pool starts the long cells first.
+_EXPECTED_COST = {"p": 28.0, ("p", "log_barrier"): 6.0, "hybrid": 19.0, "Q": 4.0,
                   ("Q", "log_barrier"): 6.0, ("Q", "relaxed_log_barrier"): 6.0}
 
 
