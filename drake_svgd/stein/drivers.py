@@ -31,7 +31,7 @@ import numpy as np
 from .base import Geometry, SteinState, StepInfo
 from .box import Projection, make_box_handler
 from .directions import DIRECTIONS
-from .kernels import Kernel
+from .kernels import Kernel, KernelEvaluation
 from .preconditioners import CurvatureContext, Identity
 from .problem import BatchedProblem, Evaluation, max_violation
 from .stopping import DisplacementTest
@@ -279,7 +279,10 @@ def _preconditioner_init(preconditioner, X: np.ndarray):
 def _kernel_evaluation(kernel, X: np.ndarray):
     """``kernel(X)``, checked to be a KernelEvaluation (a user's kernel object)."""
     k_eval = kernel(X)
-    if not (hasattr(k_eval, "repulsion") and hasattr(k_eval, "bandwidth")
+    # A KernelEvaluation passes without hasattr: a fused evaluation's matrix and repulsion
+    # are lazy properties, and looking them up would run their n^2 passes every step.
+    if not isinstance(k_eval, KernelEvaluation) and not (
+            hasattr(k_eval, "repulsion") and hasattr(k_eval, "bandwidth")
             and (hasattr(k_eval, "matrix") or hasattr(k_eval, "direction"))):
         raise TypeError(f"`kernel` must return a KernelEvaluation (matrix, repulsion, "
                         f"bandwidth), got {type(k_eval).__name__}")

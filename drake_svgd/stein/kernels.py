@@ -150,12 +150,18 @@ def _exp_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
     at 0 (rounding can make a tiny distance negative); each tile is exponentiated once.
     ``T`` is a view of one reused buffer: use it before asking for the next tile.
     """
-    n = X.shape[0]
-    a = 2.0 / h
-    Xt = X.astype(dtype, copy=False)
+    n, d = X.shape
+    # One product gives the whole exponent: [a x_i, s_i, 1] . [x_j, 1, s_j].
     s = np.einsum("ij,ij->i", X, X)
     s *= -1.0 / h
-    s = s.astype(dtype, copy=False)
+    L = np.empty((n, d + 2), dtype=dtype)
+    R = np.empty((n, d + 2), dtype=dtype)
+    L[:, :d] = (2.0 / h) * X
+    L[:, d] = s
+    L[:, d + 1] = 1.0
+    R[:, :d] = X
+    R[:, d] = 1.0
+    R[:, d + 1] = s
     block = max(1, min(block, n))     # small n: one n x n tile, no block^2 buffer
     buf = np.empty(block * block, dtype=dtype)
     for i0 in range(0, n, block):
@@ -163,10 +169,7 @@ def _exp_tiles(X: np.ndarray, h: float, block: int, dtype=np.float64):
         for j0 in range(i0, n, block):
             j1 = min(j0 + block, n)
             T = buf[:(i1 - i0) * (j1 - j0)].reshape(i1 - i0, j1 - j0)
-            np.dot(Xt[i0:i1], Xt[j0:j1].T, out=T)
-            T *= a
-            T += s[i0:i1, None]
-            T += s[None, j0:j1]
+            np.dot(L[i0:i1], R[j0:j1].T, out=T)
             np.minimum(T, 0.0, out=T)
             if i0 == j0:
                 np.fill_diagonal(T, 0.0)
