@@ -91,8 +91,9 @@ class SecantCurvature:
     """Per-particle cautious BFGS estimate B_i of alpha * Hessian(f) in particle space.
 
     Each accepted step gives particle i a pair (s_i, y_i): its move and the change of
-    alpha * grad f. B_i starts at 0 (the metric is then the constraints' part alone); the
-    first usable pair sets B_i = (s^T y / s^T s) I, the curvature along the step; later ones
+    alpha * grad f. Until its first usable pair the cost part is the identity (the plain
+    SVGD step where the constraints give no curvature; a linear cost never gives a pair);
+    the first pair sets B_i = (s^T y / s^T s) I, the curvature along the step; later ones
     make the BFGS update. A pair is used only when y is within ``arccos(cosine)`` of s
     (s^T y >= cosine |s| |y|): then the curvature the update adds, |y|^2 / s^T y, is at most
     |y| / (cosine |s|) <= |Hessian| / cosine, so B_i stays positive definite and bounded on a
@@ -110,6 +111,14 @@ class SecantCurvature:
 
     def init(self, n: int, d: int) -> np.ndarray:
         return np.zeros((n, d, d))
+
+    @staticmethod
+    def cost_part(B: np.ndarray) -> np.ndarray:
+        """The metric's cost part: B_i, or I for a particle without a pair yet (B_i = 0)."""
+        empty = ~np.any(B.reshape(B.shape[0], -1) != 0, axis=1)
+        if not empty.any():
+            return B
+        return np.where(empty[:, None, None], np.eye(B.shape[1])[None], B)
 
     def observe(self, B: np.ndarray, s: np.ndarray, y: np.ndarray, moved: np.ndarray
                 ) -> np.ndarray:
@@ -175,7 +184,7 @@ class GaussNewton:
             d = geometry.map_derivative
             A_cost = context.alpha * d[:, :, None] * self.cost_hessian[None] * d[:, None, :]
         else:
-            A_cost = context.state
+            A_cost = self.secant.cost_part(context.state)
         with _single_threaded_blas():
             return gauss_newton_direction(
                 phi, A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
