@@ -67,6 +67,8 @@ def _plan(full: bool) -> Dict[str, List[str]]:
         "exactness": ["--json", _json("exactness")],
         "memory": (["--n", "200"] if full else ["--n", "50"]) + ["--json", _json("memory")],
         "toy_2d": ["--n", "2000" if full else "300", "--json", _json("toy_2d")],
+        "binding_profile": ["--repeats", "7" if full else "3", "--json",
+                            _json("binding_profile")],
     }
     if full:
         plan["trajectory"] = ["--json", _json("trajectory")]
@@ -94,6 +96,14 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
     def add(bench, what, ratio, baseline):
         rows.append({"benchmark": bench, "what": what, "ratio": ratio, "baseline": baseline})
 
+    b = _load("binding_profile") if "binding_profile" in ran else None
+    for r in (b or {}).get("results", []):
+        top = r["rows"][0] if r["rows"] else None
+        if top is not None:
+            add("binding_profile", f"{r['program']}, n = {r['n']}: the largest binding group",
+                f"{top['evaluator']} ({top['path']}, {top['count']} bindings) "
+                f"{100 * top['share_of_evaluation']:.0f} % of one evaluation",
+                f"one default step = {r['evaluations_per_step']:.1f} evaluations")
     s = _load("stein_step") if "stein_step" in ran else None
     for r in (s or {}).get("results", []):
         tag = f"one Stein step, n = {r['n']}, d = {r['d']}"

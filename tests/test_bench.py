@@ -45,3 +45,21 @@ def test_suite_rejects_an_unknown_benchmark(capsys):
     with pytest.raises(SystemExit):
         main(["--only", "no_such_bench"])
     assert "unknown benchmark(s) ['no_such_bench']" in capsys.readouterr().err
+
+
+def test_binding_profile_counts_every_binding_of_a_drake_program():
+    # The IK shelf program has one quadratic cost and three IK constraints (position,
+    # orientation, clearance); every one is profiled once, on its own evaluation path.
+    import bench_binding_profile
+    from drake_svgd.problems.drake_programs import build
+
+    result = bench_binding_profile.profile("ik_shelf", n=3, repeats=1)
+    prog = build("ik_shelf").prog
+    expected = len(prog.GetAllCosts()) + sum(
+        1 for b in prog.GetAllConstraints()
+        if type(b.evaluator()).__name__ != "BoundingBoxConstraint")
+    assert sum(r["count"] for r in result["rows"]) == expected
+    assert {r["path"] for r in result["rows"]} >= {"generic", "quadratic"}
+    assert all(r["ms"] > 0 for r in result["rows"]) and result["step_ms"] > 0
+    assert "| ik_shelf | 3 | constraint | MinimumDistanceLowerBoundConstraint | generic | 1 |" \
+        in bench_binding_profile.markdown([result])
