@@ -30,8 +30,8 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from bench.reporting import machine, write_json  # noqa: E402
-from drake_svgd.program import ProgramAdapter  # noqa: E402
 from drake_svgd.problems.drake_programs import build  # noqa: E402
+from drake_svgd.program import ProgramAdapter  # noqa: E402
 
 DEFAULT_PROGRAMS = ("pendulum_swingup", "ik_shelf", "acrobot_obstacle")
 

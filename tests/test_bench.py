@@ -51,6 +51,7 @@ def test_binding_profile_counts_every_binding_of_a_drake_program():
     # The IK shelf program has one quadratic cost and three IK constraints (position,
     # orientation, clearance); every one is profiled once, on its own evaluation path.
     import bench_binding_profile
+
     from drake_svgd.problems.drake_programs import build
 
     result = bench_binding_profile.profile("ik_shelf", n=3, repeats=1)
