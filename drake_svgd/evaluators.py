@@ -325,6 +325,9 @@ class _LorentzConeKernel(_AffineResidualKernel):
 
     kConvex / kConvexSmooth: one output ``r0 - ‖r_{1:}‖`` in [0, inf) (subgradient of the
     norm 0 at the tip). kNonconvex: two outputs ``[r0, r0² - ‖r_{1:}‖²]`` in [0, inf).
+    With ``smoothing`` delta > 0 the convex form's norm is ``sqrt(‖r_{1:}‖² + delta²) -
+    delta``: no kink on the cone's axis, and a set that contains the exact cone (the solver
+    smooths only while particles move; restoration and the verdict see the exact cone).
     """
 
     kind = "lorentz_cone"
@@ -346,14 +349,15 @@ class _LorentzConeKernel(_AffineResidualKernel):
             dr[:, 1, 0] = 2.0 * r0
             dr[:, 1, 1:] = -2.0 * rt
             return vals, dr @ self._A
-        nr = np.sqrt(sq)
-        vals = (r0 - nr)[:, None]
+        delta = self.smoothing
+        root = np.sqrt(sq + delta * delta)
+        vals = (r0 - (root - delta))[:, None]
         if not gradients:
             return vals, None
         dr = np.empty_like(r)
         dr[:, 0] = 1.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            dr[:, 1:] = np.where(nr[:, None] > 0, -rt / nr[:, None], 0.0)
+            dr[:, 1:] = np.where(root[:, None] > 0, -rt / root[:, None], 0.0)
         return vals, (dr @ self._A)[:, None, :]
 
 

@@ -323,6 +323,14 @@ class ProgramAdapter:
         for e in self._costs:
             e.kernel.smoothing = float(delta)
 
+    def smooth_cones(self, delta: float) -> None:
+        """Smooth the axis kink of Lorentz-cone constraints by ``delta`` (0: exact). The
+        smoothed cone contains the exact one, so it is for the moving particles only: a
+        particle on the axis behind the tip would otherwise see every step as uphill."""
+        for e in self._constraints:
+            if e.kernel.kind == "lorentz_cone":
+                e.kernel.smoothing = float(delta)
+
     def evaluate_here(self, X: np.ndarray, gradients: bool = False) -> Evaluation:
         """:meth:`evaluate` in this process, on the user's own program (no executor)."""
         parallel, self.parallel = self.parallel, None

@@ -141,11 +141,18 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
         def progress(info):
             bar.n = info["steps"]
             bar.set_postfix(feasible=f"{info['feasible']:.3f}", step=f"{info['step_size']:.2g}")
+    smooth_cones = getattr(problem, "smooth_cones", None)
     try:
+        if smooth_cones is not None:
+            # Only while SVGD moves the particles: the finish parts restore and move them on
+            # the exact cones.
+            smooth_cones(1e-3)
         out = run(problem, X0, parts, alpha=options.alpha, tolerance=phase_tolerance,
                   budget=recipe.budget(), record_particles=options.record_particles,
                   progress=progress, rng=rng, on_step=getattr(problem, "visualize", None))
     finally:
+        if smooth_cones is not None:
+            smooth_cones(0.0)
         if bar is not None:
             bar.close()
     particles, finish_reports = apply_all(_with_alpha(recipe.finish, options.alpha), problem,

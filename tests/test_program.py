@@ -610,3 +610,31 @@ def test_dense_two_sided_rows_are_the_binding_jacobian_and_its_negation():
     _, J = adapter.evaluate_binding(0, X)
     assert np.array_equal(E.inequality_jacobian, np.concatenate([J, -J], axis=1))
     assert np.any(J != 0.0)
+
+
+def test_smoothed_lorentz_cone_contains_the_exact_one_and_the_solve_ends_exact():
+    # x0 >= |(x1, x2)|: smoothed by delta the value is x0 - (sqrt(r^2 + delta^2) - delta),
+    # never below the exact x0 - r (a superset of the cone), equal to x0 on the axis with a
+    # finite gradient there (no kink); a Solve smooths only while particles move, so the
+    # adapter is exact again afterwards and the verdict is the exact cone's.
+    from drake_svgd import SvgdOptions, SvgdSolver
+
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    prog.AddLorentzConeConstraint(np.eye(3), np.zeros(3), x)
+    prog.AddBoundingBoxConstraint(-2.0, 2.0, x)
+    prog.AddQuadraticCost(np.eye(3), np.zeros(3), x)
+    adapter = ProgramAdapter(prog)
+    X = np.array([[-0.2, 0.0, 0.0], [0.5, 0.3, -0.4], [1.0, 2.0, 0.0]])
+    exact = adapter.evaluate(X, gradients=False).inequalities
+    adapter.smooth_cones(1e-3)
+    E = adapter.evaluate(X, gradients=True)
+    assert np.all(E.inequalities <= exact + 1e-15)          # g <= 0 form: smaller g
+    assert np.all(exact - E.inequalities <= 1e-3 + 1e-15)
+    assert np.all(np.isfinite(E.inequality_jacobian))
+    np.testing.assert_allclose(E.inequality_jacobian[0, 0, 1:], 0.0)
+    adapter.smooth_cones(0.0)
+    np.testing.assert_array_equal(adapter.evaluate(X, gradients=False).inequalities, exact)
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=20, alpha=1.0, seed=0))
+    x0, rest = result.particles[:, 0], np.linalg.norm(result.particles[:, 1:], axis=1)
+    assert np.all(x0 - rest >= -1e-6) and result.is_success()
