@@ -180,15 +180,19 @@ RECIPES = {
     # Equality manifolds in joint space (arm IK): one step per particle (a stiff particle
     # does not set everyone's), short inner loops under a fast penalty schedule, a
     # row-normalised kernel (a particle's own cost pull is not divided by n); two outer
-    # iterations after the cap the particles no longer move, and the rare one caught in a
-    # local conflict of the constraints is restored by Gauss-Newton.
+    # iterations after the cap the particles no longer move, the rare one caught in a
+    # local conflict of the constraints is restored by Gauss-Newton, and 50 Metropolis-
+    # adjusted moves on the manifold restore the spread the joint-space kernel cannot give
+    # (a narrow direction, e.g. the end effector's yaw, collapses under a bandwidth set by
+    # the arm's self-motion).
     "manifold": Recipe(
         "manifold", direction="Q", step_rule="per_particle_line_search",
         kernel=RBFKernel(bandwidth_factor=0.3, normalization="row"),
         formulation_parameters=_schedule(10.0, 1e8), inner_max_steps=20,
-        max_outer_iterations=15, finish=(Restore(),),
+        max_outer_iterations=15, finish=(Restore(), MetropolisMoves(num_moves=50)),
         description="Q, per-particle line search, row-normalised RBF x0.3, penalty 10 x4 to "
-                    "1e8 every 20 steps, 15 outer iterations, then restoration"),
+                    "1e8 every 20 steps, 15 outer iterations, then restoration and 50 "
+                    "Metropolis-adjusted moves"),
     # The p method on such a manifold: the row-normalised kernel with a local bandwidth, so
     # a particle's own constraint pull is not divided by n and its neighbours' differently
     # oriented constraint gradients barely mix in.
@@ -216,8 +220,9 @@ RECIPES = {
 RECIPES["manifold_hybrid"] = RECIPES["capped_p"].replace(
     name="manifold_hybrid", step_rule="per_particle_line_search", bandwidth_factor=0.05,
     formulation_parameters={"initial_penalty": 10.0}, inner_max_steps=20,
+    finish=(Restore(), MetropolisMoves(num_moves=50)),
     description="hybrid, per-particle line search, local RBF x0.05, penalty from 10 (cap 100 "
-                "alpha) every 20 steps, then restoration")
+                "alpha) every 20 steps, then restoration and 50 Metropolis-adjusted moves")
 
 
 def for_problem(recipe: Recipe, problem) -> Recipe:
