@@ -37,7 +37,8 @@ class Recipe:
     """A method: which parts, with which parameters (see the module docstring).
 
     ``penalty_cap`` caps a penalty formulation's weight at ``penalty_cap * alpha`` (the
-    violation left at the cap scales with alpha / penalty); ``phase_tolerance`` is the
+    violation left at the cap scales with alpha / penalty) and ``penalty_start`` starts it at
+    ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is); ``phase_tolerance`` is the
     feasibility tolerance that ends the SVGD phase (the finish parts then bring every
     particle to the run's tolerance); ``stop_when_saturated`` ends the run once the penalty
     schedule is at its cap and an inner loop has converged on it.
@@ -48,6 +49,7 @@ class Recipe:
     formulation: Any = "augmented_lagrangian"
     formulation_parameters: Mapping = field(default_factory=dict)
     penalty_cap: Optional[float] = None
+    penalty_start: Optional[float] = None
     pooling: str = "min"
     kernel: Any = "rbf"
     bandwidth_factor: float = 1.0
@@ -84,6 +86,9 @@ class Recipe:
         if (self.penalty_cap is not None and isinstance(self.formulation, str)
                 and "max_penalty" not in parameters):
             parameters["max_penalty"] = self.penalty_cap * alpha
+        if (self.penalty_start is not None and isinstance(self.formulation, str)
+                and "initial_penalty" not in parameters):
+            parameters["initial_penalty"] = self.penalty_start * alpha
         formulation = make_formulation(self.formulation, **parameters)
         missing = [m for m in ("init", "evaluate", "update", "summary")
                    if not callable(getattr(formulation, m, None))]
@@ -142,7 +147,10 @@ _CAPPED_P = Recipe("capped_p", direction="p", box="inequalities", penalty_cap=10
                                "restoration")
 
 RECIPES = {
-    # The default: the capped p method with hard bounds (projection: a cost that falls
+    # The default: the capped p method (penalty alpha x4 per outer iteration up to 100
+    # alpha: at a fixed ratio to alpha f, so a large alpha does not throw the particles out
+    # of the set and onto a corner of the box, where coinciding particles stay together)
+    # with hard bounds (projection: a cost that falls
     # outside the box cannot pull particles out of it), a start on the feasible set when
     # (almost) no initial particle is feasible, each particle stepping along its Gauss-Newton
     # metric (the cost's exact Hessian where every cost is linear or quadratic with a positive
@@ -154,7 +162,8 @@ RECIPES = {
     # and boundaries and undo SVGD's under-spread in higher dimension, and never leave a
     # particle infeasible.
     "hybrid": _CAPPED_P.replace(
-        name="hybrid", box="project", start=(FeasibleStart(),), preconditioner="auto",
+        name="hybrid", box="project", penalty_start=1.0, start=(FeasibleStart(),),
+        preconditioner="auto",
         stopping="auto", finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
         description="the default: capped p method, hard bounds, feasible start where "
                     "needed, Gauss-Newton metric (exact or secant cost curvature), Newton-"
