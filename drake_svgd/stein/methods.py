@@ -37,10 +37,10 @@ class Recipe:
     """A method: which parts, with which parameters (see the module docstring).
 
     ``penalty_cap`` caps a penalty formulation's weight at ``penalty_cap * alpha`` (the
-    violation left at the cap scales with alpha / penalty) and ``penalty_start`` starts it at
-    ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is); ``phase_tolerance`` is the
-    feasibility tolerance that ends the SVGD phase (the finish parts then bring every
-    particle to the run's tolerance); ``stop_when_saturated`` ends the run once the penalty
+    violation left at the cap scales with alpha / penalty) and ``penalty_start`` starts it
+    at ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is);
+    ``phase_tolerance`` is the feasibility tolerance that ends the SVGD phase (the finish
+    parts then bring every particle to the run's tolerance); ``stop_when_saturated`` ends the run once the penalty
     schedule is at its cap and an inner loop has converged on it.
     """
 
