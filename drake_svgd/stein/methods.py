@@ -40,8 +40,8 @@ class Recipe:
     violation left at the cap scales with alpha / penalty) and ``penalty_start`` starts it
     at ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is);
     ``phase_tolerance`` is the feasibility tolerance that ends the SVGD phase (the finish
-    parts then bring every particle to the run's tolerance); ``stop_when_saturated`` ends the run once the penalty
-    schedule is at its cap and an inner loop has converged on it.
+    parts then bring every particle to the run's tolerance); ``stop_when_saturated`` ends
+    the run once the penalty schedule is at its cap and an inner loop has converged on it.
     """
 
     name: str
