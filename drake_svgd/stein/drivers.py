@@ -5,8 +5,9 @@ the direction (Q or p, ``stein.directions``), the formulation L_theta, the kerne
 rule, the preconditioner, the inner-loop stopping test and the box handling. One step:
 
 1. the geometry at the particles (gradients through the box map, grad L_theta, the kernel);
-2. phi from the direction, then the preconditioner; a particle on a projected bound does
-   not push through it;
+2. phi from the direction, then the preconditioner, solved without the coordinates held on
+   a projected bound (projected Newton); a particle on such a bound does not push through it;
+   a learning preconditioner (secant curvature) observes each accepted step;
 3. the step rule moves the particles along phi, testing trial points on
    sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
 4. the accepted particles' evaluation with gradients for the next step: the accepted
