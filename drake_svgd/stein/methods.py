@@ -241,7 +241,8 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
     cost Hessian when it has one (every cost linear or quadratic) and it is positive
     definite, otherwise a per-particle secant estimate (:class:`SecantCurvature`).
     ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-3)`` with that
-    metric, the scale-free ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
+    metric (an inner loop also ends when the decrement has not halved in 25 steps), the
+    scale-free ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
     """
     preconditioner = recipe.preconditioner
     if isinstance(preconditioner, str) and preconditioner == "auto":
@@ -254,7 +255,8 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
             preconditioner = GaussNewton(SecantCurvature())
     stopping = recipe.stopping
     if isinstance(stopping, str) and stopping == "auto":
-        stopping = (StationarityTest(1e-3) if isinstance(preconditioner, GaussNewton)
+        stopping = (StationarityTest(1e-3, stall_steps=25)
+                    if isinstance(preconditioner, GaussNewton)
                     else RelativeStationarityTest(1e-6))
     if preconditioner is recipe.preconditioner and stopping is recipe.stopping:
         return recipe

@@ -16,6 +16,7 @@ The driver counts quiet steps; ``inner_patience`` quiet steps in a row (after
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -53,19 +54,37 @@ class DisplacementTest:
 
 @dataclass(frozen=True)
 class StationarityTest:
+    """Quiet when the mean of phi_i . r_i is at most ``tolerance``; with ``stall_steps``, also
+    when it has not halved in that many steps (a plateau: the step that one particle allows
+    is too small for the rest to get anywhere; the outer loop then moves on). A rise by
+    more than 4x (a grown penalty) starts the count again."""
+
     tolerance: float = 1e-3
+    stall_steps: Optional[int] = None
     name = "stationarity"
 
     def __post_init__(self):
         if not (np.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"`stationarity_tolerance` must be positive and finite, got "
                              f"{self.tolerance}")
+        if self.stall_steps is not None and not (isinstance(self.stall_steps, int)
+                                                 and self.stall_steps > 0):
+            raise ValueError(f"`stall_steps` must be None or a positive int, got "
+                             f"{self.stall_steps!r}")
 
-    def init(self) -> None:
-        return None
+    def init(self):
+        return None if self.stall_steps is None else (np.inf, 0)
 
     def update(self, state, info: StepInfo, X: np.ndarray):
-        return state, bool(info.accepted and info.stationarity <= self.tolerance)
+        quiet = bool(info.accepted and info.stationarity <= self.tolerance)
+        if state is None or not np.isfinite(info.stationarity):
+            return state, quiet
+        reference, since = state
+        if info.stationarity < 0.5 * reference or info.stationarity > 4.0 * reference:
+            reference, since = info.stationarity, 0
+        else:
+            since += 1
+        return (reference, since), quiet or (info.accepted and since >= self.stall_steps)
 
     def converged_when_rejected(self, info: StepInfo) -> bool:
         return bool(info.stationarity <= self.tolerance)
