@@ -461,3 +461,31 @@ def test_secant_metric_keeps_the_optimum_of_a_nonquadratic_cost():
     np.testing.assert_allclose(out.particles, 0.5, atol=1e-6)
     plain = _run(problem, X0, inner_tolerance=1e-9, **common)
     assert out.num_steps < plain.num_steps, (out.num_steps, plain.num_steps)
+
+
+def _info(stationarity, accepted=True):
+    from drake_svgd.stein.base import StepInfo
+    return StepInfo(1.0, 1, accepted, 0.0, stationarity, 1, 0, 0.0)
+
+
+def test_stationarity_test_ends_a_plateau_after_stall_steps():
+    # Without stall_steps only the tolerance counts. With stall_steps = 3, a decrement that
+    # stays within [0.5, 4] x its reference for 3 steps is quiet; halving it, or a rise by
+    # more than 4x (a grown penalty), starts the count again; a rejected step is never quiet.
+    X = np.zeros((2, 1))
+    plain = StationarityTest(1e-3)
+    state = plain.init()
+    for _ in range(10):
+        state, quiet = plain.update(state, _info(0.01), X)
+        assert not quiet
+    test = StationarityTest(1e-3, stall_steps=3)
+    state = test.init()
+    quiet_flags = []
+    for value in (1.0, 0.9, 0.8, 0.7, 0.3, 0.3, 5.0, 4.0, 3.0, 3.0):
+        state, quiet = test.update(state, _info(value), X)
+        quiet_flags.append(quiet)
+    assert quiet_flags == [False, False, False, True, False, False, False, False, False, True]
+    assert not test.update(state, _info(3.0, accepted=False), X)[1]
+    assert test.update(test.init(), _info(1e-4), X)[1]          # the tolerance, at once
+    with pytest.raises(ValueError, match="stall_steps"):
+        StationarityTest(1e-3, stall_steps=0)
