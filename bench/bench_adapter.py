@@ -38,20 +38,11 @@ from pydrake.solvers import (  # noqa: E402
     PerspectiveQuadraticCost,
 )
 
+from bench.reporting import best_time as _best  # noqa: E402
 from drake_svgd.evaluators import AddVectorizedConstraint, AddVectorizedCost  # noqa: E402
 from drake_svgd.program import ProgramAdapter  # noqa: E402
 
 D = 6  # decision variables per benchmark program
-
-
-def _best(fn: Callable[[], object], repeats: int) -> float:
-    """Best wall time of ``repeats`` calls (least disturbed by the shared machine)."""
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def _best_interleaved(fns: List[Callable[[], object]], repeats: int) -> List[float]:

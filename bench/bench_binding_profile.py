@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from collections import defaultdict
 from typing import Dict, List, Sequence
 
@@ -29,20 +28,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from bench.reporting import best_time as _best  # noqa: E402
 from bench.reporting import machine, write_json  # noqa: E402
 from drake_svgd.problems.drake_programs import build  # noqa: E402
 from drake_svgd.program import ProgramAdapter  # noqa: E402
 
 DEFAULT_PROGRAMS = ("pendulum_swingup", "ik_shelf", "acrobot_obstacle")
-
-
-def _best(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def _step_seconds(adapter: ProgramAdapter, X: np.ndarray, alpha: float, repeats: int) -> float:

@@ -38,6 +38,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
+from bench.reporting import write_json  # noqa: E402
+
 CASES = ("one binding", "several bindings", "one-sided", "plus a nonlinear row")
 
 
@@ -126,11 +128,9 @@ def main(argv=None) -> int:
               f"{r['max_rss_mb']:>11.1f} {r['dense_jacobian_mb']:>16.1f} "
               f"{r['peak_mb'] / r['dense_jacobian_mb']:>10.2f} {r['seconds']:>6.1f}")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({"platform": platform.platform(), "python": platform.python_version(),
-                       "args": vars(args), "rows": rows}, f, indent=2)
-        print(f"wrote {args.json}")
+        write_json(args.json, {"platform": platform.platform(),
+                               "python": platform.python_version(), "args": vars(args),
+                               "rows": rows})
     return 0
 
 

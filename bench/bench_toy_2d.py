@@ -13,7 +13,6 @@ the Stein direction (the fused pass over the kernel's tiles), the program's eval
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -22,6 +21,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from bench.reporting import write_json  # noqa: E402
 from drake_svgd.experiments.toy_2d import cell_options, format_schedule, run_toy_2d  # noqa: E402
 
 
@@ -136,9 +136,7 @@ def main(argv=None) -> int:
               f"{s['direction']:.1f} ({100 * s['direction'] / s['step']:.0f} %) | "
               f"{s['evaluations']:.1f} | {s['rest']:.1f} |")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        write_json(args.json, out)
     return 0
 
 

@@ -2,6 +2,7 @@
 import json
 import os
 import platform
+import time
 
 
 def machine() -> dict:
@@ -18,3 +19,13 @@ def write_json(path: str, data) -> None:
     with open(path, "w") as f:
         json.dump(data, f, indent=2)
     print(f"wrote {path}")
+
+
+def best_time(fn, repeats: int) -> float:
+    """Best wall time of ``repeats`` calls of ``fn()`` (least disturbed by the shared machine)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best

@@ -156,19 +156,6 @@ def describe_nonfinite(E: Evaluation, rows: np.ndarray) -> str:
     return f"non-finite values at particles {np.flatnonzero(rows)[:5].tolist()}"
 
 
-def _replace_rows(E: Evaluation, rows: np.ndarray, other: Evaluation) -> Evaluation:
-    """E with ``rows`` (a mask) taken from ``other`` (same shapes)."""
-    def pick(a, b):
-        if a is None:
-            return None
-        out = a.copy()
-        out[rows] = b[rows]
-        return out
-    return Evaluation(*(pick(getattr(E, f), getattr(other, f)) for f in
-                        ("cost", "equalities", "inequalities", "cost_gradient",
-                         "equality_jacobian", "inequality_jacobian")))
-
-
 class _ParticleSpace:
     """Evaluates the problem at particles x through the box handler y = m(x)."""
 
@@ -248,7 +235,7 @@ def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
             Y_try, E_try = run_.space.evaluate(X_try, gradients=True)
             fixed = bad & ~nonfinite_rows(E_try)
             X[fixed] = X_try[fixed]
-            E = _replace_rows(E, fixed, E_try)
+            E = E.where(fixed, E_try)
             Y = box.to_problem(X)
             bad &= ~fixed
             if not bad.any():
@@ -294,6 +281,7 @@ def build_step(run_: _Run):
     """``step(state) -> (state, info)``: one Stein step with the run's parts."""
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
+    observe = getattr(parts.preconditioner, "observe", None)
 
     def step(state: SteinState):
         X, E, params = state.particles, state.evaluation, state.params
@@ -372,11 +360,10 @@ def build_step(run_: _Run):
                 if bad.any():     # e.g. a NaN gradient at exact contact: go back
                     X_new = X_new.copy()
                     X_new[bad] = X[bad]
-                    E_new = _replace_rows(E_new, bad, E)
+                    E_new = E_new.where(bad, E)
                     Y_new = box.to_problem(X_new)
                     moved &= ~bad
                     num_nonfinite += int(bad.sum())
-                observe = getattr(parts.preconditioner, "observe", None)
                 if curvature is not None and callable(observe):
                     with np.errstate(invalid="ignore", over="ignore"):
                         y = alpha * (E_new.cost_gradient * box.derivative(X_new) - df)

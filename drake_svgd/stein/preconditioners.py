@@ -228,8 +228,7 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
 
     M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
     # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0); a particle
-    # with no curvature yet (a secant estimate before its first pair, no constraint
-    # curvature) takes a plain step (M_i = I).
+    # with no curvature at all takes a plain step (M_i = I).
     largest = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
     ridge = np.where(largest > 0, 1e-12 * largest, 1.0)
     M += ridge[:, None, None] * np.eye(d)[None]
@@ -237,7 +236,6 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
         free = ~active
         scale = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
         M = M * (free[:, :, None] & free[:, None, :])
-        M[active] = 0.0
         idx = np.nonzero(active)
         M[idx[0], idx[1], idx[1]] = scale[idx[0]]
         phi = np.where(active, 0.0, phi)
