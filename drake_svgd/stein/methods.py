@@ -38,7 +38,8 @@ class Recipe:
 
     ``penalty_cap`` caps a penalty formulation's weight at ``penalty_cap * alpha`` (the
     violation left at the cap scales with alpha / penalty) and ``penalty_start`` starts it
-    at ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is);
+    at ``penalty_start * alpha`` (the penalty keeps its ratio to alpha f whatever alpha is),
+    ``penalty_growth`` is its factor per outer iteration;
     ``phase_tolerance`` is the feasibility tolerance that ends the SVGD phase (the finish
     parts then bring every particle to the run's tolerance); ``stop_when_saturated`` ends
     the run once the penalty schedule is at its cap and an inner loop has converged on it.
@@ -50,6 +51,7 @@ class Recipe:
     formulation_parameters: Mapping = field(default_factory=dict)
     penalty_cap: Optional[float] = None
     penalty_start: Optional[float] = None
+    penalty_growth: Optional[float] = None
     pooling: str = "min"
     kernel: Any = "rbf"
     bandwidth_factor: float = 1.0
@@ -89,6 +91,9 @@ class Recipe:
         if (self.penalty_start is not None and isinstance(self.formulation, str)
                 and "initial_penalty" not in parameters):
             parameters["initial_penalty"] = self.penalty_start * alpha
+        if (self.penalty_growth is not None and isinstance(self.formulation, str)
+                and "penalty_growth" not in parameters):
+            parameters["penalty_growth"] = self.penalty_growth
         formulation = make_formulation(self.formulation, **parameters)
         missing = [m for m in ("init", "evaluate", "update", "summary")
                    if not callable(getattr(formulation, m, None))]
@@ -147,10 +152,11 @@ _CAPPED_P = Recipe("capped_p", direction="p", box="inequalities", penalty_cap=10
                                "restoration")
 
 RECIPES = {
-    # The default: the capped p method (penalty alpha x4 per outer iteration up to 100
-    # alpha: at a fixed ratio to alpha f, so a large alpha does not throw the particles out
-    # of the set and onto a corner of the box, where coinciding particles stay together)
-    # with hard bounds (projection: a cost that falls
+    # The default: the capped p method in two stages (the penalty at alpha while the
+    # particles spread, then at its cap 100 alpha: at a fixed ratio to alpha f, so a large
+    # alpha does not throw the particles out of the set and onto a corner of the box, where
+    # coinciding particles stay together; the stages between only cost inner loops) with
+    # hard bounds (projection: a cost that falls
     # outside the box cannot pull particles out of it), a start on the feasible set when
     # (almost) no initial particle is feasible, each particle stepping along its Gauss-Newton
     # metric (the cost's exact Hessian where every cost is linear or quadratic with a positive
@@ -162,10 +168,14 @@ RECIPES = {
     # and boundaries and undo SVGD's under-spread in higher dimension, and never leave a
     # particle infeasible.
     "hybrid": _CAPPED_P.replace(
-        name="hybrid", box="project", penalty_start=1.0, start=(FeasibleStart(),),
-        preconditioner="auto",
+        name="hybrid", box="project", penalty_start=1.0, penalty_growth=100.0,
+        start=(FeasibleStart(),), preconditioner="auto",
+        # Growth 1.5 per step (not 2): with a Newton-like metric the accepted size settles,
+        # and a trial at twice it is rejected every other step.
+        step_parameters={"growth": 1.5},
         stopping="auto", finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
-        description="the default: capped p method, hard bounds, feasible start where "
+        description="the default: capped p method in two stages (penalty alpha, then "
+                    "100 alpha), hard bounds, feasible start where "
                     "needed, Gauss-Newton metric (exact or secant cost curvature), Newton-"
                     "decrement test, restoration, re-seeding, 50 Metropolis-adjusted "
                     "constrained moves"),
