@@ -102,6 +102,27 @@ def test_unreachable_set_is_reported_not_raised():
     assert np.all(np.isfinite(X_new))
 
 
+
+def test_a_particle_creeping_to_a_nonzero_merit_minimum_stops_on_the_stall_rule():
+    # h = (x + 1, 0.9 x^2 + x - 1) = 0 has no solution; the merit's minimum is at x = 0
+    # (merit 2), a large-residual least-squares problem where Gauss-Newton converges only
+    # linearly (rate ~0.9, Dennis & Schnabel's example), so from x = 2 the merit halves once
+    # and then creeps. The stall rule stops the particle 20 iterations after the last
+    # halving; without it the creep runs until the decrease is lost in rounding (131
+    # iterations here). Both report the particle infeasible.
+    def h(X):
+        x = X[:, 0]
+        J = np.stack([np.ones_like(x), 1.8 * x + 1.0], axis=1)[:, :, None]
+        return np.stack([x + 1.0, 0.9 * x ** 2 + x - 1.0], axis=1), J
+
+    problem = CallbackProblem(1, _zero_cost, equalities=h)
+    X = np.array([[2.0]])
+    _, info = restore_feasibility(problem, X, tolerance=1e-9, max_iterations=500)
+    assert info.num_infeasible == 1 and 20 <= info.iterations <= 30
+    _, creep = restore_feasibility(problem, X, tolerance=1e-9, max_iterations=500,
+                                   stall_iterations=None)
+    assert creep.num_infeasible == 1 and creep.iterations >= 100
+
 # ---- damped least squares: any shape and rank of J, non-finite particles, reporting --------
 def test_more_rows_than_variables_consistent_system_lands_on_the_unique_point():
     # Five consistent linear rows on two variables, all zero at x* = (1, 2):

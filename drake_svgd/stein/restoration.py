@@ -181,7 +181,8 @@ def _evaluate(problem: BatchedProblem, Z: np.ndarray) -> Evaluation:
 
 def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float,
                         margin=0.0, max_iterations: int = 50,
-                        damping: float = 1e-12, max_backtracks: int = 12):
+                        damping: float = 1e-12, max_backtracks: int = 12,
+                        stall_iterations: Optional[int] = 20):
     """Move infeasible particles onto the feasible set; feasible ones are returned as given.
 
     Parameters
@@ -197,6 +198,9 @@ def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float
         first step is the Gauss-Newton minimum-norm correction.
     max_backtracks : rejected trials (each halving the step bound) per particle and
         iteration before the particle stops (it is then reported infeasible).
+    stall_iterations : a particle whose merit has not halved in this many iterations stops
+        (a local minimum of the merit off the feasible set, where more iterations only
+        creep; the caller re-seeds it). None: only ``max_iterations`` stops it.
 
     Returns
     -------
@@ -237,6 +241,7 @@ def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float
     merit = np.einsum("nm,nm->n", r, r)
     mu = np.full(todo.size, float(damping))
     radius = np.full(todo.size, np.inf)
+    reference, since = merit.copy(), np.zeros(todo.size, dtype=int)
 
     iteration = 0
     while todo.size and iteration < max_iterations:
@@ -289,9 +294,15 @@ def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float
             if not pending.any():
                 break
         X_out[todo] = Xa
+        halved = merit < 0.5 * reference
+        reference = np.where(halved, merit, reference)
+        since = np.where(halved, 0, since + 1)
         keep = (violation[todo] > tolerance) & ~pending & ~stalled
+        if stall_iterations is not None:
+            keep &= since < stall_iterations
         todo, Xa, r, J = todo[keep], Xa[keep], r[keep], J[keep]
         merit, mu, radius = merit[keep], mu[keep], radius[keep]
+        reference, since = reference[keep], since[keep]
 
     feasible = violation <= tolerance
     displacement = np.sqrt(np.sum((X_out - X_in) ** 2, axis=1))
