@@ -67,6 +67,65 @@ def test_tangent_part_and_projection_on_the_unit_circle():
     np.testing.assert_array_equal(tangent_part(np.zeros((1, 0, 2)), V), V)
 
 
+
+def test_chord_projection_reaches_newtons_root_with_values_only_after_the_first_point():
+    # On the sphere |z|^2 = 1 from (1, 0, 0) + tangent steps of length up to 0.6: the chord
+    # iteration (Newton matrix of the first point kept) lands on the root Newton finds, and
+    # every evaluation after the first asks for values alone. A step of 2 has no root along
+    # the normal (1 + 4 > 1 for every x): both report it, neither raises.
+    calls = {"jacobian": 0, "values": 0}
+
+    def sphere(Z):
+        calls["jacobian"] += 1
+        return np.sum(Z ** 2, axis=1, keepdims=True) - 1.0, 2.0 * Z[:, None, :]
+
+    def values(Z):
+        calls["values"] += 1
+        return np.sum(Z ** 2, axis=1, keepdims=True) - 1.0
+
+    steps = np.array([[0.0, 0.1, 0.0], [0.0, 0.3, -0.2], [0.0, -0.6, 0.0], [0.0, 2.0, 0.0]])
+    start = np.array([[1.0, 0.0, 0.0]]) + steps
+    N = np.tile(np.array([[[2.0, 0.0, 0.0]]]), (4, 1, 1))
+    Y_newton, ok_newton = project_along_normals(sphere, start, N, 1e-12, 30)
+    calls["jacobian"] = 0
+    Y_chord, ok_chord = project_along_normals(sphere, start, N, 1e-12, 30, values)
+    assert ok_newton.tolist() == ok_chord.tolist() == [True, True, True, False]
+    np.testing.assert_allclose(Y_chord[:3], Y_newton[:3], atol=1e-11)
+    np.testing.assert_allclose(np.sum(Y_chord[:3] ** 2, axis=1), 1.0, atol=1e-12)
+    assert calls["jacobian"] == 1 and calls["values"] >= 2
+
+
+
+@pytest.mark.parametrize("with_circle", [True, False])
+def test_moves_leave_fixed_variables_alone_and_still_move_the_others(with_circle):
+    # x2 is fixed by its bounds (lower = upper = 0.5), as DirectCollocation's initial and
+    # final states are. A step along it would leave the box and be rejected every time (the
+    # chain would never move); the moves step in the free coordinates only: they accept at
+    # about their goal (0.4 on the circle, 0.55 for Langevin; > 0.2 is far from 0), move
+    # every particle, and x2 stays 0.5 bit for bit (and the circle holds, with equalities).
+    def cost(X):
+        return 0.5 * np.sum(X[:, :2] ** 2, axis=1), np.c_[X[:, :2], np.zeros(len(X))]
+
+    def circle(X):
+        J = np.zeros((len(X), 1, 3))
+        J[:, 0, :2] = 2.0 * X[:, :2]
+        return (np.sum(X[:, :2] ** 2, axis=1) - 1.0)[:, None], J
+
+    problem = CallbackProblem(3, cost, equalities=circle if with_circle else None,
+                              lower=[-2.0, -2.0, 0.5], upper=[2.0, 2.0, 0.5])
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(0, 2 * np.pi, 40)
+    radius = 1.0 if with_circle else rng.uniform(0.1, 1.5, 40)
+    X0 = np.c_[radius * np.cos(angles), radius * np.sin(angles), np.full(40, 0.5)]
+    X, report = MetropolisMoves(alpha=1.0, num_moves=20)(problem, X0, TOLERANCE,
+                                                         np.random.default_rng(1))
+    assert report["proposal"] == ("random_walk" if with_circle else "langevin")
+    assert report["acceptance_rate"] > 0.2 and report["num_moved"] == 40
+    assert np.all(X[:, 2] == 0.5)
+    if with_circle:
+        np.testing.assert_allclose(np.sum(X[:, :2] ** 2, axis=1), 1.0, atol=1e-8)
+
+
 # --------------------------------------------------------- restoring the law from a bad start
 def test_moves_restore_the_variance_of_a_collapsed_gaussian_in_d10():
     target, problem = _adapter("gaussian", num_vars=10)

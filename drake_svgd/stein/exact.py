@@ -28,6 +28,8 @@ The move, with ``J(x)`` the equality Jacobian (m, d) and ``s`` a particle's step
   ``d^(-1/6)`` instead of ``d^(-1/2)``).
 * **Inequalities by rejection**: a proposal with ``g(y) > 0``, outside the box (with
   equalities), or a non-finite value has target density 0 and is rejected.
+* **Fixed variables** (lower = upper, e.g. a trajectory's initial state) are constants of
+  the chain: no step, drift or normal direction along them.
 
 The first step is grown on trial proposals while the set accepts more than the goal (a set
 piled at one point has no spread to scale it from). The step is then adapted during a
@@ -99,39 +101,67 @@ def tangent_part(J: np.ndarray, V: np.ndarray) -> np.ndarray:
 
 
 def project_along_normals(equalities: Callable, Y0: np.ndarray, N: np.ndarray,
-                          tolerance: float, max_iterations: int
-                          ) -> Tuple[np.ndarray, np.ndarray]:
+                          tolerance: float, max_iterations: int,
+                          values: Optional[Callable] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Newton on ``h(Y0 + a N) = 0`` over ``a`` (n, m), the normal basis ``N`` (n, m, d) held
     fixed (the projection of Zappa et al.; with ``N`` the Jacobian at the start point).
 
-    ``equalities(Z) -> (h (n, m), J (n, m, d))``. Returns the points (n, d) and whether each
-    reached ``max |h| <= tolerance`` within ``max_iterations`` (rows that diverge, to
-    ``|h| >= 1e3``, or whose Newton matrix is singular stop early and are reported False).
+    ``equalities(Z) -> (h (n, m), J (n, m, d))``. With ``values(Z) -> h`` the iteration is
+    the chord method: the Newton matrix ``J(Y0) N^T`` of the first point is kept and later
+    iterates need only h (an evaluation without gradients; the matrix changes by O(|a|),
+    so it converges linearly at a rate of that order, to the same root). Returns the points
+    (n, d) and whether each reached ``max |h| <= tolerance`` within ``max_iterations`` (rows
+    that diverge, to ``|h| >= 1e3``, or whose Newton matrix is singular stop early and are
+    reported False).
     """
     n = Y0.shape[0]
     a = np.zeros((n, N.shape[1]))
     Y = np.array(Y0, dtype=float)
     ok = np.zeros(n, dtype=bool)
     active = np.arange(n)
+    A = None
     for _ in range(max_iterations):
         Ya = Y0[active] + np.einsum("nm,nmd->nd", a[active], N[active])
         with np.errstate(invalid="ignore", over="ignore"):
-            h, J = equalities(Ya)
+            if A is None:
+                h, J = equalities(Ya)
+            else:
+                h = values(Ya)
         Y[active] = Ya
         size = np.max(np.abs(h), axis=1, initial=0.0)
         done = size <= tolerance
         ok[active[done]] = True
         keep = ~done & np.isfinite(size) & (size < 1e3)
-        active, h, J = active[keep], h[keep], J[keep]
+        active, h = active[keep], h[keep]
         if not active.size:
             break
-        A = J @ np.transpose(N[active], (0, 2, 1))
-        solvable = np.isfinite(A).all(axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 1e-300)
-        active, A, h = active[solvable], A[solvable], h[solvable]
+        if A is None:
+            M = J[keep] @ np.transpose(N[active], (0, 2, 1))
+            solvable = np.isfinite(M).all(axis=(1, 2)) & (np.abs(np.linalg.det(M)) > 1e-300)
+            active, M, h = active[solvable], M[solvable], h[solvable]
+            if values is not None:
+                A = np.zeros((n,) + M.shape[1:])
+                A[active] = M
+        else:
+            M = A[active]
         if not active.size:
             break
-        a[active] -= np.linalg.solve(A, h[..., None])[..., 0]
+        a[active] -= np.linalg.solve(M, h[..., None])[..., 0]
     return Y, ok
+
+
+def free_coordinates(target: "ConstrainedTarget") -> Optional[np.ndarray]:
+    """(d,) 1.0 where the box leaves a coordinate free, 0.0 where lower = upper (None: all
+    free). A move leaves fixed variables where they are: a step along them leaves the box
+    and would be rejected every time."""
+    if target.lower is None or target.upper is None:
+        return None
+    fixed = np.asarray(target.lower) >= np.asarray(target.upper)
+    return (~fixed).astype(float) if fixed.any() else None
+
+
+def _masked(J: np.ndarray, free: Optional[np.ndarray]) -> np.ndarray:
+    return J if free is None else J * free
 
 
 def reflect_into_box(Z: np.ndarray, lower: np.ndarray, upper: np.ndarray
@@ -182,7 +212,8 @@ class ConstrainedTarget(NamedTuple):
     (which start points are eligible); ``num_vars``, ``num_equalities``; ``has_gradient``
     when ``point`` returns the cost gradient (for the Langevin proposal); ``lower`` and
     ``upper`` (d,) the box, at which a move without equalities reflects (None: the box is
-    left to ``point``'s rejection).
+    left to ``point``'s rejection); ``equality_values(Z) -> h`` (optional) the residuals
+    alone, cheaper than ``equalities``: the projections then take chord steps.
     """
 
     point: Callable[[np.ndarray], Point]
@@ -193,6 +224,7 @@ class ConstrainedTarget(NamedTuple):
     has_gradient: bool
     lower: Optional[np.ndarray] = None
     upper: Optional[np.ndarray] = None
+    equality_values: Optional[Callable[[np.ndarray], np.ndarray]] = None
 
 
 def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
@@ -217,6 +249,9 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
         E = problem.evaluate(Z, gradients=True)
         return E.equalities, E.equality_jacobian
 
+    def equality_values(Z):
+        return problem.evaluate(Z, gradients=False).equalities
+
     def violation(Z):
         with np.errstate(invalid="ignore", over="ignore"):
             E = problem.evaluate(Z, gradients=False)
@@ -225,7 +260,7 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
         return np.where(np.isfinite(v), v, np.inf)
 
     return ConstrainedTarget(point, equalities, violation, d, int(problem.num_equalities),
-                             True, lower, upper)
+                             True, lower, upper, equality_values)
 
 
 def target_from_callables(equalities: Callable, cost: Callable, allowed: Callable,
@@ -348,6 +383,12 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     n, d = X.shape
     m = P.equalities.shape[1]
     xi = rng.standard_normal((n, d))
+    free = free_coordinates(target)
+    if free is not None:
+        # The chain lives on the free coordinates: no step, drift or normal along a fixed one.
+        xi = xi * free
+    gradient = P.gradient if free is None or P.gradient is None else P.gradient * free
+    normals = P.jacobian if free is None else P.jacobian * free
     log_u = np.log(rng.uniform(size=n))
     active = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     s2 = s[:, None] ** 2
@@ -355,7 +396,7 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
            and bool(np.any(np.isfinite(target.lower)) or np.any(np.isfinite(target.upper))))
     if proposal == "langevin":
         with np.errstate(invalid="ignore", over="ignore"):
-            mean_x = X - 0.5 * s2 * alpha * P.gradient
+            mean_x = X - 0.5 * s2 * alpha * gradient
             Y = mean_x + s[:, None] * xi
         ok = active.copy()
     else:
@@ -368,10 +409,10 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     elif proposal != "langevin":
         if m:
             rows = np.flatnonzero(active)
-            V[rows] = tangent_part(P.jacobian[rows], V[rows])
+            V[rows] = tangent_part(normals[rows], V[rows])
             Y_rows, ok_rows = project_along_normals(target.equalities, X[rows] + V[rows],
-                                                    P.jacobian[rows], projection_tolerance,
-                                                    max_newton)
+                                                    normals[rows], projection_tolerance,
+                                                    max_newton, target.equality_values)
             Y[rows], ok[rows] = Y_rows, ok_rows
     rows = np.flatnonzero(ok)
     Q = _rejected_point(n, d, m, P.gradient is not None)
@@ -380,7 +421,8 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     ok &= Q.allowed
     with np.errstate(invalid="ignore", over="ignore"):
         if proposal == "langevin":
-            mean_y = Y - 0.5 * s2 * alpha * np.where(ok[:, None], Q.gradient, 0.0)
+            grad_y = Q.gradient if free is None else Q.gradient * free
+            mean_y = Y - 0.5 * s2 * alpha * np.where(ok[:, None], grad_y, 0.0)
         else:
             mean_y = Y
         if box:
@@ -394,7 +436,7 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
             W = X - Y
             if m and rows.size:
                 good = np.flatnonzero(ok)
-                W[good] = tangent_part(Q.jacobian[good], W[good])
+                W[good] = tangent_part(_masked(Q.jacobian[good], free), W[good])
             log_q = (np.sum(V ** 2, 1) - np.sum(W ** 2, 1)) / (2 * s2[:, 0])
         log_ratio = -alpha * (Q.cost - P.cost) + log_q
     log_ratio = np.where(ok & np.isfinite(log_ratio), log_ratio, -np.inf)
@@ -404,8 +446,9 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     if m and accept.any():
         idx = np.flatnonzero(accept)
         back, ok_back = project_along_normals(target.equalities, Y[idx] + W[idx],
-                                              Q.jacobian[idx], projection_tolerance,
-                                              max_newton)
+                                              _masked(Q.jacobian[idx], free),
+                                              projection_tolerance,
+                                              max_newton, target.equality_values)
         miss = np.max(np.abs(back - X[idx]), axis=1)
         returned = ok_back & (miss <= reverse_tolerance * s[idx])
         accept[idx[~returned]] = False
@@ -656,7 +699,8 @@ class MetropolisMoves:
             # (a move of the order of the run's tolerance).
             rows = np.flatnonzero(eligible)
             _, J = target.equalities(X[rows])
-            polished, ok = project_along_normals(target.equalities, X[rows], J,
+            polished, ok = project_along_normals(target.equalities, X[rows],
+                                                 _masked(J, free_coordinates(target)),
                                                  projection_tolerance, self.max_newton)
             ok &= target.violation(polished) <= tolerance
             start[rows[ok]] = polished[ok]
@@ -673,8 +717,12 @@ class MetropolisMoves:
         burn_in = self.num_moves // 2 if self.burn_in is None else int(self.burn_in)
         accept_goal = (self.target_acceptance if self.target_acceptance is not None
                        else 0.55 if proposal == "langevin" else 0.4)
+        free = free_coordinates(target)
+        num_free = d if free is None else int(free.sum())
         step = (self.step_size if self.step_size is not None else
-                initial_step_size(start[eligible], d - target.num_equalities, proposal))
+                initial_step_size(start[eligible][:, free > 0] if free is not None
+                                  else start[eligible], num_free - target.num_equalities,
+                                  proposal))
         state = init_chains(target, start, step)
         num_trials = 0
         if self.step_size is None and self.search_step:
