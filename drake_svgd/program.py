@@ -495,6 +495,19 @@ class ProgramAdapter:
         return Evaluation(cost=cost, equalities=h, inequalities=g, cost_gradient=dcost,
                           equality_jacobian=Jh, inequality_jacobian=Jg)
 
+    def evaluate_equalities(self, X: np.ndarray) -> np.ndarray:
+        """The equality residuals ``h`` (n, m_h) alone, without gradients: only the bindings
+        with equality rows are evaluated (a projection onto ``{h = 0}`` needs nothing else).
+        """
+        X = self._check_X(X)
+        h = np.zeros((X.shape[0], self.num_equalities))
+        for e in self._constraints:
+            ne = e.eq_sel.size
+            if ne:
+                vals, _ = self._eval_entry(e, X, False, check=True)
+                h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
+        return h
+
     def evaluate_binding(self, binding_index: int, X: np.ndarray, gradients: bool = True,
                          cost: bool = False):
         """Raw evaluator output of one binding in program coordinates.

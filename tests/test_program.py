@@ -111,6 +111,25 @@ def test_mixed_program_without_gradients():
     np.testing.assert_allclose(b.inequalities, a.inequalities, atol=TOL)
 
 
+
+def test_equalities_alone_match_the_full_evaluation_and_skip_the_rest():
+    # The mixed program has costs, inequality-only and equality bindings: evaluate_equalities
+    # gives evaluate's h bit for bit, and a NaN planted in a cost does not reach it (the
+    # cost is not evaluated), where the full evaluation raises on it.
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(adapter.num_vars, seed=3)
+    h = adapter.evaluate_equalities(X)
+    np.testing.assert_array_equal(h, adapter.evaluate(X, gradients=False).equalities)
+    assert h.shape == (X.shape[0], adapter.num_equalities) and adapter.num_equalities > 0
+    x = prog.decision_variables()
+    prog.AddCost(lambda z: float("nan"), vars=x[:1])
+    poisoned = ProgramAdapter(prog)
+    np.testing.assert_array_equal(poisoned.evaluate_equalities(X), h)
+    with pytest.raises(FloatingPointError):
+        poisoned.evaluate(X, gradients=False)
+
+
 def test_row_mapping_equality_two_sided_one_sided_and_free():
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")

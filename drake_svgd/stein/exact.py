@@ -249,7 +249,11 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
         E = problem.evaluate(Z, gradients=True)
         return E.equalities, E.equality_jacobian
 
+    only_equalities = getattr(problem, "evaluate_equalities", None)
+
     def equality_values(Z):
+        if only_equalities is not None:
+            return only_equalities(Z)
         return problem.evaluate(Z, gradients=False).equalities
 
     def violation(Z):
