@@ -463,9 +463,9 @@ def test_secant_metric_keeps_the_optimum_of_a_nonquadratic_cost():
     assert out.num_steps < plain.num_steps, (out.num_steps, plain.num_steps)
 
 
-def _info(stationarity, accepted=True):
+def _info(stationarity, accepted=True, final=True):
     from drake_svgd.stein.base import StepInfo
-    return StepInfo(1.0, 1, accepted, 0.0, stationarity, 1, 0, 0.0)
+    return StepInfo(1.0, 1, accepted, 0.0, stationarity, 1, 0, 0.0, final)
 
 
 def test_stationarity_test_ends_a_plateau_after_stall_steps():
@@ -489,3 +489,44 @@ def test_stationarity_test_ends_a_plateau_after_stall_steps():
     assert test.update(test.init(), _info(1e-4), X)[1]          # the tolerance, at once
     with pytest.raises(ValueError, match="stall_steps"):
         StationarityTest(1e-3, stall_steps=0)
+
+
+def test_stationarity_test_is_looser_before_the_formulation_is_final():
+    # early_tolerance applies to steps whose formulation is not at its limit (StepInfo.final
+    # False: the penalty below its cap); at the limit, and without early_tolerance, only the
+    # tolerance counts.
+    X = np.zeros((2, 1))
+    test = StationarityTest(1e-3, early_tolerance=1e-2)
+    assert test.update(test.init(), _info(5e-3, final=False), X)[1]
+    assert not test.update(test.init(), _info(5e-3, final=True), X)[1]
+    assert not StationarityTest(1e-3).update(None, _info(5e-3, final=False), X)[1]
+    assert not test.update(test.init(), _info(5e-3, accepted=False, final=False), X)[1]
+    with pytest.raises(ValueError, match="early_tolerance"):
+        StationarityTest(1e-3, early_tolerance=0.0)
+
+
+def test_a_run_reports_whether_its_steps_ran_at_the_final_penalty():
+    # The hybrid's penalty is alpha in its first stage and its cap in the second: the driver
+    # marks the first stage's steps not final and the second's final.
+    from drake_svgd.stein.drivers import build_step, init
+    from drake_svgd.stein.methods import RECIPES
+    from drake_svgd.stein.problem import CallbackProblem
+
+    def cost(X):
+        return 0.5 * np.sum(X * X, axis=1), X.copy()
+
+    def circle(X):
+        return (np.sum(X * X, axis=1) - 1.0)[:, None], 2.0 * X[:, None, :]
+
+    problem = CallbackProblem(2, cost, equalities=circle)
+    parts = RECIPES["hybrid"].parts(1.0)
+    X0 = np.random.default_rng(0).normal(size=(10, 2))
+    state, run_, _ = init(problem, X0, parts, 1.0)
+    step = build_step(run_)
+    _, info, _ = step(state)
+    assert info.final is False
+    capped = parts.formulation.update(parts.formulation.update(state.params, *(
+        np.zeros((1, 1)), np.zeros((1, 0)))), np.zeros((1, 1)), np.zeros((1, 0)))
+    assert parts.formulation.saturated(capped)
+    _, info, _ = step(state._replace(params=capped))
+    assert info.final is True

@@ -157,18 +157,21 @@ def test_no_particle_is_stranded_far_from_the_optimum(program, method):
 
 # --- statistical tests: particles against exact samples ----------------------------------
 #
-# alpha = 1, 100 particles, fixed seeds. Statistic: mean EMD (Euclidean cost, uniform
-# weights) from the particles to 5 independent exact samples of the same size. Noise floor:
-# mean EMD between two independent exact samples of that size, over 10 pairs. If the
-# particles were themselves an exact sample, the statistic would average the floor; SVGD's
-# evenly spread particles measure ~0.85x the floor on both targets. Margin 1.25x: the floor's
-# estimate has a relative standard error ~std/mean/sqrt(10) ≈ 5-10% (std/mean ≈ 0.15-0.3
-# measured) and the statistic ~5%, so 1.25 sits > 2 standard errors above an exact sample,
-# yet it rejects the Q method's known boundary bias on the disk (1.6x, the paper's Fig. 2:
-# "the p method has substantially lower distance than the Q method") and an exact sample
-# of the wrong temperature (test_emd_margin_rejects_a_wrong_distribution).
-STAT_PARTICLES = 100
-STAT_MARGIN = 1.25
+# alpha = 1, fixed seeds. Statistic: mean EMD (Euclidean cost, uniform weights) from the
+# particles to 20 independent exact samples of the same size (with 5, the statistic of exact
+# sets averaged 0.91x or 1.13x the floor depending on the seed of those 5). Noise floor:
+# mean EMD between two independent exact samples of that size, over 40 pairs. Size and
+# margin per target, from the statistic of 60 exact sets (measured with these seeds):
+# * disk, 100 particles: exact sets average 0.96x the floor, 99 % below 1.21x; margin 1.25x
+#   rejects the Q method's known boundary bias (1.6x, the paper's Fig. 2: "the p method has
+#   substantially lower distance than the Q method") and exact sets of the wrong temperature
+#   (alpha = 2: all above 1.3x).
+# * line, 300 particles: a 1-D Gaussian's EMD varies more: exact sets average 1.04x, 99 %
+#   below 1.53x; margin 1.6x; alpha = 2 sets all score above 2.0x. (At 100 particles exact
+#   sets exceed 1.25x 9-20 % of the time and alpha = 2 sets overlap them: no margin works.)
+# The default's Metropolis finish makes its particles i.i.d.-like, so it is held to what an
+# exact sample does, not to SVGD's more-even-than-random spread.
+STAT_REFERENCES = 20
 
 
 def _disk(size, rng):
@@ -180,21 +183,21 @@ def _line(size, rng):
 
 
 STAT_TARGETS = {
-    "disk": (inequality_program, _disk),
-    "line": (gaussian_on_line_program, _line),
+    "disk": (inequality_program, _disk, 100, 1.25),
+    "line": (gaussian_on_line_program, _line, 300, 1.6),
 }
 
 
 def emd_statistic(X, sampler, seed):
     rng = np.random.default_rng(seed)
-    return float(np.mean([emd(X, sampler(len(X), rng)) for _ in range(5)]))
+    return float(np.mean([emd(X, sampler(len(X), rng)) for _ in range(STAT_REFERENCES)]))
 
 
 @functools.lru_cache(maxsize=None)
-def noise_floor(target, size=STAT_PARTICLES, seed=2024):
-    sampler = STAT_TARGETS[target][1]
+def noise_floor(target, seed=2024):
+    _, sampler, size, _ = STAT_TARGETS[target]
     rng = np.random.default_rng(seed)
-    return float(np.mean([emd(sampler(size, rng), sampler(size, rng)) for _ in range(10)]))
+    return float(np.mean([emd(sampler(size, rng), sampler(size, rng)) for _ in range(40)]))
 
 
 def test_emd_margin_rejects_a_wrong_distribution():
@@ -203,24 +206,24 @@ def test_emd_margin_rejects_a_wrong_distribution():
     rng = np.random.default_rng(7)
     for target, wrong in (("disk", lambda k, r: sample_disk_linear_cost(2.0, k, r)),
                           ("line", lambda k, r: sample_gaussian_on_line(2.0, k, r))):
-        sampler = STAT_TARGETS[target][1]
+        _, sampler, size, margin = STAT_TARGETS[target]
         floor = noise_floor(target)
-        assert emd_statistic(sampler(STAT_PARTICLES, rng), sampler, 11) <= STAT_MARGIN * floor
-        assert emd_statistic(wrong(STAT_PARTICLES, rng), sampler, 11) > STAT_MARGIN * floor
+        assert emd_statistic(sampler(size, rng), sampler, 11) <= margin * floor
+        assert emd_statistic(wrong(size, rng), sampler, 11) > margin * floor
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("target, method", [("disk", "hybrid"), ("disk", "p"),
                                             ("line", "hybrid"), ("line", "Q"), ("line", "p")])
 def test_particles_match_exact_sample_in_emd(target, method):
-    builder, sampler = STAT_TARGETS[target]
+    builder, sampler, size, margin = STAT_TARGETS[target]
     ref = builder()
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
-        num_particles=STAT_PARTICLES, alpha=1.0, method=method, seed=3, max_steps=1500))
+        num_particles=size, alpha=1.0, method=method, seed=3, max_steps=1500))
     X = result.GetParticles(ref.x)
     statistic = emd_statistic(X, sampler, seed=5)
     floor = noise_floor(target)
-    assert statistic <= STAT_MARGIN * floor, (
+    assert statistic <= margin * floor, (
         f"EMD {statistic:.4f} vs noise floor {floor:.4f} (ratio {statistic / floor:.2f})")
     if method != "p":  # the p method alone need not finish exactly feasible
         assert particles_satisfying(ref, X).all()

@@ -46,6 +46,7 @@ class StepInfo(NamedTuple):
     num_moved: int            # particles whose step was accepted
     num_nonfinite: int        # particles held back because a value or gradient was not finite
     max_violation: float      # at the particles the step started from
+    final: bool = True        # the formulation's parameters are at their limit (saturated)
 
 
 class Geometry(NamedTuple):

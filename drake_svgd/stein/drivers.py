@@ -282,6 +282,10 @@ def build_step(run_: _Run):
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
     observe = getattr(parts.preconditioner, "observe", None)
+    saturated = getattr(parts.formulation, "saturated", None)
+    if saturated is None:
+        def saturated(_params):
+            return True
 
     def step(state: SteinState):
         X, E, params = state.particles, state.evaluation, state.params
@@ -383,7 +387,7 @@ def build_step(run_: _Run):
         displacement = float(np.sqrt(np.mean(np.sum((X_new - X) ** 2, axis=1))))
         info = StepInfo(rule_info.step_size, rule_info.num_trials, rule_info.accepted,
                         displacement, stationarity, int(moved.sum()), num_nonfinite,
-                        float(np.max(start_violation, initial=0.0)))
+                        float(np.max(start_violation, initial=0.0)), saturated(params))
         stop_state, quiet = parts.stopping.update(state.stop_state, info, X_new)
         new_state = SteinState(X_new, Y_new, E, params, step_state, stop_state,
                                state.num_steps + 1, curvature)

@@ -251,7 +251,8 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
     cost Hessian when it has one (every cost linear or quadratic) and it is positive
     definite, otherwise a per-particle secant estimate (:class:`SecantCurvature`).
     ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-3)`` with that
-    metric (an inner loop also ends when the decrement has not halved in 25 steps), the
+    metric (an inner loop also ends when the decrement has not halved in 25 steps, and
+    before the penalty reaches its cap at 1e-2: those loops only start the next one), the
     scale-free ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
     """
     preconditioner = recipe.preconditioner
@@ -265,7 +266,7 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
             preconditioner = GaussNewton(SecantCurvature())
     stopping = recipe.stopping
     if isinstance(stopping, str) and stopping == "auto":
-        stopping = (StationarityTest(1e-3, stall_steps=25)
+        stopping = (StationarityTest(1e-3, stall_steps=25, early_tolerance=1e-2)
                     if isinstance(preconditioner, GaussNewton)
                     else RelativeStationarityTest(1e-6))
     if preconditioner is recipe.preconditioner and stopping is recipe.stopping:

@@ -57,10 +57,14 @@ class StationarityTest:
     """Quiet when the mean of phi_i . r_i is at most ``tolerance``; with ``stall_steps``, also
     when it has not halved in that many steps (a plateau: the step that one particle allows
     is too small for the rest to get anywhere; the outer loop then moves on). A rise by
-    more than 4x (a grown penalty) starts the count again."""
+    more than 4x (a grown penalty) starts the count again. With ``early_tolerance``, inner
+    loops whose formulation is not yet at its limit (``StepInfo.final`` False: a penalty
+    below its cap) stop at that looser tolerance: their solution is only the next outer
+    iteration's start (an inexact augmented Lagrangian)."""
 
     tolerance: float = 1e-3
     stall_steps: Optional[int] = None
+    early_tolerance: Optional[float] = None
     name = "stationarity"
 
     def __post_init__(self):
@@ -71,12 +75,18 @@ class StationarityTest:
                                                  and self.stall_steps > 0):
             raise ValueError(f"`stall_steps` must be None or a positive int, got "
                              f"{self.stall_steps!r}")
+        if self.early_tolerance is not None and not (np.isfinite(self.early_tolerance)
+                                                     and self.early_tolerance > 0):
+            raise ValueError(f"`early_tolerance` must be None or positive and finite, got "
+                             f"{self.early_tolerance!r}")
 
     def init(self):
         return None if self.stall_steps is None else (np.inf, 0)
 
     def update(self, state, info: StepInfo, X: np.ndarray):
-        quiet = bool(info.accepted and info.stationarity <= self.tolerance)
+        tolerance = (self.early_tolerance if self.early_tolerance is not None
+                     and not info.final else self.tolerance)
+        quiet = bool(info.accepted and info.stationarity <= tolerance)
         if state is None or not np.isfinite(info.stationarity):
             return state, quiet
         reference, since = state
