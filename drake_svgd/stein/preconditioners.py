@@ -122,7 +122,7 @@ class SecantCurvature:
 
     def observe(self, B: np.ndarray, s: np.ndarray, y: np.ndarray, moved: np.ndarray
                 ) -> np.ndarray:
-        n, d = s.shape
+        d = s.shape[1]
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             Bs = np.einsum("nij,nj->ni", B, s)
             sBs = np.sum(s * Bs, axis=1)
@@ -131,18 +131,23 @@ class SecantCurvature:
             yy = np.sum(y * y, axis=1)
             usable = (moved & np.isfinite(sy) & np.isfinite(yy) & (ss > 0)
                       & (sy >= self.cosine * np.sqrt(ss * yy)) & (sy > 0))
-            first = usable & ~(sBs > 0)
-            later = usable & (sBs > 0)
-            safe_sy = np.where(later, sy, 1.0)[:, None, None]
-            safe_sBs = np.where(later, sBs, 1.0)[:, None, None]
-            B_later = (B + y[:, :, None] * y[:, None, :] / safe_sy
-                       - Bs[:, :, None] * Bs[:, None, :] / safe_sBs)
-            B_first = (np.where(first, sy, 0.0) / np.where(first, ss, 1.0))[:, None, None] \
-                * np.eye(d)[None]
-        B_new = np.where(later[:, None, None], 0.5 * (B_later + np.swapaxes(B_later, 1, 2)),
-                         np.where(first[:, None, None], B_first, B))
-        ok = np.isfinite(B_new.reshape(n, -1)).all(axis=1)
-        return np.where(ok[:, None, None], B_new, B)
+            later = np.flatnonzero(usable & (sBs > 0))
+            first = np.flatnonzero(usable & ~(sBs > 0))
+            # Only the rows that take a pair are formed (one (n, d, d) copy per step); a row
+            # whose update is not finite keeps its B.
+            B_new = B.copy()
+            if later.size:
+                yl, bl = y[later], Bs[later]
+                Bl = (B[later] + yl[:, :, None] * yl[:, None, :] / sy[later, None, None]
+                      - bl[:, :, None] * bl[:, None, :] / sBs[later, None, None])
+                Bl = 0.5 * (Bl + np.swapaxes(Bl, 1, 2))
+                ok = np.isfinite(Bl.reshape(later.size, -1)).all(axis=1)
+                B_new[later[ok]] = Bl[ok]
+            if first.size:
+                scale = sy[first] / ss[first]
+                ok = np.isfinite(scale)
+                B_new[first[ok]] = scale[ok, None, None] * np.eye(d)[None]
+        return B_new
 
 
 class GaussNewton:
