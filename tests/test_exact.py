@@ -68,11 +68,13 @@ def test_tangent_part_and_projection_on_the_unit_circle():
 
 
 
-def test_chord_projection_reaches_newtons_root_with_values_only_after_the_first_point():
-    # On the sphere |z|^2 = 1 from (1, 0, 0) + tangent steps of length up to 0.6: the chord
-    # iteration (Newton matrix of the first point kept) lands on the root Newton finds, and
-    # every evaluation after the first asks for values alone. A step of 2 has no root along
-    # the normal (1 + 4 > 1 for every x): both report it, neither raises.
+def test_chord_projection_reaches_newtons_root_and_refreshes_only_where_slow():
+    # On the sphere |z|^2 = 1 from (1, 0, 0) + tangent steps. Short steps (0.05, 0.1): the
+    # chord iteration (Newton matrix of the first point kept) contracts fast, so every
+    # evaluation after the first asks for values alone. Long ones (up to 0.6): it contracts
+    # less than fourfold per iteration, so the matrix is formed again; either way it lands
+    # on Newton's root. A step of 2 has no root along the normal (1 + 4 > 1 for every x):
+    # both report it, after a few iterations rather than all 30.
     calls = {"jacobian": 0, "values": 0}
 
     def sphere(Z):
@@ -83,17 +85,25 @@ def test_chord_projection_reaches_newtons_root_with_values_only_after_the_first_
         calls["values"] += 1
         return np.sum(Z ** 2, axis=1, keepdims=True) - 1.0
 
-    steps = np.array([[0.0, 0.1, 0.0], [0.0, 0.3, -0.2], [0.0, -0.6, 0.0], [0.0, 2.0, 0.0]])
-    start = np.array([[1.0, 0.0, 0.0]]) + steps
-    N = np.tile(np.array([[[2.0, 0.0, 0.0]]]), (4, 1, 1))
-    Y_newton, ok_newton = project_along_normals(sphere, start, N, 1e-12, 30)
-    calls["jacobian"] = 0
-    Y_chord, ok_chord = project_along_normals(sphere, start, N, 1e-12, 30, values)
-    assert ok_newton.tolist() == ok_chord.tolist() == [True, True, True, False]
-    np.testing.assert_allclose(Y_chord[:3], Y_newton[:3], atol=1e-11)
-    np.testing.assert_allclose(np.sum(Y_chord[:3] ** 2, axis=1), 1.0, atol=1e-12)
-    assert calls["jacobian"] == 1 and calls["values"] >= 2
+    def project(steps, chord):
+        start = np.array([[1.0, 0.0, 0.0]]) + np.asarray(steps)
+        N = np.tile(np.array([[[2.0, 0.0, 0.0]]]), (len(start), 1, 1))
+        calls.update(jacobian=0, values=0)
+        return project_along_normals(sphere, start, N, 1e-12, 30, values if chord else None)
 
+    short = [[0.0, 0.05, 0.0], [0.0, 0.0, -0.1]]
+    Y_newton, ok_newton = project(short, chord=False)
+    Y_chord, ok_chord = project(short, chord=True)
+    assert ok_newton.all() and ok_chord.all() and calls["jacobian"] == 1
+    np.testing.assert_allclose(Y_chord, Y_newton, atol=1e-11)
+    long = [[0.0, 0.3, -0.2], [0.0, -0.6, 0.0], [0.0, 2.0, 0.0]]
+    Y_newton, ok_newton = project(long, chord=False)
+    Y_chord, ok_chord = project(long, chord=True)
+    assert ok_newton.tolist() == ok_chord.tolist() == [True, True, False]
+    assert calls["jacobian"] > 1
+    np.testing.assert_allclose(Y_chord[:2], Y_newton[:2], atol=1e-11)
+    np.testing.assert_allclose(np.sum(Y_chord[:2] ** 2, axis=1), 1.0, atol=1e-12)
+    assert calls["jacobian"] + calls["values"] < 30
 
 
 @pytest.mark.parametrize("with_circle", [True, False])

@@ -107,23 +107,28 @@ def project_along_normals(equalities: Callable, Y0: np.ndarray, N: np.ndarray,
     fixed (the projection of Zappa et al.; with ``N`` the Jacobian at the start point).
 
     ``equalities(Z) -> (h (n, m), J (n, m, d))``. With ``values(Z) -> h`` the iteration is
-    the chord method: the Newton matrix ``J(Y0) N^T`` of the first point is kept and later
-    iterates need only h (an evaluation without gradients; the matrix changes by O(|a|),
-    so it converges linearly at a rate of that order, to the same root). Returns the points
-    (n, d) and whether each reached ``max |h| <= tolerance`` within ``max_iterations`` (rows
-    that diverge, to ``|h| >= 1e3``, or whose Newton matrix is singular stop early and are
-    reported False).
+    the chord method: the Newton matrix ``J N^T`` is kept while max |h| falls at least
+    fourfold per iteration, and later iterates need only h (an evaluation without
+    gradients); when it falls slower (a long step on a curved set) the matrix is formed
+    again at the current point. Both converge to the same root. Returns the points (n, d)
+    and whether each reached ``max |h| <= tolerance`` within ``max_iterations`` (rows that
+    diverge, to ``|h| >= 1e3``, whose smallest max |h| has not halved in four iterations, or
+    whose Newton matrix is singular stop early and are reported False).
     """
     n = Y0.shape[0]
     a = np.zeros((n, N.shape[1]))
     Y = np.array(Y0, dtype=float)
     ok = np.zeros(n, dtype=bool)
     active = np.arange(n)
-    A = None
+    A = np.zeros((n, N.shape[1], N.shape[1])) if values is not None else None
+    previous = np.full(n, np.inf)
+    best = np.full(n, np.inf)
+    since = np.zeros(n, dtype=int)
+    refresh = True
     for _ in range(max_iterations):
         Ya = Y0[active] + np.einsum("nm,nmd->nd", a[active], N[active])
         with np.errstate(invalid="ignore", over="ignore"):
-            if A is None:
+            if refresh:
                 h, J = equalities(Ya)
             else:
                 h = values(Ya)
@@ -131,22 +136,29 @@ def project_along_normals(equalities: Callable, Y0: np.ndarray, N: np.ndarray,
         size = np.max(np.abs(h), axis=1, initial=0.0)
         done = size <= tolerance
         ok[active[done]] = True
-        keep = ~done & np.isfinite(size) & (size < 1e3)
-        active, h = active[keep], h[keep]
+        # Four iterations without halving the smallest |h| so far: no root along the normals
+        # (a tangent step longer than the set's curvature allows); reported False.
+        halved = size < 0.5 * best[active]
+        since[active] = np.where(halved, 0, since[active] + 1)
+        best[active] = np.minimum(best[active], size)
+        keep = ~done & np.isfinite(size) & (size < 1e3) & (since[active] < 4)
+        active, h, size = active[keep], h[keep], size[keep]
         if not active.size:
             break
-        if A is None:
+        if refresh:
             M = J[keep] @ np.transpose(N[active], (0, 2, 1))
             solvable = np.isfinite(M).all(axis=(1, 2)) & (np.abs(np.linalg.det(M)) > 1e-300)
-            active, M, h = active[solvable], M[solvable], h[solvable]
-            if values is not None:
-                A = np.zeros((n,) + M.shape[1:])
+            active, M, h, size = active[solvable], M[solvable], h[solvable], size[solvable]
+            if A is not None:
                 A[active] = M
         else:
             M = A[active]
         if not active.size:
             break
         a[active] -= np.linalg.solve(M, h[..., None])[..., 0]
+        # Newton every iteration without ``values``; with it, only where the chord is slow.
+        refresh = A is None or bool(np.any(size > 0.25 * previous[active]))
+        previous[active] = size
     return Y, ok
 
 
