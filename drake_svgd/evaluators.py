@@ -502,7 +502,8 @@ class _GenericKernel(BindingKernel):
 
     All particles' AutoDiff inputs are created with one ``InitializeAutoDiff`` call and all
     outputs are extracted with one ``ExtractValue``/``ExtractGradient`` call, so the Python
-    loop contains nothing but the ``Eval`` calls.
+    loop contains nothing but the ``Eval`` calls; :func:`evaluate_generic_group` does the
+    same across bindings of one shape.
     """
 
     kind = "generic"
@@ -511,29 +512,22 @@ class _GenericKernel(BindingKernel):
     def __init__(self, evaluator, name: str = ""):
         super().__init__(evaluator.num_vars(), evaluator.num_outputs())
         self._eval = evaluator.Eval
-        self._seed_cache = {}
         self.name = name or type(evaluator).__name__
-
-    def _seed(self, n: int, k: int) -> np.ndarray:
-        # InitializeAutoDiff(value, gradient) reads value in column-major order: entry j is
-        # Z[j % n, j // n], so its gradient row is e_{j // n}.
-        s = self._seed_cache.get(n)
-        if s is None:
-            s = np.repeat(np.eye(k), n, axis=0)
-            self._seed_cache = {n: s}
-        return s
 
     def __call__(self, Z, gradients=True):
         n, k = Z.shape
         m = self.num_outputs
-        E = self._eval
         if n == 0:
             return np.zeros((0, m)), (np.zeros((0, m, k)) if gradients else None)
         if not gradients:
+            E = self._eval
             vals = np.array([self._call(E, z, p) for p, z in enumerate(Z)],
                             dtype=float).reshape(n, m)
             return vals, None
-        Ad = InitializeAutoDiff(Z, self._seed(n, k))
+        return evaluate_generic_group([self], [Z])[0]
+
+    def _autodiff_outputs(self, Z: np.ndarray, Ad) -> list:
+        E = self._eval
         outs = []
         for p, a in enumerate(Ad):
             try:
@@ -542,21 +536,7 @@ class _GenericKernel(BindingKernel):
                 if not (isinstance(exc, RuntimeError) and _SYMBOLIC_NAN in str(exc)):
                     raise self._error(p, exc) from exc
                 outs.append(self._one_sided(E, Z[p], p))
-        Y = np.array(outs)
-        if Y.dtype != object:  # an evaluator returning plain floats: zero derivatives
-            return np.asarray(Y, float).reshape(n, m), np.zeros((n, m, k))
-        Y = Y.reshape(n, m)
-        vals = np.asarray(ExtractValue(Y), float).reshape(n, m)
-        G = ExtractGradient(Y)
-        if G.shape[1] == 0:
-            J = np.zeros((n, m, k))
-        elif G.shape[1] != k:
-            raise ValueError(
-                f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
-                f"expected {k} (one per bound variable)")
-        else:
-            J = G.reshape(m, n, k).transpose(1, 0, 2)
-        return vals, J
+        return outs
 
     def _error(self, p: int, exc: Exception) -> Exception:
         """The evaluator's exception, of the same type where it can be built, naming the
@@ -589,6 +569,57 @@ class _GenericKernel(BindingKernel):
             raise self._error(p, exc) from exc
         grad = ExtractGradient(y.reshape(-1))
         return InitializeAutoDiff(value.reshape(-1, 1), grad).reshape(-1)
+
+
+def evaluate_generic_group(kernels, Zs) -> list:
+    """``[k(Z, gradients=True) for k, Z in zip(kernels, Zs)]`` for generic kernels with one
+    (num_vars, num_outputs) shape: one ``InitializeAutoDiff`` over all their particles and one
+    ``ExtractValue``/``ExtractGradient`` over all outputs (pydrake's per-call cost of those
+    is most of their time on a few particles), the ``Eval`` calls as before."""
+    k, m = kernels[0].num_vars, kernels[0].num_outputs
+    sizes = [Z.shape[0] for Z in Zs]
+    total = sum(sizes)
+    Z_all = np.concatenate(Zs, axis=0) if len(Zs) > 1 else Zs[0]
+    # InitializeAutoDiff(value, gradient) reads value in column-major order: entry j is
+    # Z[j % total, j // total], so its gradient row is e_{j // total}.
+    Ad = InitializeAutoDiff(Z_all, np.repeat(np.eye(k), total, axis=0))
+    outs, start = [], 0
+    for kernel, Z, size in zip(kernels, Zs, sizes):
+        outs.extend(kernel._autodiff_outputs(Z, Ad[start:start + size]))
+        start += size
+    Y = np.array(outs)
+    if Y.dtype != object:
+        # Some evaluator returned plain floats (zero derivatives): each binding on its own.
+        results, start = [], 0
+        for size in sizes:
+            part = np.array(outs[start:start + size])
+            start += size
+            if part.dtype != object:
+                results.append((np.asarray(part, float).reshape(size, m),
+                                np.zeros((size, m, k))))
+            else:
+                results.append(_split_autodiff(part.reshape(size, m), [size], k, m)[0])
+        return results
+    return _split_autodiff(Y.reshape(total, m), sizes, k, m)
+
+
+def _split_autodiff(Y: np.ndarray, sizes, k: int, m: int) -> list:
+    total = Y.shape[0]
+    vals = np.asarray(ExtractValue(Y), float).reshape(total, m)
+    G = ExtractGradient(Y)
+    if G.shape[1] == 0:
+        J = np.zeros((total, m, k))
+    elif G.shape[1] != k:
+        raise ValueError(
+            f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
+            f"expected {k} (one per bound variable)")
+    else:
+        J = G.reshape(m, total, k).transpose(1, 0, 2)
+    results, start = [], 0
+    for size in sizes:
+        results.append((vals[start:start + size], J[start:start + size]))
+        start += size
+    return results
 
 
 # --------------------------------------------------------------------------------------

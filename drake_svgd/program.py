@@ -43,7 +43,12 @@ from pydrake.solvers import (
 )
 from pydrake.symbolic import Variable
 
-from drake_svgd.evaluators import BindingKernel, make_kernel
+from drake_svgd.evaluators import (
+    BindingKernel,
+    _GenericKernel,
+    evaluate_generic_group,
+    make_kernel,
+)
 from drake_svgd.stein.problem import Evaluation
 
 __all__ = ["ProgramAdapter"]
@@ -439,9 +444,19 @@ class ProgramAdapter:
         out = self.parallel.evaluate(X, gradients) if self.parallel is not None else None
         if out is None:
             out = {}
+            groups: Dict[tuple, list] = {}
             for key in self._opaque:
                 e = (self._costs if key[0] else self._constraints)[key[1]]
-                out[key] = e.kernel(X[:, e.idx], gradients)
+                if gradients and isinstance(e.kernel, _GenericKernel):
+                    # Bindings of one shape share the AutoDiff set-up and extraction.
+                    groups.setdefault((e.kernel.num_vars, e.kernel.num_outputs),
+                                      []).append((key, e))
+                else:
+                    out[key] = e.kernel(X[:, e.idx], gradients)
+            for members in groups.values():
+                results = evaluate_generic_group([e.kernel for _, e in members],
+                                                 [X[:, e.idx] for _, e in members])
+                out.update({key: r for (key, _), r in zip(members, results)})
         return out
 
     def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:
