@@ -521,6 +521,9 @@ class _GenericKernel(BindingKernel):
             return np.zeros((0, m)), (np.zeros((0, m, k)) if gradients else None)
         if not gradients:
             E = self._eval
+            # Rows of a C-ordered array: pybind11 copies a strided row (the column gather
+            # X[:, idx] is Fortran-ordered) at twice the cost of the Eval itself.
+            Z = np.ascontiguousarray(Z)
             vals = np.array([self._call(E, z, p) for p, z in enumerate(Z)],
                             dtype=float).reshape(n, m)
             return vals, None

@@ -417,8 +417,13 @@ class ProgramAdapter:
         return vals, J
 
     # ----------------------------------------------------------------------------------
-    def evaluate(self, X: np.ndarray, gradients: bool = True) -> Evaluation:
+    def evaluate(self, X: np.ndarray, gradients: bool = True,
+                 jacobians: str = "all") -> Evaluation:
         """Evaluate cost, ``h`` and ``g`` (and Jacobians) at particles ``X`` (n, d).
+
+        ``jacobians="equalities"`` (with ``gradients``): only the equality Jacobian, the
+        cost gradient and inequality Jacobian left None (a projected random-walk move needs
+        the normals and the values only; the cost bindings then skip AutoDiff).
 
         Raises
         ------
@@ -434,55 +439,70 @@ class ProgramAdapter:
             raise ValueError(f"X[{p}, {j}] (particle {p}, variable "
                              f"{self.decision_variables[j].get_name()}) is {X[p, j]}; "
                              f"expected finite particles")
-        return self._evaluate(X, gradients, check=True)
+        if jacobians not in ("all", "equalities"):
+            raise ValueError(f"`jacobians` must be 'all' or 'equalities', got {jacobians!r}")
+        return self._evaluate(X, gradients, check=True, jacobians=jacobians)
 
-    def _opaque_outputs(self, X: np.ndarray, gradients: bool) -> dict:
+    def _wants_jacobian(self, key, gradients: bool, jacobians: str) -> bool:
+        if not gradients or jacobians == "all":
+            return gradients
+        return not key[0] and self._constraints[key[1]].eq_sel.size > 0
+
+    def _opaque_outputs(self, X: np.ndarray, gradients: bool, jacobians: str = "all") -> dict:
         """Raw outputs of the generic bindings, over the executor (when one is attached and
         the particles are many enough to split), else here."""
         if not self._opaque:
             return {}
-        out = self.parallel.evaluate(X, gradients) if self.parallel is not None else None
+        out = (self.parallel.evaluate(X, gradients)
+               if self.parallel is not None and jacobians == "all" else None)
         if out is None:
             out = {}
             groups: Dict[tuple, list] = {}
             for key in self._opaque:
                 e = (self._costs if key[0] else self._constraints)[key[1]]
-                if gradients and isinstance(e.kernel, _GenericKernel):
+                wanted = self._wants_jacobian(key, gradients, jacobians)
+                if not wanted:
+                    out[key] = e.kernel(X[:, e.idx], False)
+                elif isinstance(e.kernel, _GenericKernel):
                     # Bindings of one shape share the AutoDiff set-up and extraction.
                     groups.setdefault((e.kernel.num_vars, e.kernel.num_outputs),
                                       []).append((key, e))
                 else:
-                    out[key] = e.kernel(X[:, e.idx], gradients)
+                    out[key] = e.kernel(X[:, e.idx], True)
             for members in groups.values():
                 results = evaluate_generic_group([e.kernel for _, e in members],
                                                  [X[:, e.idx] for _, e in members])
                 out.update({key: r for (key, _), r in zip(members, results)})
         return out
 
-    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool) -> Evaluation:
+    def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
+                  jacobians: str = "all") -> Evaluation:
         n, d = X.shape
         mh, mg = self.num_equalities, self.num_inequalities
         cost = np.zeros(n)
         h = np.zeros((n, mh))
         g = np.zeros((n, mg))
         dcost = Jh = Jg = None
+        every = gradients and jacobians == "all"
         # Constraint Jacobians that are all constant (linear bindings only) are assembled
         # once and returned broadcast over the particles (read-only, no (n, m, d) storage).
         constant = all(e.kernel.constant_jacobian for e in self._constraints)
         if gradients:
-            dcost = np.zeros((n, d))
             Jh = np.zeros((1 if constant else n, mh, d))
+        if every:
+            dcost = np.zeros((n, d))
             Jg = np.zeros((1 if constant else n, mg, d))
-        remote = self._opaque_outputs(X, gradients)
+        remote = self._opaque_outputs(X, gradients, jacobians)
         for i, e in enumerate(self._costs):
-            vals, J = self._eval_entry(e, X, gradients, check, remote.get((True, i)))
+            vals, J = self._eval_entry(e, X, every, check, remote.get((True, i)))
             cost += vals[:, 0]
-            if gradients:
+            if every:
                 dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
         for i, e in enumerate(self._constraints):
-            vals, J = self._eval_entry(e, X, gradients, check, remote.get((False, i)))
             ne, ni = e.eq_sel.size, e.in_sel.size
-            if gradients:
+            wanted = self._wants_jacobian((False, i), gradients, jacobians)
+            vals, J = self._eval_entry(e, X, wanted, check, remote.get((False, i)))
+            if wanted:
                 # A constant Jacobian is one (m, k) matrix broadcast over the particles:
                 # its rows are selected and signed once and broadcast into place, never
                 # copied per particle.
@@ -490,23 +510,25 @@ class ProgramAdapter:
                 cols = _as_slice(e.ucols)
             if ne:
                 h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
-                if gradients:
+                if wanted:
                     Jh[:, e.h0:e.h0 + ne, cols] = Ju[:, e.eq_sel, :]
             if ni:
                 g[:, e.g0:e.g0 + ni] = vals[:, e.in_sel] * e.in_sign + e.in_off
-                if gradients and isinstance(cols, slice) and Ju.shape[0] == Jg.shape[0]:
+                if every and isinstance(cols, slice) and Ju.shape[0] == Jg.shape[0]:
                     # Rows taken straight into their block (no (n, rows, k) temporary); the
                     # lower rows (sign -1) negated there, which is the same product.
                     block = Jg[:, e.g0:e.g0 + ni, cols]
                     np.take(Ju, e.in_sel, axis=1, out=block, mode="clip")
                     num_upper = int(np.count_nonzero(e.in_sign > 0))
                     np.negative(block[:, num_upper:], out=block[:, num_upper:])
-                elif gradients:
+                elif every:
                     rows = Ju[:, e.in_sel, :]       # a copy (fancy index): sign it in place
                     rows *= e.in_sign[:, None]
                     Jg[:, e.g0:e.g0 + ni, cols] = rows
         if gradients and constant:
-            Jh, Jg = np.broadcast_to(Jh, (n, mh, d)), np.broadcast_to(Jg, (n, mg, d))
+            Jh = np.broadcast_to(Jh, (n, mh, d))
+            if every:
+                Jg = np.broadcast_to(Jg, (n, mg, d))
         return Evaluation(cost=cost, equalities=h, inequalities=g, cost_gradient=dcost,
                           equality_jacobian=Jh, inequality_jacobian=Jg)
 

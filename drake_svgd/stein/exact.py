@@ -53,6 +53,7 @@ plain callables by :func:`target_from_callables`; :class:`MetropolisMoves` is th
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from typing import Callable, NamedTuple, Optional, Tuple
 
@@ -225,7 +226,9 @@ class ConstrainedTarget(NamedTuple):
     when ``point`` returns the cost gradient (for the Langevin proposal); ``lower`` and
     ``upper`` (d,) the box, at which a move without equalities reflects (None: the box is
     left to ``point``'s rejection); ``equality_values(Z) -> h`` (optional) the residuals
-    alone, cheaper than ``equalities``: the projections then take chord steps.
+    alone, cheaper than ``equalities``: the projections then take chord steps;
+    ``point_without_gradient(Z)`` (optional) a ``Point`` without the cost gradient, for
+    chains whose proposal does not use it (the random walk).
     """
 
     point: Callable[[np.ndarray], Point]
@@ -237,6 +240,7 @@ class ConstrainedTarget(NamedTuple):
     lower: Optional[np.ndarray] = None
     upper: Optional[np.ndarray] = None
     equality_values: Optional[Callable[[np.ndarray], np.ndarray]] = None
+    point_without_gradient: Optional[Callable[[np.ndarray], Point]] = None
 
 
 def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
@@ -257,8 +261,27 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
                        & np.all((Z >= lower) & (Z <= upper), axis=1))
         return Point(E.cost, E.cost_gradient, E.equalities, E.equality_jacobian, allowed)
 
+    # A Drake adapter can leave out the Jacobians a projected random walk does not use.
+    partial = "jacobians" in inspect.signature(problem.evaluate).parameters
+
+    def allowed_at(Z, E, gradient):
+        g = E.inequalities
+        ok = (np.isfinite(E.cost) & np.all(np.isfinite(E.equalities), axis=1)
+              & np.all(np.isfinite(E.equality_jacobian), axis=(1, 2))
+              & np.all(g <= 0.0, axis=1) & np.all((Z >= lower) & (Z <= upper), axis=1))
+        return ok & np.all(np.isfinite(gradient), axis=1) if gradient is not None else ok
+
+    def point_without_gradient(Z):
+        with np.errstate(invalid="ignore", over="ignore"):
+            E = problem.evaluate(Z, gradients=True, jacobians="equalities")
+            allowed = allowed_at(Z, E, None)
+        return Point(E.cost, None, E.equalities, E.equality_jacobian, allowed)
+
     def equalities(Z):
-        E = problem.evaluate(Z, gradients=True)
+        if partial:
+            E = problem.evaluate(Z, gradients=True, jacobians="equalities")
+        else:
+            E = problem.evaluate(Z, gradients=True)
         return E.equalities, E.equality_jacobian
 
     only_equalities = getattr(problem, "evaluate_equalities", None)
@@ -276,7 +299,8 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
         return np.where(np.isfinite(v), v, np.inf)
 
     return ConstrainedTarget(point, equalities, violation, d, int(problem.num_equalities),
-                             True, lower, upper, equality_values)
+                             True, lower, upper, equality_values,
+                             point_without_gradient if partial else None)
 
 
 def target_from_callables(equalities: Callable, cost: Callable, allowed: Callable,
@@ -372,12 +396,18 @@ def initial_step_size(X: np.ndarray, num_tangent: int, proposal: str) -> float:
     return scale * factor
 
 
-def init_chains(target: ConstrainedTarget, X: np.ndarray, step) -> ChainState:
+def init_chains(target: ConstrainedTarget, X: np.ndarray, step,
+                with_gradient: bool = True) -> ChainState:
     """The state at ``X`` (rows assumed in the support, equalities satisfied to the
-    projection tolerance) with step sizes ``step`` (scalar or (n,))."""
+    projection tolerance) with step sizes ``step`` (scalar or (n,)); ``with_gradient=False``
+    leaves the cost gradient out where the target can (a random-walk chain), and the
+    chain's later points then leave it out too."""
     X = np.array(X, dtype=float)
     step = np.broadcast_to(np.asarray(step, dtype=float), (X.shape[0],)).copy()
-    return ChainState(X, target.point(X), step)
+    point = (target.point_without_gradient
+             if not with_gradient and target.point_without_gradient is not None
+             else target.point)
+    return ChainState(X, point(X), step)
 
 
 def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
@@ -432,8 +462,10 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
             Y[rows], ok[rows] = Y_rows, ok_rows
     rows = np.flatnonzero(ok)
     Q = _rejected_point(n, d, m, P.gradient is not None)
+    point = (target.point if P.gradient is not None or target.point_without_gradient is None
+             else target.point_without_gradient)
     if rows.size:
-        Q = _put(Q, rows, target.point(Y[rows]))
+        Q = _put(Q, rows, point(Y[rows]))
     ok &= Q.allowed
     with np.errstate(invalid="ignore", over="ignore"):
         if proposal == "langevin":
@@ -739,7 +771,7 @@ class MetropolisMoves:
                 initial_step_size(start[eligible][:, free > 0] if free is not None
                                   else start[eligible], num_free - target.num_equalities,
                                   proposal))
-        state = init_chains(target, start, step)
+        state = init_chains(target, start, step, with_gradient=proposal == "langevin")
         num_trials = 0
         if self.step_size is None and self.search_step:
             step, num_trials = search_step_size(
