@@ -130,6 +130,22 @@ def test_equalities_alone_match_the_full_evaluation_and_skip_the_rest():
         poisoned.evaluate(X, gradients=False)
 
 
+
+def test_equality_jacobian_only_matches_the_full_evaluation():
+    # jacobians="equalities": the values and the equality Jacobian of the full evaluation
+    # bit for bit, no cost gradient or inequality Jacobian; an unknown choice is an error.
+    prog, _ = mixed_program()
+    adapter = ProgramAdapter(prog)
+    X = particles(adapter.num_vars, seed=4)
+    full = adapter.evaluate(X)
+    part = adapter.evaluate(X, gradients=True, jacobians="equalities")
+    for name in ("cost", "equalities", "inequalities", "equality_jacobian"):
+        np.testing.assert_array_equal(getattr(part, name), getattr(full, name))
+    assert part.cost_gradient is None and part.inequality_jacobian is None
+    with pytest.raises(ValueError, match="jacobians"):
+        adapter.evaluate(X, jacobians="costs")
+
+
 def test_row_mapping_equality_two_sided_one_sided_and_free():
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
