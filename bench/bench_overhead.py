@@ -20,6 +20,12 @@ reference (differences of all pairs, ``np.median`` over the same pairs, exp, the
 summed from its definition, row by row so n = 2000 needs no (n, n, d) tensor); they must
 agree to 1e-12 relative.
 
+The second table is the solver's own split of a step on Drake programs of
+``problems.drake_programs`` (the default recipe's SVGD phase): the program's evaluations
+(values, gradients, line-search trials) against everything else a step does (kernel,
+bandwidth, metric, line-search bookkeeping); the circle equality (vectorised, cheap) at every
+size, the IK program (Drake's AutoDiff per particle) at the sizes up to 50.
+
 Usage::
 
     python bench/bench_overhead.py [--sizes 20 50 300 2000] [--dims 2 7] [--repeats 9]
@@ -139,6 +145,41 @@ def run_case(n: int, d: int, repeats: int) -> Dict[str, object]:
             "matches_reference": all(e <= REFERENCE_TOL for e in errors.values())}
 
 
+def solver_split(name: str, n: int, seed: int = 0) -> Dict[str, object]:
+    """The default recipe's SVGD phase on a program of ``problems.drake_programs``: steps,
+    and the share of the phase's wall time spent in the program's evaluations."""
+    from drake_svgd.problems.drake_programs import build
+    from drake_svgd.program import ProgramAdapter
+    from drake_svgd.stein.drivers import run
+    from drake_svgd.stein.initial import initial_particles
+    from drake_svgd.stein.methods import RECIPES, for_problem
+
+    program = build(name)
+    adapter = ProgramAdapter(program.prog)
+    rng = np.random.default_rng(seed)
+    X0 = (program.draw_starts(n, rng) if program.draw_starts is not None else
+          initial_particles(adapter.lower, adapter.upper, None, n, rng, 1.0, None))
+    recipe = for_problem(RECIPES["hybrid"], adapter)
+    X0, _ = recipe.start[0](adapter, X0, 1e-6, rng) if recipe.start else (X0, None)
+    parts = recipe.parts(program.alpha)
+    spent = [0.0]
+    evaluate = adapter.evaluate
+
+    def timed(X, gradients=True):
+        start = time.perf_counter()
+        try:
+            return evaluate(X, gradients)
+        finally:
+            spent[0] += time.perf_counter() - start
+
+    adapter.evaluate = timed
+    out = run(adapter, X0, parts, alpha=program.alpha, budget=recipe.budget(), rng=rng)
+    wall = out.wall_time
+    return {"program": name, "n": n, "steps": out.num_steps, "evaluations": out.num_evaluations,
+            "phase_s": wall, "step_ms": 1e3 * wall / max(out.num_steps, 1),
+            "evaluation_share": spent[0] / wall, "overhead_share": 1.0 - spent[0] / wall}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 50, 300, 2000])
@@ -165,7 +206,21 @@ def main(argv=None) -> int:
     print(f"\nbandwidth, K and phi vs the straightforward reference: worst relative error "
           f"{worst:.1e} (tolerance {REFERENCE_TOL:g}): {'OK' if correct else 'FAILED'}")
 
+    split = ([solver_split("circle_linear", n) for n in args.sizes]
+             + [solver_split("ik_shelf", n) for n in args.sizes if n <= 50])
+    print("\nThe solver's step on Drake programs (the default's SVGD phase): the program's "
+          "evaluations against the rest\n")
+    print("| program | n | steps | evaluations | phase s | ms per step | evaluations share "
+          "| everything else |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in split:
+        print(f"| {r['program']} | {r['n']} | {r['steps']} | {r['evaluations']} "
+              f"| {r['phase_s']:.3f} "
+              f"| {r['step_ms']:.2f} | {r['evaluation_share']:.0%} "
+              f"| {r['overhead_share']:.0%} |")
+
     out = {"sizes": args.sizes, "dims": args.dims, "repeats": args.repeats,
+           "solver_split": split,
            "python": platform.python_version(), "numpy": np.__version__,
            "cpu_count": os.cpu_count(),
            "load_average_at_end": os.getloadavg() if hasattr(os, "getloadavg") else None,

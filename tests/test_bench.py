@@ -64,3 +64,16 @@ def test_binding_profile_counts_every_binding_of_a_drake_program():
     assert all(r["ms"] > 0 for r in result["rows"]) and result["step_ms"] > 0
     assert "| ik_shelf | 3 | constraint | MinimumDistanceLowerBoundConstraint | generic | 1 |" \
         in bench_binding_profile.markdown([result])
+
+
+def test_solver_split_times_the_programs_evaluations_inside_the_phase():
+    # The split of bench_overhead: the default's SVGD phase on the circle program; the time
+    # in the program's evaluations is a part of the phase (a share in (0, 1)), and every step
+    # evaluates at least once.
+    import bench_overhead
+
+    row = bench_overhead.solver_split("circle_linear", 20)
+    assert row["steps"] > 0 and row["evaluations"] >= row["steps"]
+    assert 0.0 < row["evaluation_share"] < 1.0
+    assert row["evaluation_share"] + row["overhead_share"] == pytest.approx(1.0)
+    assert row["step_ms"] == pytest.approx(1e3 * row["phase_s"] / row["steps"])
