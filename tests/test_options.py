@@ -35,6 +35,21 @@ def test_methods_are_data():
     assert SvgdOptions(method=custom).recipe.penalty_cap == 10.0
 
 
+
+def test_the_default_penalty_runs_in_two_stages_relative_to_alpha():
+    # penalty_start, penalty_growth and penalty_cap of the hybrid: alpha, then at once its cap
+    # 100 alpha (one outer update saturates the schedule); a formulation parameter the user
+    # gives wins over the recipe's.
+    formulation = RECIPES["hybrid"].parts(2.0).formulation
+    assert (formulation.initial_penalty, formulation.penalty_growth,
+            formulation.max_penalty) == (2.0, 100.0, 200.0)
+    params = formulation.init(1, 1, 0)
+    assert not formulation.saturated(params)
+    assert formulation.saturated(formulation.update(params, np.zeros((1, 1)), np.zeros((1, 0))))
+    mine = RECIPES["hybrid"].replace(formulation_parameters={"penalty_growth": 4.0})
+    assert mine.parts(2.0).formulation.penalty_growth == 4.0
+
+
 def test_fields_given_replace_the_recipes():
     o = SvgdOptions(method="hybrid", formulation="quadratic_penalty", max_steps=7,
                     finish=(Restore(), Reseed()), stopping=StationarityTest(1e-2))
