@@ -586,24 +586,23 @@ def evaluate_generic_group(kernels, Zs) -> list:
     # InitializeAutoDiff(value, gradient) reads value in column-major order: entry j is
     # Z[j % total, j // total], so its gradient row is e_{j // total}.
     Ad = InitializeAutoDiff(Z_all, np.repeat(np.eye(k), total, axis=0))
-    outs, start = [], 0
+    parts, start = [], 0
     for kernel, Z, size in zip(kernels, Zs, sizes):
-        outs.extend(kernel._autodiff_outputs(Z, Ad[start:start + size]))
+        parts.append(np.array(kernel._autodiff_outputs(Z, Ad[start:start + size])))
         start += size
-    Y = np.array(outs)
-    if Y.dtype != object:
-        # Some evaluator returned plain floats (zero derivatives): each binding on its own.
-        results, start = [], 0
-        for size in sizes:
-            part = np.array(outs[start:start + size])
-            start += size
-            if part.dtype != object:
-                results.append((np.asarray(part, float).reshape(size, m),
-                                np.zeros((size, m, k))))
-            else:
-                results.append(_split_autodiff(part.reshape(size, m), [size], k, m)[0])
-        return results
-    return _split_autodiff(Y.reshape(total, m), sizes, k, m)
+    results = [None] * len(parts)
+    autodiff = []
+    for i, (part, size) in enumerate(zip(parts, sizes)):
+        if part.dtype != object:
+            # An evaluator that returned plain floats: zero derivatives.
+            results[i] = (np.asarray(part, float).reshape(size, m), np.zeros((size, m, k)))
+        else:
+            autodiff.append(i)
+    if autodiff:
+        Y = np.concatenate([parts[i].reshape(sizes[i], m) for i in autodiff], axis=0)
+        for i, r in zip(autodiff, _split_autodiff(Y, [sizes[i] for i in autodiff], k, m)):
+            results[i] = r
+    return results
 
 
 def _split_autodiff(Y: np.ndarray, sizes, k: int, m: int) -> list:

@@ -146,6 +146,25 @@ def test_equality_jacobian_only_matches_the_full_evaluation():
         adapter.evaluate(X, jacobians="costs")
 
 
+
+def test_bindings_of_one_shape_share_autodiff_and_each_keeps_its_own_gradient():
+    # Three Python-function bindings of one shape (2 variables, 1 output) take one AutoDiff
+    # set-up together, on different variables: each gets its own value and gradient, in its
+    # own columns, as Drake evaluates each alone.
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    prog.AddCost(lambda z: z[0] ** 2 + 3.0 * z[1], vars=x[:2])
+    prog.AddCost(lambda z: 0.0 * z[0] + 1.5, vars=x[1:])
+    prog.AddCost(lambda z: z[0] * z[1], vars=[x[2], x[0]])
+    adapter = ProgramAdapter(prog)
+    assert set(adapter.kernel_kinds.values()) == {"generic"}
+    X = particles(3, seed=5)
+    E = adapter.evaluate(X)
+    np.testing.assert_allclose(E.cost, X[:, 0] ** 2 + 3.0 * X[:, 1] + 1.5 + X[:, 2] * X[:, 0],
+                               atol=TOL)
+    expected = np.c_[2.0 * X[:, 0] + X[:, 2], np.full(len(X), 3.0), X[:, 0]]
+    np.testing.assert_allclose(E.cost_gradient, expected, atol=TOL)
+
 def test_row_mapping_equality_two_sided_one_sided_and_free():
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
