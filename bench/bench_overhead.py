@@ -151,6 +151,7 @@ def solver_split(name: str, n: int, seed: int = 0) -> Dict[str, object]:
     from drake_svgd.problems.drake_programs import build
     from drake_svgd.program import ProgramAdapter
     from drake_svgd.stein.drivers import run
+    from drake_svgd.stein.finish import apply_all
     from drake_svgd.stein.initial import initial_particles
     from drake_svgd.stein.methods import RECIPES, for_problem
 
@@ -160,7 +161,7 @@ def solver_split(name: str, n: int, seed: int = 0) -> Dict[str, object]:
     X0 = (program.draw_starts(n, rng) if program.draw_starts is not None else
           initial_particles(adapter.lower, adapter.upper, None, n, rng, 1.0, None))
     recipe = for_problem(RECIPES["hybrid"], adapter)
-    X0, _ = recipe.start[0](adapter, X0, 1e-6, rng) if recipe.start else (X0, None)
+    X0, _ = apply_all(recipe.start, adapter, X0, 1e-6, rng)     # outside the timed phase
     parts = recipe.parts(program.alpha)
     spent = [0.0]
     evaluate = adapter.evaluate

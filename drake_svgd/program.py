@@ -446,19 +446,26 @@ class ProgramAdapter:
     def _wants_jacobian(self, key, gradients: bool, jacobians: str) -> bool:
         if not gradients or jacobians == "all":
             return gradients
+        return self._has_equalities(key)
+
+    def _has_equalities(self, key) -> bool:
         return not key[0] and self._constraints[key[1]].eq_sel.size > 0
 
-    def _opaque_outputs(self, X: np.ndarray, gradients: bool, jacobians: str = "all") -> dict:
+    def _opaque_outputs(self, X: np.ndarray, gradients: bool, jacobians: str = "all",
+                        equalities_only: bool = False) -> dict:
         """Raw outputs of the generic bindings, over the executor (when one is attached and
         the particles are many enough to split), else here."""
         if not self._opaque:
             return {}
         out = (self.parallel.evaluate(X, gradients)
-               if self.parallel is not None and jacobians == "all" else None)
+               if self.parallel is not None and jacobians == "all" and not equalities_only
+               else None)
         if out is None:
             out = {}
             groups: Dict[tuple, list] = {}
             for key in self._opaque:
+                if equalities_only and not self._has_equalities(key):
+                    continue
                 e = (self._costs if key[0] else self._constraints)[key[1]]
                 wanted = self._wants_jacobian(key, gradients, jacobians)
                 if not wanted:
@@ -476,7 +483,9 @@ class ProgramAdapter:
         return out
 
     def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
-                  jacobians: str = "all") -> Evaluation:
+                  jacobians: str = "all", equalities_only: bool = False) -> Evaluation:
+        """``equalities_only``: only the bindings with equality rows (the cost and ``g`` are
+        left at 0; ``jacobians`` is then "equalities")."""
         n, d = X.shape
         mh, mg = self.num_equalities, self.num_inequalities
         cost = np.zeros(n)
@@ -492,14 +501,16 @@ class ProgramAdapter:
         if every:
             dcost = np.zeros((n, d))
             Jg = np.zeros((1 if constant else n, mg, d))
-        remote = self._opaque_outputs(X, gradients, jacobians)
-        for i, e in enumerate(self._costs):
+        remote = self._opaque_outputs(X, gradients, jacobians, equalities_only)
+        for i, e in enumerate(() if equalities_only else self._costs):
             vals, J = self._eval_entry(e, X, every, check, remote.get((True, i)))
             cost += vals[:, 0]
             if every:
                 dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
         for i, e in enumerate(self._constraints):
             ne, ni = e.eq_sel.size, e.in_sel.size
+            if equalities_only and not ne:
+                continue
             wanted = self._wants_jacobian((False, i), gradients, jacobians)
             vals, J = self._eval_entry(e, X, wanted, check, remote.get((False, i)))
             if wanted:
@@ -512,7 +523,7 @@ class ProgramAdapter:
                 h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
                 if wanted:
                     Jh[:, e.h0:e.h0 + ne, cols] = Ju[:, e.eq_sel, :]
-            if ni:
+            if ni and not equalities_only:
                 g[:, e.g0:e.g0 + ni] = vals[:, e.in_sel] * e.in_sign + e.in_off
                 if every and isinstance(cols, slice) and Ju.shape[0] == Jg.shape[0]:
                     # Rows taken straight into their block (no (n, rows, k) temporary); the
@@ -532,18 +543,13 @@ class ProgramAdapter:
         return Evaluation(cost=cost, equalities=h, inequalities=g, cost_gradient=dcost,
                           equality_jacobian=Jh, inequality_jacobian=Jg)
 
-    def evaluate_equalities(self, X: np.ndarray) -> np.ndarray:
-        """The equality residuals ``h`` (n, m_h) alone, without gradients: only the bindings
-        with equality rows are evaluated (a projection onto ``{h = 0}`` needs nothing else).
-        """
-        X = self._check_X(X)
-        h = np.zeros((X.shape[0], self.num_equalities))
-        for e in self._constraints:
-            ne = e.eq_sel.size
-            if ne:
-                vals, _ = self._eval_entry(e, X, False, check=True)
-                h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
-        return h
+    def evaluate_equalities(self, X: np.ndarray, gradients: bool = False):
+        """The equality residuals ``h`` (n, m_h) alone, and with ``gradients`` their Jacobian
+        (n, m_h, d): only the bindings with equality rows are evaluated (a projection onto
+        ``{h = 0}`` needs nothing else)."""
+        E = self._evaluate(self._check_X(X), gradients, check=True, jacobians="equalities",
+                           equalities_only=True)
+        return (E.equalities, E.equality_jacobian) if gradients else E.equalities
 
     def evaluate_binding(self, binding_index: int, X: np.ndarray, gradients: bool = True,
                          cost: bool = False):

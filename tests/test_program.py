@@ -122,6 +122,9 @@ def test_equalities_alone_match_the_full_evaluation_and_skip_the_rest():
     h = adapter.evaluate_equalities(X)
     np.testing.assert_array_equal(h, adapter.evaluate(X, gradients=False).equalities)
     assert h.shape == (X.shape[0], adapter.num_equalities) and adapter.num_equalities > 0
+    h_j, J = adapter.evaluate_equalities(X, gradients=True)
+    np.testing.assert_array_equal(h_j, h)
+    np.testing.assert_array_equal(J, adapter.evaluate(X).equality_jacobian)
     x = prog.decision_variables()
     prog.AddCost(lambda z: float("nan"), vars=x[:1])
     poisoned = ProgramAdapter(prog)

@@ -250,41 +250,36 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
     upper = np.asarray(problem.upper, float)
     d = int(problem.num_vars)
 
-    def point(Z):
-        with np.errstate(invalid="ignore", over="ignore"):
-            E = problem.evaluate(Z, gradients=True)
-            g = E.inequalities
-            allowed = (np.isfinite(E.cost) & np.all(np.isfinite(E.cost_gradient), axis=1)
-                       & np.all(np.isfinite(E.equalities), axis=1)
-                       & np.all(np.isfinite(E.equality_jacobian), axis=(1, 2))
-                       & np.all(g <= 0.0, axis=1)
-                       & np.all((Z >= lower) & (Z <= upper), axis=1))
-        return Point(E.cost, E.cost_gradient, E.equalities, E.equality_jacobian, allowed)
-
-    # A Drake adapter can leave out the Jacobians a projected random walk does not use.
-    partial = "jacobians" in inspect.signature(problem.evaluate).parameters
-
-    def allowed_at(Z, E, gradient):
+    def allowed_at(Z, E):
         g = E.inequalities
         ok = (np.isfinite(E.cost) & np.all(np.isfinite(E.equalities), axis=1)
               & np.all(np.isfinite(E.equality_jacobian), axis=(1, 2))
               & np.all(g <= 0.0, axis=1) & np.all((Z >= lower) & (Z <= upper), axis=1))
-        return ok & np.all(np.isfinite(gradient), axis=1) if gradient is not None else ok
+        if E.cost_gradient is not None:
+            ok &= np.all(np.isfinite(E.cost_gradient), axis=1)
+        return ok
+
+    def point(Z):
+        with np.errstate(invalid="ignore", over="ignore"):
+            E = problem.evaluate(Z, gradients=True)
+            return Point(E.cost, E.cost_gradient, E.equalities, E.equality_jacobian,
+                         allowed_at(Z, E))
+
+    # A Drake adapter can leave out the Jacobians a projected random walk does not use, and
+    # evaluate the equality bindings alone for a projection.
+    partial = "jacobians" in inspect.signature(problem.evaluate).parameters
+    only_equalities = getattr(problem, "evaluate_equalities", None)
 
     def point_without_gradient(Z):
         with np.errstate(invalid="ignore", over="ignore"):
             E = problem.evaluate(Z, gradients=True, jacobians="equalities")
-            allowed = allowed_at(Z, E, None)
-        return Point(E.cost, None, E.equalities, E.equality_jacobian, allowed)
+            return Point(E.cost, None, E.equalities, E.equality_jacobian, allowed_at(Z, E))
 
     def equalities(Z):
-        if partial:
-            E = problem.evaluate(Z, gradients=True, jacobians="equalities")
-        else:
-            E = problem.evaluate(Z, gradients=True)
+        if only_equalities is not None:
+            return only_equalities(Z, gradients=True)
+        E = problem.evaluate(Z, gradients=True)
         return E.equalities, E.equality_jacobian
-
-    only_equalities = getattr(problem, "evaluate_equalities", None)
 
     def equality_values(Z):
         if only_equalities is not None:
