@@ -12,7 +12,6 @@ particle when one is needed downstream.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import time
 from typing import Optional, Union
@@ -22,7 +21,7 @@ import numpy as np
 from .options import SOLVER_NAME, SvgdOptions
 from .result import SvgdResult, SvgdStatus
 from .stein.drivers import nonfinite_rows, run
-from .stein.finish import apply_all
+from .stein.finish import apply_all, with_alpha
 from .stein.initial import initial_particles
 from .stein.methods import for_problem
 from .stein.problem import BatchedProblem, max_violation
@@ -118,16 +117,9 @@ def _run_mode(problem, X0, alpha: float):
         problem.smooth_costs(0.0)
 
 
-def _with_alpha(parts, alpha: float):
-    """Parts that move toward the target (``alpha=None``) get the run's alpha."""
-    return tuple(dataclasses.replace(p, alpha=alpha)
-                 if dataclasses.is_dataclass(p) and getattr(p, "alpha", 0.0) is None else p
-                 for p in parts)
-
-
 def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
     """Start parts, the SVGD run, finish parts; the particles, the run, their reports."""
-    X0, start_reports = apply_all(_with_alpha(recipe.start, options.alpha), problem, X0,
+    X0, start_reports = apply_all(with_alpha(recipe.start, options.alpha), problem, X0,
                                   options.tolerance, rng)
     _check_interior(problem, X0, parts.formulation, inequality_names)
     phase_tolerance = (options.tolerance if recipe.phase_tolerance is None
@@ -155,11 +147,13 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
             smooth_cones(0.0)
         if bar is not None:
             bar.close()
-    particles, finish_reports = apply_all(_with_alpha(recipe.finish, options.alpha), problem,
+    particles, finish_reports = apply_all(with_alpha(recipe.finish, options.alpha), problem,
                                           out.particles, options.tolerance, rng)
     moves = None
-    if start_reports or finish_reports:
+    if start_reports or finish_reports or out.at_cap_reports:
         moves = {"start": start_reports, "finish": finish_reports}
+        if out.at_cap_reports:
+            moves["at_cap"] = out.at_cap_reports
     return particles, out, moves
 
 

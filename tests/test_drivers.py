@@ -530,3 +530,46 @@ def test_a_run_reports_whether_its_steps_ran_at_the_final_penalty():
     assert parts.formulation.saturated(capped)
     _, info, _ = step(state._replace(params=capped))
     assert info.final is True
+
+
+def test_at_cap_parts_move_the_particles_once_as_the_penalty_reaches_its_cap():
+    # A quadratic penalty 1 -> 100 (cap) on a circle: the at_cap part runs once, on the
+    # particles the first stage left (off the circle: the weak penalty lets the cost pull
+    # them in, the repulsion out), and the second stage starts from what it returned (here:
+    # on the circle).
+    from drake_svgd.stein.finish import Restore
+    from drake_svgd.stein.formulations import QuadraticPenalty
+    from drake_svgd.stein.problem import CallbackProblem
+
+    def cost(X):
+        return 0.5 * np.sum(X * X, axis=1), X.copy()
+
+    def circle(X):
+        return (np.sum(X * X, axis=1) - 1.0)[:, None], 2.0 * X[:, None, :]
+
+    calls = []
+
+    def recording_restore(problem, X, tolerance, rng):
+        X_new, report = Restore()(problem, X, tolerance, rng)
+        calls.append((np.array(X), X_new))
+        return X_new, report
+
+    problem = CallbackProblem(2, cost, equalities=circle)
+    formulation = QuadraticPenalty(initial_penalty=1.0, penalty_growth=100.0,
+                                   max_penalty=100.0)
+    parts = Parts(direction=DIRECTIONS["p"](), formulation=formulation, kernel=RBFKernel(),
+                  step_rule=BacktrackingLineSearch(), stopping=StationarityTest(1e-3),
+                  preconditioner=GaussNewton(np.eye(2)), at_cap=(recording_restore,))
+    X0 = np.random.default_rng(0).normal(size=(20, 2))
+    X0 /= np.linalg.norm(X0, axis=1, keepdims=True)
+    out = run(problem, X0, parts, alpha=1.0, tolerance=1e-6,
+              budget=Budget(max_outer_iterations=3), record_particles=True)
+    assert len(calls) == 1
+    before, after = calls[0]
+    radius = np.linalg.norm(before, axis=1)
+    assert np.abs(radius - 1.0).max() > 0.03    # the first stage's particles are off it
+    np.testing.assert_allclose(np.linalg.norm(after, axis=1), 1.0, atol=1e-6)
+    # The first outer iteration's history entry holds the particles before the part.
+    np.testing.assert_array_equal(out.history[1]["particles"], before)
+    assert [r["name"] for r in out.at_cap_reports] == ["restore"]
+    assert out.at_cap_reports[0]["num_restored"] == 20

@@ -18,11 +18,15 @@ objective is not finite is rejected for that particle (it stays, the others move
 particle whose accepted point has a non-finite gradient goes back to where it was. Both are
 counted in the step's info. The inner loop ends when the stopping test has seen
 ``inner_patience`` quiet steps (after ``inner_min_steps``), when a step is rejected, or at
-``inner_max_steps``; then theta is updated (per particle in Q, pooled in p). The run ends
+``inner_max_steps``; then theta is updated (per particle in Q, pooled in p). When that update
+brings the schedule to its cap (the last stage), the ``at_cap`` parts move the particles
+first (e.g. a restoration onto the set: the stiff last stage then starts where its
+multipliers are small and the Gauss-Newton metric is close to the Hessian). The run ends
 when, at the end of a converged inner loop, every particle is feasible, or at a budget.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, List, NamedTuple, Optional
@@ -58,6 +62,7 @@ class Parts(NamedTuple):
     stop_when_saturated: bool = False
     trust_radius: float = 0.2
     resample: Optional[Callable[[int], None]] = None   # a stochastic objective's redraw
+    at_cap: tuple = ()               # parts moving the particles as the schedule saturates
 
 
 class Budget(NamedTuple):
@@ -85,6 +90,7 @@ class DriverOutput:
     num_rejected_steps: int = 0
     num_nonfinite: int = 0           # particle-steps held back by a non-finite value
     num_redrawn: int = 0             # initial particles moved off a non-finite point
+    at_cap_reports: List[dict] = dataclasses.field(default_factory=list)
 
 
 class InequalityBox:
@@ -414,6 +420,8 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
     first_feasible = None
     last = StepInfo(float("nan"), 0, False, float("nan"), float("nan"), 0, 0, float("nan"))
     num_rejected = num_nonfinite = 0
+    at_cap_reports: List[dict] = []
+    saturated = getattr(parts.formulation, "saturated", None) or (lambda _params: True)
 
     def all_feasible(s: SteinState) -> bool:
         return bool(np.all(run_.violation(s.evaluation, s.points) <= tolerance))
@@ -481,8 +489,12 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
             stop_reason = "saturated"
             break
         E = state.evaluation
+        was_saturated = saturated(state.params)
         state = state._replace(params=parts.formulation.update(
             state.params, E.equalities, E.inequalities, parts.pooling))
+        if parts.at_cap and not was_saturated and saturated(state.params):
+            state, reports = _apply_at_cap(run_, state, tolerance, rng)
+            at_cap_reports.extend(reports)
     E, problem_ = state.evaluation, run_.problem
     if isinstance(problem_, InequalityBox):
         E, problem_ = problem_.strip(E), problem_.inner
@@ -493,7 +505,32 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
                         num_evaluations=run_.space.num_evaluations,
                         wall_time=time.perf_counter() - start, stop_reason=stop_reason,
                         num_rejected_steps=num_rejected, num_nonfinite=num_nonfinite,
-                        num_redrawn=num_redrawn)
+                        num_redrawn=num_redrawn, at_cap_reports=at_cap_reports)
+
+
+def _apply_at_cap(run_: _Run, state: SteinState, tolerance: float, rng):
+    """The ``at_cap`` parts on the state's points; a fresh step and stopping state.
+
+    A particle the parts move to a point where the problem is not finite (or outside the
+    box map's range) stays where it was.
+    """
+    parts, box = run_.parts, run_.box
+    Y, reports = state.points, []
+    for part in parts.at_cap:
+        Y, report = part(run_.problem, Y, tolerance, rng)
+        reports.append(report)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        X = box.project(box.to_particles(np.asarray(Y, float)))
+    Y, E = run_.space.evaluate(X, gradients=True)
+    bad = nonfinite_rows(E) | ~np.isfinite(X).all(axis=1)
+    if bad.any():
+        X[bad] = state.particles[bad]
+        E = E.where(bad, state.evaluation)
+        Y = box.to_problem(X)
+    # The step size and the inner test's history were measured at other points.
+    return state._replace(particles=X, points=Y, evaluation=E,
+                          step_state=parts.step_rule.init(X),
+                          stop_state=parts.stopping.init()), reports
 
 
 def _history_entry(outer, inner_steps, state, run_, info, start, inner_converged, tolerance,

@@ -16,6 +16,7 @@ carries them in order.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -25,7 +26,7 @@ from .problem import BatchedProblem, max_violation
 from .restoration import restore_feasibility
 
 __all__ = ["Restore", "Reflect", "Reseed", "FeasibleStart", "Project", "InteriorStart",
-           "violations_of", "apply_all"]
+           "violations_of", "apply_all", "with_alpha"]
 
 
 def violations_of(problem: BatchedProblem, X: np.ndarray) -> np.ndarray:
@@ -209,3 +210,10 @@ class InteriorStart:
                              "inequalities")
         return X_new, {"name": self.name, "num_moved": int(outside.sum()),
                        "num_infeasible": int(info.num_infeasible)}
+
+
+def with_alpha(parts, alpha: float) -> tuple:
+    """Parts that move toward the target (``alpha=None``) get the run's alpha."""
+    return tuple(dataclasses.replace(p, alpha=alpha)
+                 if dataclasses.is_dataclass(p) and getattr(p, "alpha", 0.0) is None else p
+                 for p in parts)

@@ -18,7 +18,7 @@ import numpy as np
 from .directions import DIRECTIONS
 from .drivers import Budget, Parts
 from .exact import MetropolisMoves
-from .finish import FeasibleStart, Reseed, Restore
+from .finish import FeasibleStart, Reseed, Restore, with_alpha
 from .formulations import make_formulation
 from .kernels import IndependentKernel, RBFKernel
 from .preconditioners import ConstantMetric, GaussNewton, Identity, SecantCurvature
@@ -43,6 +43,8 @@ class Recipe:
     ``phase_tolerance`` is the feasibility tolerance that ends the SVGD phase (the finish
     parts then bring every particle to the run's tolerance); ``stop_when_saturated`` ends
     the run once the penalty schedule is at its cap and an inner loop has converged on it.
+    ``start``, ``at_cap`` and ``finish`` are parts (``stein.finish``) moving the particles
+    before SVGD, once when the schedule reaches its cap, and after SVGD.
     """
 
     name: str
@@ -64,6 +66,7 @@ class Recipe:
     phase_tolerance: Optional[float] = None
     stop_when_saturated: bool = False
     start: Tuple[Any, ...] = ()
+    at_cap: Tuple[Any, ...] = ()
     finish: Tuple[Any, ...] = ()
     max_steps: int = 5000
     max_outer_iterations: int = 50
@@ -118,7 +121,8 @@ class Recipe:
                      step_rule=make_step_rule(self.step_rule, **self.step_parameters),
                      preconditioner=preconditioner, stopping=stopping, box=self.box,
                      include_log_det=self.include_log_det, pooling=self.pooling,
-                     stop_when_saturated=self.stop_when_saturated, resample=resample)
+                     stop_when_saturated=self.stop_when_saturated, resample=resample,
+                     at_cap=with_alpha(self.at_cap, alpha))
 
     def budget(self) -> Budget:
         return Budget(self.max_steps, self.max_outer_iterations, self.inner_max_steps)
@@ -155,7 +159,11 @@ RECIPES = {
     # The default: the capped p method in two stages (the penalty at alpha while the
     # particles spread, then at its cap 100 alpha: at a fixed ratio to alpha f, so a large
     # alpha does not throw the particles out of the set and onto a corner of the box, where
-    # coinciding particles stay together; the stages between only cost inner loops) with
+    # coinciding particles stay together; the stages between only cost inner loops), the
+    # particles restored onto the set as the cap starts (the stiff stage then starts where
+    # its multipliers are small and the Gauss-Newton metric is close to the Hessian, instead
+    # of pulling particles in from far off under steps the metric's missing constraint
+    # curvature keeps small), with
     # hard bounds (projection: a cost that falls
     # outside the box cannot pull particles out of it), a start on the feasible set when
     # (almost) no initial particle is feasible, each particle stepping along its Gauss-Newton
@@ -169,13 +177,13 @@ RECIPES = {
     # particle infeasible.
     "hybrid": _CAPPED_P.replace(
         name="hybrid", box="project", penalty_start=1.0, penalty_growth=100.0,
-        start=(FeasibleStart(),), preconditioner="auto",
+        start=(FeasibleStart(),), at_cap=(Restore(),), preconditioner="auto",
         # Growth 1.5 per step (not 2): with a Newton-like metric the accepted size settles,
         # and a trial at twice it is rejected every other step.
         step_parameters={"growth": 1.5},
         stopping="auto", finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
         description="the default: capped p method in two stages (penalty alpha, then "
-                    "100 alpha), hard bounds, feasible start where "
+                    "100 alpha from a restoration), hard bounds, feasible start where "
                     "needed, Gauss-Newton metric (exact or secant cost curvature), Newton-"
                     "decrement test, restoration, re-seeding, 50 Metropolis-adjusted "
                     "constrained moves"),
