@@ -258,10 +258,11 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
     ``preconditioner="auto"``: the Gauss-Newton metric, its cost part the problem's constant
     cost Hessian when it has one (every cost linear or quadratic) and it is positive
     definite, otherwise a per-particle secant estimate (:class:`SecantCurvature`).
-    ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-3)`` with that
-    metric (an inner loop also ends when the decrement has not halved in 25 steps, and
-    before the penalty reaches its cap at 1e-2: those loops only start the next one), the
-    scale-free ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
+    ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-2)`` with that
+    metric (a squared decrement in units of U = alpha f + L: the mean particle's predicted
+    gain is 0.005 nats, far below a sample's spread in log density; an inner loop also ends
+    when the decrement has not halved in 25 steps), the scale-free
+    ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
     """
     preconditioner = recipe.preconditioner
     if isinstance(preconditioner, str) and preconditioner == "auto":
@@ -274,7 +275,7 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
             preconditioner = GaussNewton(SecantCurvature())
     stopping = recipe.stopping
     if isinstance(stopping, str) and stopping == "auto":
-        stopping = (StationarityTest(1e-3, stall_steps=25, early_tolerance=1e-2)
+        stopping = (StationarityTest(1e-2, stall_steps=25)
                     if isinstance(preconditioner, GaussNewton)
                     else RelativeStationarityTest(1e-6))
     if preconditioner is recipe.preconditioner and stopping is recipe.stopping:

@@ -42,7 +42,7 @@ __all__ = ["restore_feasibility", "RestorationInfo"]
 
 # lambda = mu * s_max^2 + _TINY keeps s / (s^2 + lambda) defined when J = 0.
 _TINY = np.finfo(float).tiny
-_BISECTIONS = 40          # on log(lambda): the step length within a few percent of the bound
+_NEWTON_ITERATIONS = 8    # on the secular equation: quadratic convergence from the long side
 
 
 class RestorationInfo(NamedTuple):
@@ -117,30 +117,39 @@ def _damped_step(U, s, Vt, r, mu, radius):
     """The damped step ``-V diag(s / (s^2 + lambda)) U^T r`` no longer than ``radius``.
 
     ``lambda >= mu * s_max^2``, raised (per particle) until the step fits: the step length
-    ``||diag(s / (s^2 + lambda)) U^T r||`` (V has orthonormal columns) decreases in lambda,
-    and at ``lambda = s_max ||U^T r|| / radius`` it is at most ``radius``.
+    ``||p(lambda)|| = ||diag(s / (s^2 + lambda)) U^T r||`` (V has orthonormal columns)
+    decreases in lambda. Where it is too long, Newton's method on the secular equation
+    ``1 / ||p(lambda)|| = 1 / radius`` (concave in lambda, so iterates from the long side
+    rise monotonically to the root; Moré & Sorensen) finds lambda in a few iterations; a
+    final factor keeps the step inside the bound.
     """
     c = np.einsum("nmk,nm->nk", U, r)
     s_max = np.max(s, axis=1, initial=0.0)
     lam = mu * s_max ** 2 + _TINY
+    sc = s * c
 
     def length(lam):
-        return np.sqrt(np.sum((s * c / (s * s + lam[:, None])) ** 2, axis=1))
+        return np.sqrt(np.sum((sc / (s * s + lam[:, None])) ** 2, axis=1))
 
     long = length(lam) > radius
     if long.any():
-        lo = np.log(lam[long])
-        hi = np.log(np.maximum(s_max[long] * np.sqrt(np.sum(c[long] ** 2, axis=1))
-                               / radius[long], lam[long]) + _TINY)
-        sl, cl, rl = s[long], c[long], radius[long]
-        for _ in range(_BISECTIONS):
-            mid = 0.5 * (lo + hi)
-            e = np.exp(mid)
-            too_long = np.sqrt(np.sum((sl * cl / (sl * sl + e[:, None])) ** 2, axis=1)) > rl
-            lo = np.where(too_long, mid, lo)
-            hi = np.where(too_long, hi, mid)
-        lam[long] = np.exp(hi)
-    coef = c * (s / (s * s + lam[:, None]))
+        sl, ql, rl = s[long] ** 2, sc[long], radius[long]
+        # Each term alone bounds the root from below: |s_k c_k| / (s_k^2 + lambda) <= radius.
+        x = np.maximum(lam[long], np.max(np.abs(ql) / rl[:, None] - sl, axis=1))
+        for _ in range(_NEWTON_ITERATIONS):
+            den = sl + x[:, None]
+            q = ql / den
+            norm = np.sqrt(np.sum(q * q, axis=1))
+            dnorm = np.sum(q * q / den, axis=1) / norm       # -d||p||/d lambda
+            # phi = 1/||p|| - 1/radius, phi' = dnorm / ||p||^2.
+            x = x + (norm / rl - 1.0) * norm / np.maximum(dnorm, _TINY)
+            x = np.maximum(x, lam[long])
+        lam[long] = x
+        # At the root to rounding; where the iterations stopped short, scale the step in.
+        scale = np.minimum(1.0, radius / np.maximum(length(lam), _TINY))
+    else:
+        scale = np.ones_like(lam)
+    coef = c * (s / (s * s + lam[:, None])) * scale[:, None]
     return -np.einsum("nkd,nk->nd", Vt, coef)
 
 
