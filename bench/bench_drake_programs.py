@@ -19,10 +19,13 @@ message are the status: a crash is a result of the comparison, not a reason to s
 Usage::
 
     python bench/bench_drake_programs.py [--programs ik_shelf hs71 ...] [--n 20 ...]
-        [--full] [--option max_steps=500 ...] [--skip-default] [--seed 0]
+        [--full] [--option max_steps=500 ...] [--skip-default] [--seed 0] [--repeat 1]
         [--json bench/results/drake_programs.json]
 
 Quick: n = 20 for every program; ``--full`` adds n = 50 and 100 for the IK programs.
+``--repeat k`` runs every solver k times on its starts and reports the fastest wall time
+(the answers are the same each time: every solver here is deterministic from its starts);
+on a shared 2-core machine one run's wall time varies by 20-40 %.
 """
 from __future__ import annotations
 
@@ -98,37 +101,44 @@ def _summary(program: DrakeProgram, X: np.ndarray) -> Dict[str, object]:
             "mean_cost": float(np.mean(costs)) if feasible.any() else None}
 
 
-def _multistart_row(program: DrakeProgram, starts: np.ndarray, solver: str) -> Dict:
+def _multistart_row(program: DrakeProgram, starts: np.ndarray, solver: str,
+                    repeat: int = 1) -> Dict:
     row = {"program": program.name, "d": program.num_vars, "solver": solver.upper(),
            "n": int(starts.shape[0])}
     if not multistart.available(solver):
         return {**row, "feasible": None, "distinct": None, "mean_cost": None,
                 "seconds": None, "status": "not available"}
-    res = multistart.solve_from_starts(program.prog, starts, solver, tolerance=TOLERANCE)
+    seconds = []
+    for _ in range(repeat):
+        res = multistart.solve_from_starts(program.prog, starts, solver, tolerance=TOLERANCE)
+        seconds.append(res.wall_time)
     row.update(_summary(program, res.solutions))
-    row["seconds"] = res.wall_time
+    row["seconds"] = min(seconds)
     row["status"] = f"{int(res.success.sum())}/{len(res.success)} success"
     return row
 
 
 def _svgd_row(program: DrakeProgram, starts: np.ndarray,
-              extra: Mapping[str, object]) -> Dict:
+              extra: Mapping[str, object], repeat: int = 1) -> Dict:
     n = int(starts.shape[0])
     label = "SVGD default" if not extra else "SVGD " + ",".join(
         f"{k}={v}" for k, v in extra.items())
     row = {"program": program.name, "d": program.num_vars, "solver": label, "n": n,
            "options": {k: repr(v) for k, v in extra.items()}}
-    t = time.perf_counter()
-    try:
-        options = SvgdOptions(num_particles=n, alpha=program.alpha, seed=0, **extra)
-        result = SvgdSolver().Solve(program.prog, initial_guess=starts.copy(),
-                                    solver_options=options)
-    except Exception as exc:  # noqa: BLE001  a crash is a row of the comparison
-        row.update({"feasible": None, "distinct": None, "mean_cost": None,
-                    "seconds": time.perf_counter() - t,
-                    "status": f"{type(exc).__name__}: {exc}"[:_STATUS_CHARS]})
-        return row
-    row["seconds"] = time.perf_counter() - t
+    seconds = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        try:
+            options = SvgdOptions(num_particles=n, alpha=program.alpha, seed=0, **extra)
+            result = SvgdSolver().Solve(program.prog, initial_guess=starts.copy(),
+                                        solver_options=options)
+        except Exception as exc:  # noqa: BLE001  a crash is a row of the comparison
+            row.update({"feasible": None, "distinct": None, "mean_cost": None,
+                        "seconds": time.perf_counter() - t,
+                        "status": f"{type(exc).__name__}: {exc}"[:_STATUS_CHARS]})
+            return row
+        seconds.append(time.perf_counter() - t)
+    row["seconds"] = min(seconds)
     row.update(_summary(program, np.asarray(result.particles, float)))
     row["status"] = f"{result.status.value}, {result.num_gradient_steps} steps"
     row["own_feasible"] = int(np.sum(result.feasible))
@@ -137,7 +147,7 @@ def _svgd_row(program: DrakeProgram, starts: np.ndarray,
 
 def run(programs: Sequence[str], sizes: Sequence[int], extra: Optional[Mapping] = None,
         skip_default: bool = False, full: bool = False, seed: int = 0,
-        solvers: Sequence[str] = ("snopt", "ipopt"), log=print) -> List[Dict]:
+        solvers: Sequence[str] = ("snopt", "ipopt"), log=print, repeat: int = 1) -> List[Dict]:
     """Rows of the comparison, one per (program, n, solver); see the module docstring."""
     unknown = sorted(set(programs) - set(BUILDERS))
     if unknown:
@@ -146,6 +156,8 @@ def run(programs: Sequence[str], sizes: Sequence[int], extra: Optional[Mapping] 
     variants = ([] if skip_default else [{}]) + ([extra] if extra else [])
     if not variants:
         raise ValueError("`skip_default` leaves no SVGD row: give extra options too")
+    if not (isinstance(repeat, int) and repeat >= 1):
+        raise ValueError(f"`repeat` must be a positive int, got {repeat!r}")
     rows = []
     for name in programs:
         program = BUILDERS[name]()
@@ -153,10 +165,10 @@ def run(programs: Sequence[str], sizes: Sequence[int], extra: Optional[Mapping] 
         for n in program_sizes:
             starts = program.draw_starts(n, np.random.default_rng(seed))
             for solver in solvers:
-                rows.append(_multistart_row(program, starts, solver))
+                rows.append(_multistart_row(program, starts, solver, repeat))
                 log(_line(rows[-1]))
             for variant in variants:
-                rows.append(_svgd_row(program, starts, variant))
+                rows.append(_svgd_row(program, starts, variant, repeat))
                 log(_line(rows[-1]))
     return rows
 
@@ -192,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-default", action="store_true",
                     help="leave out the pure-default SVGD row (needs --option)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the starts")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run each solver this many times, report the fastest")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                    "results", "drake_programs.json"))
     args = ap.parse_args(argv)
@@ -202,7 +216,7 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     print(table([]), flush=True)
     rows = run(args.programs, args.n, extra, args.skip_default, args.full, args.seed,
-               log=lambda line: print(line, flush=True))
+               log=lambda line: print(line, flush=True), repeat=args.repeat)
     load_after = os.getloadavg()
     print(f"\n{table(rows)}\n\n1-min load {load_before[0]:.1f} before, {load_after[0]:.1f} "
           f"after, {os.cpu_count()} CPUs")
@@ -210,6 +224,7 @@ def main(argv=None) -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump({"tolerance": TOLERANCE, "seed": args.seed, "sizes": args.n,
+                       "repeat": args.repeat,
                        "full": args.full, "extra_options": {k: repr(v) for k, v in
                                                             extra.items()},
                        "load_before": load_before, "load_after": load_after, "rows": rows},

@@ -573,3 +573,35 @@ def test_at_cap_parts_move_the_particles_once_as_the_penalty_reaches_its_cap():
     np.testing.assert_array_equal(out.history[1]["particles"], before)
     assert [r["name"] for r in out.at_cap_reports] == ["restore"]
     assert out.at_cap_reports[0]["num_restored"] == 20
+
+
+def test_a_coordinate_the_first_trial_pushes_through_a_bound_leaves_the_metric_solve():
+    # One particle at (1e-4, 0.5), x0 >= 0, on h = x1 - x0 - 0.5 = 0 under a stiff penalty,
+    # a linear cost pulling both coordinates down. The Gauss-Newton direction slides along
+    # h: (-10, -10). Its first trial (eps 0.1) crosses x0 = 0; clipped there it keeps x1's
+    # move and leaves h by ~1, so the shared step would shrink to what the bound allows
+    # (eps ~1e-5). With x0 sent to the bound and the metric re-solved on x1 alone, the step
+    # is the Newton step in x1 on the penalised line and passes at once.
+    from drake_svgd.stein.drivers import build_step, init
+    from drake_svgd.stein.formulations import QuadraticPenalty
+    from drake_svgd.stein.problem import CallbackProblem
+
+    def cost(X):
+        return 10.0 * X.sum(axis=1), np.full_like(X, 10.0)
+
+    def line(X):
+        return (X[:, 1] - X[:, 0] - 0.5)[:, None], np.tile([[[-1.0, 1.0]]], (X.shape[0], 1, 1))
+
+    problem = CallbackProblem(2, cost, equalities=line, lower=[0.0, -np.inf])
+    parts = Parts(direction=DIRECTIONS["p"](), kernel=RBFKernel(),
+                  formulation=QuadraticPenalty(initial_penalty=100.0, max_penalty=100.0),
+                  step_rule=BacktrackingLineSearch(initial_step=0.1, growth=1.0),
+                  stopping=StationarityTest(1e-3), preconditioner=GaussNewton(np.eye(2)))
+    state, run_, _ = init(problem, np.array([[1e-4, 0.5]]), parts, 1.0)
+    new_state, info, _ = build_step(run_)(state)
+    assert info.accepted and info.num_trials == 1 and info.step_size == pytest.approx(0.1)
+    x = new_state.particles[0]
+    assert x[0] == pytest.approx(0.0, abs=1e-15)        # on the bound
+    # L = c h^2 (c = 100): U_1' = 10 + 2c h = 10 - 0.02, U_11'' = 1 (the metric's cost part)
+    # + 2c.
+    assert x[1] == pytest.approx(0.5 - 0.1 * (10.0 - 0.02) / 201.0, rel=1e-9)

@@ -149,9 +149,11 @@ def test_status_of_a_successful_run():
 
 
 def test_status_of_a_feasible_unconverged_run():
-    ref = bounds_only_program()   # the tanh map keeps every particle inside the box at once
+    # The box keeps every particle feasible from the start; an inner loop counts as
+    # converged only after Budget.inner_min_steps = 10 steps, so 5 cannot converge.
+    ref = bounds_only_program()
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
-        num_particles=N, alpha=1e3, seed=0, max_steps=20))
+        num_particles=N, alpha=1e3, seed=0, max_steps=5))
     assert result.status is SvgdStatus.FEASIBLE_NOT_CONVERGED
     _check_consistent(ref, result)
 

@@ -6,7 +6,9 @@ rule, the preconditioner, the inner-loop stopping test and the box handling. One
 
 1. the geometry at the particles (gradients through the box map, grad L_theta, the kernel);
 2. phi from the direction, then the preconditioner, solved without the coordinates held on
-   a projected bound (projected Newton); a particle on such a bound does not push through it;
+   a projected bound (projected Newton) or pushed through one by the step rule's first
+   trial (those go to the bound at that trial); a particle on a bound does not push
+   through it;
    a learning preconditioner (secant curvature) observes each accepted step;
 3. the step rule moves the particles along phi, testing trial points on
    sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
@@ -288,6 +290,9 @@ def build_step(run_: _Run):
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
     observe = getattr(parts.preconditioner, "observe", None)
+    # With a metric that couples the coordinates (not the identity), see ``step``.
+    first_trial = (None if isinstance(parts.preconditioner, Identity)
+                   else getattr(parts.step_rule, "first_trial", None))
     saturated = getattr(parts.formulation, "saturated", None)
     if saturated is None:
         def saturated(_params):
@@ -333,6 +338,25 @@ def build_step(run_: _Run):
                                    parts.direction.smooths_curvature, state.curvature,
                                    active)
         phi = parts.preconditioner(raw, geometry, context)
+        if type(box) is Projection and first_trial is not None:
+            # A coordinate the first trial would push through a bound goes to the bound at
+            # that trial, and the metric is re-solved on the others: clipped instead, the
+            # step would keep the motion of the others that the cut move was to balance
+            # (a particle near a bound leaves a constraint, and the shared step shrinks to
+            # what that one particle allows).
+            eps = np.asarray(first_trial(state.step_state), float)
+            eps = eps[:, None] if eps.ndim else eps
+            with np.errstate(invalid="ignore", over="ignore"):
+                trial = X + eps * phi
+            below, above = (trial < box.lower) & (phi < 0), (trial > box.upper) & (phi > 0)
+            crossing = below | above
+            if crossing.any():
+                fixed = crossing if active is None else active | crossing
+                context = context._replace(active=fixed)
+                phi = parts.preconditioner(np.where(fixed, 0.0, raw), geometry, context)
+                with np.errstate(invalid="ignore", over="ignore"):
+                    to_bound = (np.where(below, box.lower, box.upper) - X) / eps
+                phi = np.where(crossing, to_bound, phi)
         if type(box) is Projection:
             # Projected direction (after P, which could turn it back through the bound): a
             # particle on a bound does not push through it, so the slope and |phi|^2 the

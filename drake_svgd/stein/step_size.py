@@ -91,6 +91,10 @@ class BacktrackingLineSearch:
     def init(self, X: np.ndarray) -> LineSearchState:
         return LineSearchState(self.initial_step / self.growth)
 
+    def first_trial(self, state: LineSearchState) -> float:
+        """The step size the next ``step`` tries first."""
+        return min(state.step_size * self.growth, self.max_step)
+
     def _accept(self, change: float, eps: float, slope: float, phi_norm_sq: float) -> bool:
         if not np.isfinite(change):
             return False
@@ -154,6 +158,9 @@ class PerParticleLineSearch(BacktrackingLineSearch):
 
     def init(self, X: np.ndarray) -> PerParticleState:
         return PerParticleState(np.full(X.shape[0], self.initial_step / self.growth))
+
+    def first_trial(self, state: PerParticleState) -> np.ndarray:
+        return np.minimum(state.step_size * self.growth, self.max_step)
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
