@@ -576,51 +576,51 @@ class _GenericKernel(BindingKernel):
 
 def evaluate_generic_group(kernels, Zs) -> list:
     """``[k(Z, gradients=True) for k, Z in zip(kernels, Zs)]`` for generic kernels with one
-    (num_vars, num_outputs) shape: one ``InitializeAutoDiff`` over all their particles and one
-    ``ExtractValue``/``ExtractGradient`` over all outputs (pydrake's per-call cost of those
-    is most of their time on a few particles), the ``Eval`` calls as before."""
-    k, m = kernels[0].num_vars, kernels[0].num_outputs
-    sizes = [Z.shape[0] for Z in Zs]
-    total = sum(sizes)
-    Z_all = np.concatenate(Zs, axis=0) if len(Zs) > 1 else Zs[0]
+    number of variables: one ``InitializeAutoDiff`` over all their particles (kernels given
+    the same ``Z`` object share its rows: bindings on the same variables) and one
+    ``ExtractValue``/``ExtractGradient`` over all their outputs (pydrake's per-call cost of
+    those is most of their time on a few particles), the ``Eval`` calls as before."""
+    k = kernels[0].num_vars
+    slot: dict = {}
+    unique = []
+    for Z in Zs:
+        if id(Z) not in slot:
+            slot[id(Z)] = sum(U.shape[0] for U in unique)
+            unique.append(Z)
+    total = sum(U.shape[0] for U in unique)
+    Z_all = np.concatenate(unique, axis=0) if len(unique) > 1 else unique[0]
     # InitializeAutoDiff(value, gradient) reads value in column-major order: entry j is
     # Z[j % total, j // total], so its gradient row is e_{j // total}.
     Ad = InitializeAutoDiff(Z_all, np.repeat(np.eye(k), total, axis=0))
-    parts, start = [], 0
-    for kernel, Z, size in zip(kernels, Zs, sizes):
-        parts.append(np.array(kernel._autodiff_outputs(Z, Ad[start:start + size])))
-        start += size
-    results = [None] * len(parts)
-    autodiff = []
-    for i, (part, size) in enumerate(zip(parts, sizes)):
+    results = [None] * len(kernels)
+    autodiff, flat = [], []
+    for i, (kernel, Z) in enumerate(zip(kernels, Zs)):
+        size, m = Z.shape[0], kernel.num_outputs
+        first = slot[id(Z)]
+        part = np.array(kernel._autodiff_outputs(Z, Ad[first:first + size]))
         if part.dtype != object:
             # An evaluator that returned plain floats: zero derivatives.
             results[i] = (np.asarray(part, float).reshape(size, m), np.zeros((size, m, k)))
         else:
             autodiff.append(i)
+            flat.append(part.reshape(-1))      # particle-major, then output
     if autodiff:
-        Y = np.concatenate([parts[i].reshape(sizes[i], m) for i in autodiff], axis=0)
-        for i, r in zip(autodiff, _split_autodiff(Y, [sizes[i] for i in autodiff], k, m)):
-            results[i] = r
-    return results
-
-
-def _split_autodiff(Y: np.ndarray, sizes, k: int, m: int) -> list:
-    total = Y.shape[0]
-    vals = np.asarray(ExtractValue(Y), float).reshape(total, m)
-    G = ExtractGradient(Y)
-    if G.shape[1] == 0:
-        J = np.zeros((total, m, k))
-    elif G.shape[1] != k:
-        raise ValueError(
-            f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
-            f"expected {k} (one per bound variable)")
-    else:
-        J = G.reshape(m, total, k).transpose(1, 0, 2)
-    results, start = [], 0
-    for size in sizes:
-        results.append((vals[start:start + size], J[start:start + size]))
-        start += size
+        Y = np.concatenate(flat) if len(flat) > 1 else flat[0]
+        vals = np.asarray(ExtractValue(Y), float).reshape(-1)
+        G = ExtractGradient(Y)
+        if G.shape[1] == 0:
+            G = np.zeros((Y.size, k))
+        elif G.shape[1] != k:
+            raise ValueError(
+                f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
+                f"expected {k} (one per bound variable)")
+        offset = 0
+        for i in autodiff:
+            size, m = Zs[i].shape[0], kernels[i].num_outputs
+            stop = offset + size * m
+            results[i] = (vals[offset:stop].reshape(size, m),
+                          G[offset:stop].reshape(size, m, k))
+            offset = stop
     return results
 
 

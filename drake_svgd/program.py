@@ -471,14 +471,20 @@ class ProgramAdapter:
                 if not wanted:
                     out[key] = e.kernel(X[:, e.idx], False)
                 elif isinstance(e.kernel, _GenericKernel):
-                    # Bindings of one shape share the AutoDiff set-up and extraction.
-                    groups.setdefault((e.kernel.num_vars, e.kernel.num_outputs),
-                                      []).append((key, e))
+                    # Bindings on as many variables share the AutoDiff set-up and
+                    # extraction (on the same variables, the same AutoDiff rows).
+                    groups.setdefault(e.kernel.num_vars, []).append((key, e))
                 else:
                     out[key] = e.kernel(X[:, e.idx], True)
+            columns: Dict[bytes, np.ndarray] = {}
             for members in groups.values():
-                results = evaluate_generic_group([e.kernel for _, e in members],
-                                                 [X[:, e.idx] for _, e in members])
+                Zs = []
+                for _, e in members:
+                    key_ = e.idx.tobytes()
+                    if key_ not in columns:
+                        columns[key_] = X[:, e.idx]
+                    Zs.append(columns[key_])
+                results = evaluate_generic_group([e.kernel for _, e in members], Zs)
                 out.update({key: r for (key, _), r in zip(members, results)})
         return out
 

@@ -168,6 +168,38 @@ def test_bindings_of_one_shape_share_autodiff_and_each_keeps_its_own_gradient():
     expected = np.c_[2.0 * X[:, 0] + X[:, 2], np.full(len(X), 3.0), X[:, 0]]
     np.testing.assert_allclose(E.cost_gradient, expected, atol=TOL)
 
+def test_bindings_on_the_same_variables_with_different_outputs_share_one_autodiff():
+    # Two Python-function constraints on the same two variables, with 2 and 1 outputs, and
+    # one on other variables: they share one AutoDiff set-up and extraction (the same rows
+    # for the first two); each keeps its own values and Jacobian rows.
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(3, "x")
+    inf = np.inf
+    prog.AddConstraint(lambda z: np.array([z[0] * z[1], z[0] - z[1] ** 2]), lb=[-inf, -inf],
+                       ub=[9, 9], vars=x[:2])
+    prog.AddConstraint(lambda z: np.array([z[0] ** 2 + z[1]]), lb=[-inf], ub=[9], vars=x[:2])
+    prog.AddConstraint(lambda z: np.array([3.0 * z[0] * z[1]]), lb=[-inf], ub=[9],
+                       vars=[x[2], x[0]])
+    adapter = ProgramAdapter(prog)
+    X = particles(3, seed=6)
+    E = adapter.evaluate(X)
+    values = {}
+    for binding in prog.GetAllConstraints():
+        for row in X:
+            z = row[[prog.FindDecisionVariableIndex(v) for v in binding.variables()]]
+            values.setdefault(id(binding), []).append(binding.evaluator().Eval(z))
+    direct = np.concatenate([np.array(v) for v in values.values()], axis=1)   # (n, 4)
+    # One-sided rows (g = value - 9), in binding order.
+    assert E.inequalities.shape[1] == 4
+    np.testing.assert_allclose(E.inequalities, direct - 9.0, atol=TOL)
+    x0, x1, x2 = X.T
+    zero = np.zeros_like(x0)
+    J = np.stack([np.c_[x1, x0, zero], np.c_[np.ones_like(x0), -2.0 * x1, zero],
+                  np.c_[2.0 * x0, np.ones_like(x0), zero], np.c_[3.0 * x2, zero, 3.0 * x0]],
+                 axis=1)
+    np.testing.assert_allclose(E.inequality_jacobian, J, atol=TOL)
+
+
 def test_row_mapping_equality_two_sided_one_sided_and_free():
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
