@@ -107,7 +107,7 @@ def test_a_particle_creeping_to_a_nonzero_merit_minimum_stops_on_the_stall_rule(
     # h = (x + 1, 0.9 x^2 + x - 1) = 0 has no solution; the merit's minimum is at x = 0
     # (merit 2), a large-residual least-squares problem where Gauss-Newton converges only
     # linearly (rate ~0.9, Dennis & Schnabel's example), so from x = 2 the merit halves once
-    # and then creeps. The stall rule stops the particle 20 iterations after the last
+    # and then creeps. The stall rule stops the particle 10 iterations after the last
     # halving; without it the creep runs until the decrease is lost in rounding (131
     # iterations here). Both report the particle infeasible.
     def h(X):
@@ -118,7 +118,7 @@ def test_a_particle_creeping_to_a_nonzero_merit_minimum_stops_on_the_stall_rule(
     problem = CallbackProblem(1, _zero_cost, equalities=h)
     X = np.array([[2.0]])
     _, info = restore_feasibility(problem, X, tolerance=1e-9, max_iterations=500)
-    assert info.num_infeasible == 1 and 20 <= info.iterations <= 30
+    assert info.num_infeasible == 1 and 10 <= info.iterations <= 20
     _, creep = restore_feasibility(problem, X, tolerance=1e-9, max_iterations=500,
                                    stall_iterations=None)
     assert creep.num_infeasible == 1 and creep.iterations >= 100

@@ -6,9 +6,9 @@ rule, the preconditioner, the inner-loop stopping test and the box handling. One
 
 1. the geometry at the particles (gradients through the box map, grad L_theta, the kernel);
 2. phi from the direction, then the preconditioner, solved without the coordinates held on
-   a projected bound (projected Newton) or pushed through one by the step rule's first
-   trial (those go to the bound at that trial); a particle on a bound does not push
-   through it;
+   a projected bound (projected Newton) or pushed through one from just inside it by the
+   step rule's first trial (those go to the bound at that trial); a particle on a bound
+   does not push through it;
    a learning preconditioner (secant curvature) observes each accepted step;
 3. the step rule moves the particles along phi, testing trial points on
    sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
@@ -339,21 +339,28 @@ def build_step(run_: _Run):
                                    active)
         phi = parts.preconditioner(raw, geometry, context)
         if type(box) is Projection and first_trial is not None:
-            # A coordinate the first trial would push through a bound goes to the bound at
-            # that trial, and the metric is re-solved on the others: clipped instead, the
-            # step would keep the motion of the others that the cut move was to balance
-            # (a particle near a bound leaves a constraint, and the shared step shrinks to
-            # what that one particle allows).
+            # A coordinate that the first trial would push through a bound from within 1 %
+            # of that trial's move goes to the bound at that trial, and the metric is
+            # re-solved on the others: clipped instead, the step would keep the others'
+            # motion that the cut move was to balance (near a bound, a particle would
+            # leave a constraint and the shared step shrink to what that one particle
+            # allows). Farther from the bound the clip stays: its lost decrease is what
+            # keeps the shared step in check on a flat cost.
             eps = np.asarray(first_trial(state.step_state), float)
             eps = eps[:, None] if eps.ndim else eps
             with np.errstate(invalid="ignore", over="ignore"):
-                trial = X + eps * phi
-            below, above = (trial < box.lower) & (phi < 0), (trial > box.upper) & (phi > 0)
+                move = eps * phi
+                reach = 1e-2 * np.abs(move)
+                below = (phi < 0) & (X + move < box.lower) & (X - box.lower <= reach)
+                above = (phi > 0) & (X + move > box.upper) & (box.upper - X <= reach)
             crossing = below | above
             if crossing.any():
                 fixed = crossing if active is None else active | crossing
                 context = context._replace(active=fixed)
-                phi = parts.preconditioner(np.where(fixed, 0.0, raw), geometry, context)
+                # raw without them as well: phi . raw, the squared Newton decrement that the
+                # line search and the stopping test read, is then the free coordinates'.
+                raw = np.where(fixed, 0.0, raw)
+                phi = parts.preconditioner(raw, geometry, context)
                 with np.errstate(invalid="ignore", over="ignore"):
                     to_bound = (np.where(below, box.lower, box.upper) - X) / eps
                 phi = np.where(crossing, to_bound, phi)

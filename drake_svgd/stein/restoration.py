@@ -191,7 +191,7 @@ def _evaluate(problem: BatchedProblem, Z: np.ndarray) -> Evaluation:
 def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float,
                         margin=0.0, max_iterations: int = 50,
                         damping: float = 1e-12, max_backtracks: int = 12,
-                        stall_iterations: Optional[int] = 20):
+                        stall_iterations: Optional[int] = 10):
     """Move infeasible particles onto the feasible set; feasible ones are returned as given.
 
     Parameters
