@@ -17,7 +17,8 @@ multi-start comparison, the d = 100 Gaussian to the distributions bench, larger 
 runs, and the experiments' own benchmarks (``bench_trajectory``, ``bench_arm_ik``,
 ``bench_pose_estimation``).
 The Drake program suite (``bench_drake_programs``: SVGD's default vs SNOPT/IPOPT
-multi-start, about 10 minutes at n = 20) runs with ``--full`` or ``--only drake_programs``.
+multi-start, about 2 minutes at n = 20; with ``--full`` n = 50 and 100 for IK too and each
+solver's fastest of 3 runs, about 6 minutes) runs with ``--full`` or ``--only drake_programs``.
 Time to quality (``bench_time_to_quality``: the default beside BlackJAX SVGD, rai's
 ``NLP_Sampler`` and SNOPT multi-start on a circle, a sphere and the paper's disk, n = 300;
 the peers come with ``pip install -e .[bench]``) runs with ``--full`` or
@@ -60,7 +61,8 @@ def _plan(full: bool) -> Dict[str, List[str]]:
                            "--repeats", "3"]) + ["--json", _json("parallel")],
         "multistart": (["--n", "2000", "--arm"] if full else ["--n", "300"])
         + ["--json", _json("multistart")],
-        "drake_programs": (["--full"] if full else []) + ["--json", _json("drake_programs")],
+        "drake_programs": (["--full", "--repeat", "3"] if full else [])
+        + ["--json", _json("drake_programs")],
         "distributions": (["--full"] if full else []) + ["--json", _json("distributions")],
         "time_to_quality": ["--json", _json("time_to_quality"),
                             "--plot", os.path.join(RESULTS, "time_to_quality.png")],
