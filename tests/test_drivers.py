@@ -595,7 +595,8 @@ def test_a_coordinate_the_first_trial_pushes_through_a_bound_leaves_the_metric_s
     problem = CallbackProblem(2, cost, equalities=line, lower=[0.0, -np.inf])
     parts = Parts(direction=DIRECTIONS["p"](), kernel=RBFKernel(),
                   formulation=QuadraticPenalty(initial_penalty=100.0, max_penalty=100.0),
-                  step_rule=BacktrackingLineSearch(initial_step=0.1, growth=1.0),
+                  step_rule=BacktrackingLineSearch(initial_step=0.1, growth=1.0,
+                                                   particle_cap=1e6),
                   stopping=StationarityTest(1e-3), preconditioner=GaussNewton(np.eye(2)))
     state, run_, _ = init(problem, np.array([[1e-4, 0.5]]), parts, 1.0)
     new_state, info, _ = build_step(run_)(state)

@@ -360,13 +360,15 @@ def _drake_result_at(prog, x):
 
 
 # ------------------------------------------------------------------- the trust summary
-def _solve_exact_target(name, finish=None, preconditioner=None, **parameters):
+def _solve_exact_target(name, finish=None, preconditioner=None, step_rule=None,
+                        **parameters):
     from drake_svgd.problems.exact_targets import make_exact_target
     target = make_exact_target(name, **parameters)
     prog, _ = target.build()
     return SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=100, alpha=target.alpha,
                                                       seed=0, finish=finish,
-                                                      preconditioner=preconditioner))
+                                                      preconditioner=preconditioner,
+                                                      step_rule=step_rule))
 
 
 @pytest.mark.parametrize("name, parameters", [("gaussian", {"num_vars": 10}),
@@ -375,11 +377,12 @@ def test_trust_summary_flags_the_svgd_phase_alone_and_passes_the_default(name, p
     from drake_svgd.stein.finish import Reseed, Restore
     from drake_svgd.stein.preconditioners import Identity
 
-    # Plain SVGD steps without the Metropolis finish collapse N(0, I) in d = 10 to a variance
-    # of 0.45 and pile every Exp(1) particle on x = 0: 20 exact moves from those sets carry
-    # the spread 11 and infinitely many standard errors away (limit 4; seed 0).
+    # Plain SVGD steps (no metric, the plain shared line search) without the Metropolis
+    # finish collapse N(0, I) in d = 10 to a variance of 0.45 and pile every Exp(1) particle
+    # on x = 0: 20 exact moves from those sets carry the spread 11 and infinitely many
+    # standard errors away (limit 4; seed 0).
     phase = _solve_exact_target(name, finish=(Restore(), Reseed()), preconditioner=Identity(),
-                                **parameters)
+                                step_rule="line_search", **parameters)
     trust = phase.trust_summary()
     assert not trust.trusted and any("drifted" in r for r in trust.reasons)
     # The default's own Metropolis finish gives its summary for free; its final set kept

@@ -156,12 +156,12 @@ def test_no_particle_is_stranded_far_from_the_optimum(program, method):
         f"(max {excess.max():.3g}), e.g. at {result.particles[far[:3]].round(3).tolist()}")
 
 def test_a_flat_cost_on_a_half_line_neither_piles_particles_on_its_bound_nor_throws_them():
-    # exp(-x) on x >= 0: the cost is linear, so no curvature bounds the shared step; what
-    # does is the decrease a clipped trial loses at the bound. (Sending every coordinate
-    # that crosses the bound onto it at the first trial removed that: at seed 4, 200
-    # particles, 85 % sat on x = 0 after 9 steps and one at x = 1e17.) For an exact set of
-    # 200: no draw on the bound, P(max > 30) = 200 e^-30 < 1e-10, and the mean within 0.15
-    # of 1 (two standard errors of a 200-mean are 0.14; this seed's is 1.03).
+    # exp(-x) on x >= 0: the cost is linear, so no curvature bounds the shared step; the
+    # step rule's per-particle cap does. (Without it, with every coordinate that crosses the
+    # bound sent onto it at the first trial: at seed 4, 200 particles, 85 % sat on x = 0
+    # after 9 steps and one at x = 1e17.) For an exact set of 200: no draw on the bound,
+    # P(max > 30) = 200 e^-30 < 1e-10, and the mean within 0.15 of 1 (two standard errors
+    # of a 200-mean are 0.14; this seed's is 1.03).
     from drake_svgd.problems.exact_targets import make_exact_target
 
     built = make_exact_target("half_line_exponential").build()

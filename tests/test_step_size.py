@@ -119,6 +119,32 @@ def test_step_grows_after_acceptance_and_is_capped():
     assert sizes == [0.1, 0.15, 0.15]
 
 
+def test_particle_cap_cuts_a_fast_particles_move_to_the_spread_and_keeps_the_others():
+    # A linear objective U_i = c . x_i (no curvature: every size passes the test), phi = -c
+    # for three particles and -100 c for a fourth. At eps = 0.1 the slow ones move 0.1, the
+    # fast one would move 10; with particle_cap = 1 it moves the particles' RMS spread.
+    c = np.array([1.0, 0.0])
+
+    def objective(X, indices=None):
+        return X @ c, None
+
+    X = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    phi = -np.tile(c, (4, 1))
+    phi[3] *= 100.0
+    slope = phi @ c
+    norm = np.zeros(4)
+    spread = np.sqrt(np.mean(np.sum((X - X.mean(axis=0)) ** 2, axis=1)))
+    for cap, fast in ((None, 10.0), (1.0, spread)):
+        rule = BacktrackingLineSearch(initial_step=0.1, growth=1.0, particle_cap=cap)
+        X_new, _, _, info = rule.step(rule.init(X), X, phi, objective, objective(X)[0],
+                                      slope, norm, _identity)
+        assert info.accepted and info.num_trials == 1
+        moves = np.linalg.norm(X_new - X, axis=1)
+        np.testing.assert_allclose(moves, [0.1, 0.1, 0.1, fast], rtol=1e-12)
+    with pytest.raises(ValueError, match="particle_cap"):
+        BacktrackingLineSearch(particle_cap=0.0)
+
+
 def test_non_finite_objective_is_rejected():
     # U = x^2 / 2 inside |x| < 1.2, inf (or nan) outside. From x = 1 along phi = +1 the
     # step eps is accepted only when 1 + eps < 1.2 and eps <= 1 (curvature):

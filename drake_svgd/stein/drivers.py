@@ -6,9 +6,9 @@ rule, the preconditioner, the inner-loop stopping test and the box handling. One
 
 1. the geometry at the particles (gradients through the box map, grad L_theta, the kernel);
 2. phi from the direction, then the preconditioner, solved without the coordinates held on
-   a projected bound (projected Newton) or pushed through one from just inside it by the
-   step rule's first trial (those go to the bound at that trial); a particle on a bound
-   does not push through it;
+   a projected bound (projected Newton) or pushed through one by the step rule's first
+   trial (those go to the bound at that trial); a particle on a bound does not push
+   through it;
    a learning preconditioner (secant curvature) observes each accepted step;
 3. the step rule moves the particles along phi, testing trial points on
    sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
@@ -290,9 +290,11 @@ def build_step(run_: _Run):
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
     observe = getattr(parts.preconditioner, "observe", None)
-    # With a metric that couples the coordinates (not the identity), see ``step``.
-    first_trial = (None if isinstance(parts.preconditioner, Identity)
-                   else getattr(parts.step_rule, "first_trial", None))
+    # With a metric that couples the coordinates (not the identity) and a step rule that
+    # bounds each particle's move, see ``step``.
+    first_trial = (getattr(parts.step_rule, "first_trial", None)
+                   if not isinstance(parts.preconditioner, Identity)
+                   and getattr(parts.step_rule, "caps_particles", False) else None)
     saturated = getattr(parts.formulation, "saturated", None)
     if saturated is None:
         def saturated(_params):
@@ -339,28 +341,26 @@ def build_step(run_: _Run):
                                    active)
         phi = parts.preconditioner(raw, geometry, context)
         if type(box) is Projection and first_trial is not None:
-            # A coordinate that the first trial would push through a bound from within 1 %
-            # of that trial's move goes to the bound at that trial, and the metric is
-            # re-solved on the others: clipped instead, the step would keep the others'
-            # motion that the cut move was to balance (near a bound, a particle would
-            # leave a constraint and the shared step shrink to what that one particle
-            # allows). Farther from the bound the clip stays: its lost decrease is what
-            # keeps the shared step in check on a flat cost.
-            eps = np.asarray(first_trial(state.step_state), float)
-            eps = eps[:, None] if eps.ndim else eps
+            # A coordinate the first trial would push through a bound goes to the bound at
+            # that trial, and the metric is re-solved on the others: clipped instead, the
+            # step would keep the others' motion that the cut move was to balance (a
+            # particle near a bound leaves a constraint, and the shared step shrinks to
+            # what that one particle allows). The step rule's per-particle cap, not the
+            # clip's lost decrease, then bounds the step on a flat cost.
+            eps = first_trial(state.step_state, X, phi, parts.trust_radius
+                              * np.sqrt(geometry.kernel.bandwidth))[:, None]
             with np.errstate(invalid="ignore", over="ignore"):
-                move = eps * phi
-                reach = 1e-2 * np.abs(move)
-                below = (phi < 0) & (X + move < box.lower) & (X - box.lower <= reach)
-                above = (phi > 0) & (X + move > box.upper) & (box.upper - X <= reach)
+                trial = X + eps * phi
+            below = (phi < 0) & (trial < box.lower)
+            above = (phi > 0) & (trial > box.upper)
             crossing = below | above
             if crossing.any():
                 fixed = crossing if active is None else active | crossing
                 context = context._replace(active=fixed)
-                # raw without them as well: phi . raw, the squared Newton decrement that the
-                # line search and the stopping test read, is then the free coordinates'.
-                raw = np.where(fixed, 0.0, raw)
-                phi = parts.preconditioner(raw, geometry, context)
+                # phi . raw (the squared decrement the line search and the stopping test
+                # read) keeps the moves to the bounds: a particle still on its way to one is
+                # not converged, and its curvature allowance covers its own move.
+                phi = parts.preconditioner(np.where(fixed, 0.0, raw), geometry, context)
                 with np.errstate(invalid="ignore", over="ignore"):
                     to_bound = (np.where(below, box.lower, box.upper) - X) / eps
                 phi = np.where(crossing, to_bound, phi)

@@ -179,8 +179,10 @@ RECIPES = {
         name="hybrid", box="project", penalty_start=1.0, penalty_growth=100.0,
         start=(FeasibleStart(),), at_cap=(Restore(),), preconditioner="auto",
         # Growth 1.5 per step (not 2): with a Newton-like metric the accepted size settles,
-        # and a trial at twice it is rejected every other step.
-        step_parameters={"growth": 1.5},
+        # and a trial at twice it is rejected every other step. Each particle moves at most
+        # the particles' RMS spread in a trial: what bounds the step on a flat cost once
+        # coordinates pushed through a bound go to it.
+        step_parameters={"growth": 1.5, "particle_cap": 1.0},
         stopping="auto", finish=(Restore(), Reseed(), MetropolisMoves(num_moves=50)),
         description="the default: capped p method in two stages (penalty alpha, then "
                     "100 alpha from a restoration), hard bounds, feasible start where "

@@ -41,6 +41,7 @@ import numpy as np
 
 from .problem import stack_rows
 from .registry import build_named
+from .stopping import spread
 
 __all__ = ["BacktrackingLineSearch", "PerParticleLineSearch", "FixedStep", "Adam", "STEP_RULES",
            "make_step_rule", "StepInfo"]
@@ -66,13 +67,21 @@ class BacktrackingLineSearch:
     rejected). A rejected step returns the state it was given: the next step starts again
     from the last accepted size times ``growth``. (Keeping the last trial's size instead left
     every later step at ~``min_step``, where rounding noise rejects it again.)
+
+    ``particle_cap``: each particle moves at most this fraction of the particles' RMS spread
+    in a trial, so the shared size is eps_i = min(eps, cap / |phi_i|) per particle and the
+    test sums each particle's terms at its own eps_i. On a flat (linear) cost no curvature
+    bounds the step, and a fast particle's move is cut instead of everyone's step. (The
+    spread, not the kernel's length scale: with most particles at an optimum the bandwidth
+    is theirs, and a particle still far off would crawl.)
     """
 
     name = "line_search"
 
     def __init__(self, initial_step: float = 0.1, growth: float = 2.0, shrink: float = 0.5,
                  max_trials: int = 40, min_step: float = 1e-14, max_step: float = 1e6,
-                 acceptance: str = "curvature", armijo_c: float = 1e-4):
+                 acceptance: str = "curvature", armijo_c: float = 1e-4,
+                 particle_cap: Optional[float] = None):
         if acceptance not in ("curvature", "armijo"):
             raise ValueError(f"`acceptance` must be 'curvature' or 'armijo', got {acceptance!r}")
         if not (0 < shrink < 1 and growth >= 1 and initial_step > 0 and max_trials >= 1):
@@ -87,13 +96,33 @@ class BacktrackingLineSearch:
         self.max_step = max_step
         self.acceptance = acceptance
         self.armijo_c = armijo_c
+        if particle_cap is not None and not (np.isfinite(particle_cap) and particle_cap > 0):
+            raise ValueError(f"`particle_cap` must be None or positive, got {particle_cap!r}")
+        self.particle_cap = particle_cap
+
+    @property
+    def caps_particles(self) -> bool:
+        """Whether a trial bounds each particle's move (see ``particle_cap``)."""
+        return self.particle_cap is not None
 
     def init(self, X: np.ndarray) -> LineSearchState:
         return LineSearchState(self.initial_step / self.growth)
 
-    def first_trial(self, state: LineSearchState) -> float:
-        """The step size the next ``step`` tries first."""
-        return min(state.step_size * self.growth, self.max_step)
+    def first_trial(self, state: LineSearchState, X: np.ndarray, phi: np.ndarray,
+                    max_displacement: Optional[float] = None) -> np.ndarray:
+        """(n,) the size each particle's first trial of the next ``step`` takes along
+        ``phi`` (the shared size, cut by ``particle_cap``)."""
+        eps = np.full(phi.shape[0], min(state.step_size * self.growth, self.max_step))
+        limit = self._limit(X, phi)
+        return eps if limit is None else np.minimum(eps, limit)
+
+    def _limit(self, X: np.ndarray, phi: np.ndarray) -> Optional[np.ndarray]:
+        if self.particle_cap is None:
+            return None
+        reach = self.particle_cap * spread(X)
+        speed = np.sqrt(np.sum(phi * phi, axis=1))
+        with np.errstate(divide="ignore"):
+            return np.where(speed > 0, reach / speed, np.inf)
 
     def _accept(self, change: float, eps: float, slope: float, phi_norm_sq: float) -> bool:
         if not np.isfinite(change):
@@ -111,8 +140,13 @@ class BacktrackingLineSearch:
             if np.ndim(slope) else None
         norms = np.broadcast_to(np.asarray(phi_norm_sq, float), (X.shape[0],)) \
             if np.ndim(phi_norm_sq) else None
+        limit = self._limit(X, phi) if slopes is not None and norms is not None else None
         for trial in range(1, self.max_trials + 1):
-            X_trial = project(X + eps * phi)
+            if limit is None:
+                X_trial = project(X + eps * phi)
+            else:
+                each = np.minimum(eps, limit)
+                X_trial = project(X + each[:, None] * phi)
             values, payload = objective(X_trial)
             # Per-particle differences first: summing before subtracting loses the small
             # changes of a converged run in the rounding of a large total.
@@ -120,7 +154,11 @@ class BacktrackingLineSearch:
                 diff = values - base
             finite = np.isfinite(diff)
             total_slope, total_norm = slope, phi_norm_sq
-            if slopes is not None:
+            if limit is not None:
+                # The test at eps reads eps * total: each particle's terms at its own size.
+                total_slope = float(np.sum((each * slopes / eps)[finite]))
+                total_norm = float(np.sum((each * norms / eps)[finite]))
+            elif slopes is not None:
                 total_slope = float(np.sum(slopes[finite]) if not finite.all() else slopes.sum())
                 total_norm = float(np.sum(norms[finite]) if not finite.all() else norms.sum())
             if not finite.all() and slopes is not None and finite.any():
@@ -155,12 +193,19 @@ class PerParticleLineSearch(BacktrackingLineSearch):
 
     name = "per_particle_line_search"
     needs_subset_objective = True
+    caps_particles = True          # its trust radius (``max_displacement``)
 
     def init(self, X: np.ndarray) -> PerParticleState:
         return PerParticleState(np.full(X.shape[0], self.initial_step / self.growth))
 
-    def first_trial(self, state: PerParticleState) -> np.ndarray:
-        return np.minimum(state.step_size * self.growth, self.max_step)
+    def first_trial(self, state: PerParticleState, X: np.ndarray, phi: np.ndarray,
+                    max_displacement: Optional[float] = None) -> np.ndarray:
+        eps = np.minimum(state.step_size * self.growth, self.max_step)
+        if max_displacement is None or not np.isfinite(max_displacement):
+            return eps
+        speed = np.sqrt(np.sum(phi * phi, axis=1))
+        with np.errstate(divide="ignore"):
+            return np.minimum(eps, np.where(speed > 0, max_displacement / speed, np.inf))
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
