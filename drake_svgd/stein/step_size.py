@@ -68,9 +68,9 @@ class BacktrackingLineSearch:
     from the last accepted size times ``growth``. (Keeping the last trial's size instead left
     every later step at ~``min_step``, where rounding noise rejects it again.)
 
-    ``particle_cap``: each particle moves at most this fraction of the particles' RMS spread
-    in a trial, so the shared size is eps_i = min(eps, cap / |phi_i|) per particle and the
-    test sums each particle's terms at its own eps_i. On a flat (linear) cost no curvature
+    ``particle_cap``: each particle moves at most this many times the particles' RMS spread
+    s in a trial, so the size is eps_i = min(eps, cap s / |phi_i|) per particle and the test
+    sums each particle's terms at its own eps_i. On a flat (linear) cost no curvature
     bounds the step, and a fast particle's move is cut instead of everyone's step. (The
     spread, not the kernel's length scale: with most particles at an optimum the bandwidth
     is theirs, and a particle still far off would crawl.)
