@@ -263,7 +263,8 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
     ``stopping="auto"``: the Newton-decrement test ``StationarityTest(1e-2)`` with that
     metric (a squared decrement in units of U = alpha f + L: the mean particle's predicted
     gain is 0.005 nats, far below a sample's spread in log density; an inner loop also ends
-    when the decrement has not halved in 25 steps), the scale-free
+    when the decrement has not halved in 25 steps, and before the penalty's cap at 3e-2:
+    that stage only explores, and its end is restored onto the set), the scale-free
     ``RelativeStationarityTest(1e-6)`` with any other preconditioner.
     """
     preconditioner = recipe.preconditioner
@@ -277,7 +278,7 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
             preconditioner = GaussNewton(SecantCurvature())
     stopping = recipe.stopping
     if isinstance(stopping, str) and stopping == "auto":
-        stopping = (StationarityTest(1e-2, stall_steps=25)
+        stopping = (StationarityTest(1e-2, stall_steps=25, early_tolerance=3e-2)
                     if isinstance(preconditioner, GaussNewton)
                     else RelativeStationarityTest(1e-6))
     if preconditioner is recipe.preconditioner and stopping is recipe.stopping:
