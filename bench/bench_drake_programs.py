@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -41,6 +40,8 @@ from typing import Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from reporting import best_of, write_json  # noqa: E402
 
 from drake_svgd import SvgdOptions, SvgdSolver, multistart  # noqa: E402
 from drake_svgd.problems.drake_programs import BUILDERS, DrakeProgram  # noqa: E402
@@ -108,12 +109,9 @@ def _multistart_row(program: DrakeProgram, starts: np.ndarray, solver: str,
     if not multistart.available(solver):
         return {**row, "feasible": None, "distinct": None, "mean_cost": None,
                 "seconds": None, "status": "not available"}
-    seconds = []
-    for _ in range(repeat):
-        res = multistart.solve_from_starts(program.prog, starts, solver, tolerance=TOLERANCE)
-        seconds.append(res.wall_time)
+    res, row["seconds"] = best_of(lambda: multistart.solve_from_starts(
+        program.prog, starts, solver, tolerance=TOLERANCE), repeat)
     row.update(_summary(program, res.solutions))
-    row["seconds"] = min(seconds)
     row["status"] = f"{int(res.success.sum())}/{len(res.success)} success"
     return row
 
@@ -125,20 +123,16 @@ def _svgd_row(program: DrakeProgram, starts: np.ndarray,
         f"{k}={v}" for k, v in extra.items())
     row = {"program": program.name, "d": program.num_vars, "solver": label, "n": n,
            "options": {k: repr(v) for k, v in extra.items()}}
-    seconds = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        try:
-            options = SvgdOptions(num_particles=n, alpha=program.alpha, seed=0, **extra)
-            result = SvgdSolver().Solve(program.prog, initial_guess=starts.copy(),
-                                        solver_options=options)
-        except Exception as exc:  # noqa: BLE001  a crash is a row of the comparison
-            row.update({"feasible": None, "distinct": None, "mean_cost": None,
-                        "seconds": time.perf_counter() - t,
-                        "status": f"{type(exc).__name__}: {exc}"[:_STATUS_CHARS]})
-            return row
-        seconds.append(time.perf_counter() - t)
-    row["seconds"] = min(seconds)
+    t = time.perf_counter()
+    try:
+        options = SvgdOptions(num_particles=n, alpha=program.alpha, seed=0, **extra)
+        result, row["seconds"] = best_of(lambda: SvgdSolver().Solve(
+            program.prog, initial_guess=starts.copy(), solver_options=options), repeat)
+    except Exception as exc:  # noqa: BLE001  a crash is a row of the comparison
+        row.update({"feasible": None, "distinct": None, "mean_cost": None,
+                    "seconds": time.perf_counter() - t,
+                    "status": f"{type(exc).__name__}: {exc}"[:_STATUS_CHARS]})
+        return row
     row.update(_summary(program, np.asarray(result.particles, float)))
     row["status"] = f"{result.status.value}, {result.num_gradient_steps} steps"
     row["own_feasible"] = int(np.sum(result.feasible))
@@ -221,15 +215,11 @@ def main(argv=None) -> int:
     print(f"\n{table(rows)}\n\n1-min load {load_before[0]:.1f} before, {load_after[0]:.1f} "
           f"after, {os.cpu_count()} CPUs")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({"tolerance": TOLERANCE, "seed": args.seed, "sizes": args.n,
-                       "repeat": args.repeat,
-                       "full": args.full, "extra_options": {k: repr(v) for k, v in
-                                                            extra.items()},
-                       "load_before": load_before, "load_after": load_after, "rows": rows},
-                      f, indent=2)
-        print(f"wrote {args.json}")
+        write_json(args.json, {"tolerance": TOLERANCE, "seed": args.seed, "sizes": args.n,
+                               "repeat": args.repeat, "full": args.full,
+                               "extra_options": {k: repr(v) for k, v in extra.items()},
+                               "load_before": load_before, "load_after": load_after,
+                               "rows": rows})
     return 0
 
 

@@ -21,11 +21,17 @@ def write_json(path: str, data) -> None:
     print(f"wrote {path}")
 
 
-def best_time(fn, repeats: int) -> float:
-    """Best wall time of ``repeats`` calls of ``fn()`` (least disturbed by the shared machine)."""
-    best = float("inf")
+def best_of(fn, repeats: int):
+    """``(fn()'s last result, the best wall time of repeats calls)``: the best is the one
+    least disturbed by the shared machine."""
+    best, result = float("inf"), None
     for _ in range(repeats):
         t = time.perf_counter()
-        fn()
+        result = fn()
         best = min(best, time.perf_counter() - t)
-    return best
+    return result, best
+
+
+def best_time(fn, repeats: int) -> float:
+    """Best wall time of ``repeats`` calls of ``fn()``."""
+    return best_of(fn, repeats)[1]

@@ -267,6 +267,11 @@ def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
     return state, run_, num_redrawn
 
 
+def _saturation(formulation) -> Callable:
+    """``formulation.saturated``; a formulation without a schedule is always at its limit."""
+    return getattr(formulation, "saturated", None) or (lambda _params: True)
+
+
 def _preconditioner_init(preconditioner, X: np.ndarray):
     init_ = getattr(preconditioner, "init", None)
     return init_(*X.shape) if callable(init_) else None
@@ -295,10 +300,7 @@ def build_step(run_: _Run):
     first_trial = (getattr(parts.step_rule, "first_trial", None)
                    if not isinstance(parts.preconditioner, Identity)
                    and getattr(parts.step_rule, "caps_particles", False) else None)
-    saturated = getattr(parts.formulation, "saturated", None)
-    if saturated is None:
-        def saturated(_params):
-            return True
+    saturated = _saturation(parts.formulation)
 
     def step(state: SteinState):
         X, E, params = state.particles, state.evaluation, state.params
@@ -452,7 +454,7 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
     last = StepInfo(float("nan"), 0, False, float("nan"), float("nan"), 0, 0, float("nan"))
     num_rejected = num_nonfinite = 0
     at_cap_reports: List[dict] = []
-    saturated = getattr(parts.formulation, "saturated", None) or (lambda _params: True)
+    saturated = _saturation(parts.formulation)
 
     def all_feasible(s: SteinState) -> bool:
         return bool(np.all(run_.violation(s.evaluation, s.points) <= tolerance))

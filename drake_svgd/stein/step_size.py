@@ -47,6 +47,13 @@ __all__ = ["BacktrackingLineSearch", "PerParticleLineSearch", "FixedStep", "Adam
            "make_step_rule", "StepInfo"]
 
 
+def _sizes_within(phi: np.ndarray, reach) -> np.ndarray:
+    """(n,) the largest size at which each particle moves at most ``reach`` along ``phi``."""
+    speed = np.sqrt(np.sum(phi * phi, axis=1))
+    with np.errstate(divide="ignore"):
+        return np.where(speed > 0, reach / speed, np.inf)
+
+
 class StepInfo(NamedTuple):
     step_size: float
     num_trials: int
@@ -119,10 +126,7 @@ class BacktrackingLineSearch:
     def _limit(self, X: np.ndarray, phi: np.ndarray) -> Optional[np.ndarray]:
         if self.particle_cap is None:
             return None
-        reach = self.particle_cap * spread(X)
-        speed = np.sqrt(np.sum(phi * phi, axis=1))
-        with np.errstate(divide="ignore"):
-            return np.where(speed > 0, reach / speed, np.inf)
+        return _sizes_within(phi, self.particle_cap * spread(X))
 
     def _accept(self, change: float, eps: float, slope: float, phi_norm_sq: float) -> bool:
         if not np.isfinite(change):
@@ -203,21 +207,15 @@ class PerParticleLineSearch(BacktrackingLineSearch):
         eps = np.minimum(state.step_size * self.growth, self.max_step)
         if max_displacement is None or not np.isfinite(max_displacement):
             return eps
-        speed = np.sqrt(np.sum(phi * phi, axis=1))
-        with np.errstate(divide="ignore"):
-            return np.minimum(eps, np.where(speed > 0, max_displacement / speed, np.inf))
+        # Trust region in the kernel's length scale: the separable objective cannot see the
+        # repulsion's stiffness, so a particle on a flat (e.g. linear) cost would otherwise
+        # grow its step without bound.
+        return np.minimum(eps, _sizes_within(phi, max_displacement))
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
         n = X.shape[0]
-        eps = np.minimum(state.step_size * self.growth, self.max_step)
-        if max_displacement is not None and np.isfinite(max_displacement):
-            # Trust region in the kernel's length scale: the separable objective cannot see
-            # the repulsion's stiffness, so a particle on a flat (e.g. linear) cost would
-            # otherwise grow its step without bound.
-            speed = np.sqrt(np.sum(phi * phi, axis=1))
-            with np.errstate(divide="ignore"):
-                eps = np.minimum(eps, np.where(speed > 0, max_displacement / speed, np.inf))
+        eps = self.first_trial(state, X, phi, max_displacement)
         slopes = np.asarray(slope)          # per-particle slopes (n,)
         norms = np.asarray(phi_norm_sq)     # per-particle |phi_i|^2 (n,)
         accepted = np.zeros(n, dtype=bool)
