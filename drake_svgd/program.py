@@ -298,6 +298,12 @@ class ProgramAdapter:
                 f"over an unbounded interval and has no distribution; bound them "
                 f"(AddBoundingBoxConstraint) or add a cost or constraint on them")
 
+    @property
+    def linear_equalities(self) -> bool:
+        """Every binding with equality rows has a constant Jacobian (the set {h = 0} is
+        affine)."""
+        return all(e.kernel.constant_jacobian for e in self._constraints if e.eq_sel.size)
+
     def constant_cost_hessian(self) -> Optional[np.ndarray]:
         """The (d, d) Hessian of the cost when every cost binding is linear or quadratic
         (then it is constant), else None."""

@@ -425,7 +425,8 @@ class MoveTrust(NamedTuple):
     between the first and the last set, in i.i.d. standard errors (sqrt(2 var / n);
     sqrt(2 (kurtosis - 1) / n), over n d_eff draws for the total); ``trusted`` the
     verdict of :func:`move_trust`; ``reasons`` what failed, in words; ``num_moves`` the
-    moves compared.
+    moves compared; ``modes`` the check of the modes' weights (a ``modes.ModeCheck``) when
+    the moves jumped between modes, else None.
     """
 
     acceptance: float
@@ -437,18 +438,25 @@ class MoveTrust(NamedTuple):
     trusted: bool
     reasons: tuple
     num_moves: int
+    modes: Optional[object] = None
 
     def __str__(self) -> str:
         verdict = "trusted" if self.trusted else "NOT trusted (" + "; ".join(self.reasons) + ")"
-        return (f"{verdict}: acceptance {self.acceptance:.2f}, jump ratio "
+        text = (f"{verdict}: acceptance {self.acceptance:.2f}, jump ratio "
                 f"{float(np.min(self.jump_ratio, initial=np.inf)):.2f} (smallest coordinate), "
                 f"effective size {self.effective_size:.0f}, never moved "
                 f"{self.never_moved:.0%}, drift of mean {self.mean_drift:.1f} / spread "
                 f"{self.spread_drift:.1f} standard errors over {self.num_moves} moves")
+        if self.modes is not None:
+            shares = ", ".join(f"{s:.2f}/{m:.2f}" for s, m in zip(self.modes.shares,
+                                                                 self.modes.masses))
+            text += (f"; {self.modes.num_modes} modes, share/mass {shares}, jump acceptance "
+                     f"{self.modes.acceptance:.2f}")
+        return text
 
 
 def move_trust(first: np.ndarray, last: np.ndarray, num_accepted: np.ndarray,
-               acceptance: float, num_moves: int) -> MoveTrust:
+               acceptance: float, num_moves: int, modes=None) -> MoveTrust:
     """The :class:`MoveTrust` of ``num_moves`` exact moves that took ``first`` (n, d) to
     ``last`` (n, d) with ``num_accepted`` (n,) accepted moves per particle.
 
@@ -457,7 +465,8 @@ def move_trust(first: np.ndarray, last: np.ndarray, num_accepted: np.ndarray,
     :data:`DRIFT_LIMIT` (the set kept its law), and at most :data:`STUCK_LIMIT` of the
     particles never moved. The standard errors are those of independent sets; the two sets
     compared are positively correlated, which shrinks the drift of a stationary set, so the
-    limit errs toward trusting less often falsely.
+    limit errs toward trusting less often falsely. With ``modes`` (a ``modes.ModeCheck``)
+    the modes' weights must pass too.
     """
     first = np.asarray(first, float)
     last = np.asarray(last, float)
@@ -465,7 +474,8 @@ def move_trust(first: np.ndarray, last: np.ndarray, num_accepted: np.ndarray,
     never_moved = float(np.mean(np.asarray(num_accepted) == 0)) if n else 1.0
     if n < 2 or num_moves == 0:
         return MoveTrust(float(acceptance), np.zeros(d), 0.0, never_moved, float("inf"),
-                         float("inf"), False, ("no moves to judge from",), int(num_moves))
+                         float("inf"), False, ("no moves to judge from",), int(num_moves),
+                         modes)
     var_last = last.var(axis=0)
     var_first = first.var(axis=0)
     spread = var_last > 0        # a coordinate constant in the last set has nothing to mix
@@ -507,5 +517,7 @@ def move_trust(first: np.ndarray, last: np.ndarray, num_accepted: np.ndarray,
                        "moves")
     if never_moved > STUCK_LIMIT:
         reasons.append(f"{never_moved:.0%} of the particles never moved")
+    if modes is not None and not modes.trusted:
+        reasons.extend(modes.reasons)
     return MoveTrust(float(acceptance), jump, float(effective), never_moved, mean_drift,
-                     spread_drift, not reasons, tuple(reasons), int(num_moves))
+                     spread_drift, not reasons, tuple(reasons), int(num_moves), modes)

@@ -60,6 +60,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import numpy as np
 
 from .discrepancy import move_trust
+from .modes import ModeJumps
 from .problem import BatchedProblem, max_violation
 
 __all__ = [
@@ -167,6 +168,8 @@ def free_coordinates(target: "ConstrainedTarget") -> Optional[np.ndarray]:
     """(d,) 1.0 where the box leaves a coordinate free, 0.0 where lower = upper (None: all
     free). A move leaves fixed variables where they are: a step along them leaves the box
     and would be rejected every time."""
+    if target.free is not None:
+        return None if np.all(target.free > 0) else np.asarray(target.free, float)
     if target.lower is None or target.upper is None:
         return None
     fixed = np.asarray(target.lower) >= np.asarray(target.upper)
@@ -228,7 +231,10 @@ class ConstrainedTarget(NamedTuple):
     left to ``point``'s rejection); ``equality_values(Z) -> h`` (optional) the residuals
     alone, cheaper than ``equalities``: the projections then take chord steps;
     ``point_without_gradient(Z)`` (optional) a ``Point`` without the cost gradient, for
-    chains whose proposal does not use it (the random walk).
+    chains whose proposal does not use it (the random walk); ``free`` (d,) 1.0 on the
+    coordinates a move may change (None: from the box, where lower < upper);
+    ``linear_equalities`` when {h = 0} is affine (the Langevin move then stays on it
+    without a projection).
     """
 
     point: Callable[[np.ndarray], Point]
@@ -241,6 +247,8 @@ class ConstrainedTarget(NamedTuple):
     upper: Optional[np.ndarray] = None
     equality_values: Optional[Callable[[np.ndarray], np.ndarray]] = None
     point_without_gradient: Optional[Callable[[np.ndarray], Point]] = None
+    free: Optional[np.ndarray] = None
+    linear_equalities: bool = False
 
 
 def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
@@ -295,7 +303,9 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
 
     return ConstrainedTarget(point, equalities, violation, d, int(problem.num_equalities),
                              True, lower, upper, equality_values,
-                             point_without_gradient if partial else None)
+                             point_without_gradient if partial else None,
+                             linear_equalities=bool(getattr(problem, "linear_equalities",
+                                                            False)))
 
 
 def target_from_callables(equalities: Callable, cost: Callable, allowed: Callable,
@@ -317,6 +327,175 @@ def target_from_callables(equalities: Callable, cost: Callable, allowed: Callabl
 
     return ConstrainedTarget(point, equalities, violation, int(num_vars),
                              int(num_equalities), False)
+
+
+# -------------------------------------------------------------------- chain coordinates
+class ChainMetric(NamedTuple):
+    """The linear coordinates z a chain moves in: ``x = origin + z L^T`` with ``L`` (d, d)
+    invertible and the identity on fixed coordinates; ``diagonal`` when ``L`` is."""
+
+    origin: np.ndarray
+    L: np.ndarray
+    L_inverse: np.ndarray
+    diagonal: bool
+
+    def to_chain(self, X: np.ndarray) -> np.ndarray:
+        return (np.asarray(X, float) - self.origin) @ self.L_inverse.T
+
+    def to_problem(self, Z: np.ndarray) -> np.ndarray:
+        return self.origin + np.asarray(Z, float) @ self.L.T
+
+
+def _folds_at_box(target: ConstrainedTarget, free_idx: np.ndarray) -> bool:
+    if target.num_equalities or target.lower is None or target.upper is None:
+        return False
+    return bool(np.any(np.isfinite(np.asarray(target.lower)[free_idx]))
+                or np.any(np.isfinite(np.asarray(target.upper)[free_idx])))
+
+
+def chain_metric(target: ConstrainedTarget, X: np.ndarray,
+                 labels: Optional[np.ndarray] = None,
+                 cost_hessian: Optional[np.ndarray] = None,
+                 alpha: float = 1.0) -> ChainMetric:
+    """Coordinates in which the target is close to isotropic, so one step size fits every
+    direction (a stiff direction no longer sets the step of a wide one).
+
+    With a constant cost Hessian (linear and quadratic costs) positive definite on the
+    tangent space of an affine (or absent) equality set, L^T (alpha H) L is the identity
+    there: the chain sees a standard Gaussian for a Gaussian target. Otherwise L L^T is the
+    particles' covariance pooled within their modes (``labels``), shrunk toward its
+    diagonal by d / n (a covariance of few particles in many directions). Where a move
+    without equalities folds at the box's faces (:func:`reflect_into_box`, coordinate by
+    coordinate), only the diagonal.
+    """
+    X = np.asarray(X, float)
+    n, d = X.shape
+    free = free_coordinates(target)
+    free_idx = np.arange(d) if free is None else np.flatnonzero(free > 0)
+    origin = X.mean(axis=0) if n else np.zeros(d)
+    L = np.eye(d)
+    if free_idx.size == 0 or n == 0:
+        return ChainMetric(origin, L, L.copy(), True)
+    fold = _folds_at_box(target, free_idx)
+    flat = target.num_equalities == 0 or target.linear_equalities
+    Lf = None
+    if cost_hessian is not None and flat:
+        Lf = _hessian_coordinates(target, X, np.asarray(cost_hessian, float), alpha,
+                                  free_idx, fold)
+    if Lf is None:
+        Xf = X[:, free_idx]
+        labels = np.zeros(n, dtype=int) if labels is None else np.asarray(labels)
+        centred = Xf.copy()
+        for c in np.unique(labels):
+            rows = labels == c
+            centred[rows] -= Xf[rows].mean(axis=0)
+        dof = max(n - np.unique(labels).size, 1)
+        S = centred.T @ centred / dof
+        size = 1.0 + float(np.mean(np.abs(Xf)))
+        variance = np.diag(S).copy()
+        tiny = variance <= 1e-16 * size ** 2
+        # A coordinate without spread takes the others' median scale; a set without any
+        # keeps the problem's coordinates (the step search then finds the scale).
+        fallback = float(np.median(variance[~tiny])) if (~tiny).any() else 1.0
+        variance[tiny] = fallback
+        if fold:
+            Lf = np.diag(np.sqrt(variance))
+        else:
+            shrink = min(1.0, free_idx.size / max(n, 1))
+            S = (1.0 - shrink) * S + shrink * np.diag(np.diag(S))
+            S[np.diag_indices_from(S)] = np.where(tiny, fallback, np.diag(S))
+            S += 1e-9 * float(np.trace(S)) / free_idx.size * np.eye(free_idx.size)
+            Lf = np.linalg.cholesky(S)
+    L[np.ix_(free_idx, free_idx)] = Lf
+    diagonal = bool(np.all(Lf == np.diag(np.diag(Lf))))
+    return ChainMetric(origin, L, np.linalg.inv(L), diagonal)
+
+
+def _hessian_coordinates(target, X, H, alpha, free_idx, fold) -> Optional[np.ndarray]:
+    """L on the free coordinates from the cost Hessian (see :func:`chain_metric`), or None
+    when it is not positive definite on the tangent space."""
+    Hf = alpha * H[np.ix_(free_idx, free_idx)]
+    df = free_idx.size
+    if target.num_equalities:
+        _, J = target.equalities(X[:1])
+        _, s, Vt = np.linalg.svd(np.asarray(J)[0][:, free_idx])
+        rank = int(np.sum(s > 1e-10 * max(float(s[0]) if s.size else 0.0, 1e-300)))
+        T, normal = Vt[rank:].T, Vt[:rank].T
+    else:
+        T, normal = np.eye(df), np.zeros((df, 0))
+    if T.shape[1] == 0:
+        return None
+    Ht = T.T @ Hf @ T
+    Ht = 0.5 * (Ht + Ht.T)
+    eigenvalues = np.linalg.eigvalsh(Ht)
+    if not (np.all(np.isfinite(eigenvalues))
+            and eigenvalues[0] > 1e-12 * max(1.0, float(np.abs(eigenvalues).max()))):
+        return None
+    C = np.linalg.inv(Ht)
+    C = 0.5 * (C + C.T)
+    if fold:
+        return np.diag(np.sqrt(np.diag(T @ C @ T.T)))
+    normal_scale = float(np.median(np.sqrt(np.diag(C))))
+    return np.hstack([T @ np.linalg.cholesky(C), normal * normal_scale])
+
+
+def in_chain_coordinates(target: ConstrainedTarget, metric: ChainMetric,
+                         alpha: float) -> ConstrainedTarget:
+    """The target in the coordinates of ``metric``: z with x = origin + z L^T.
+
+    Gradients and Jacobians pick up L; the box is kept (scaled) when L is diagonal and left
+    to the points' support otherwise. On a curved equality set a linear map stretches the
+    surface measure by a factor that varies along the set, sqrt(det(J J^T) / det(J_z
+    J_z^T)) up to a constant (J = J(x), J_z = J L): it enters the cost as -log(factor) /
+    alpha, so a chain exact for the target in z is exact for the target in x.
+    """
+    L, origin = metric.L, metric.origin
+    free = free_coordinates(target)
+    d = target.num_vars
+    curved = target.num_equalities > 0 and not target.linear_equalities
+
+    def convert(P: Point) -> Point:
+        Jz = P.jacobian @ L
+        cost = P.cost
+        if curved:
+            Jx_f, Jz_f = _masked(P.jacobian, free), _masked(Jz, free)
+            with np.errstate(invalid="ignore", over="ignore"):
+                _, ld_x = np.linalg.slogdet(Jx_f @ np.swapaxes(Jx_f, 1, 2))
+                _, ld_z = np.linalg.slogdet(Jz_f @ np.swapaxes(Jz_f, 1, 2))
+            cost = cost - 0.5 * (ld_x - ld_z) / alpha
+        gradient = None if P.gradient is None else P.gradient @ L
+        return Point(cost, gradient, P.equalities, Jz, P.allowed)
+
+    def point(Z):
+        return convert(target.point(metric.to_problem(Z)))
+
+    point_without_gradient = None
+    if target.point_without_gradient is not None:
+        def point_without_gradient(Z):
+            return convert(target.point_without_gradient(metric.to_problem(Z)))
+
+    def equalities(Z):
+        h, J = target.equalities(metric.to_problem(Z))
+        return h, J @ L
+
+    equality_values = None
+    if target.equality_values is not None:
+        def equality_values(Z):
+            return target.equality_values(metric.to_problem(Z))
+
+    def violation(Z):
+        return target.violation(metric.to_problem(Z))
+
+    lower = upper = None
+    if metric.diagonal and target.lower is not None and target.upper is not None:
+        scale = np.diag(L)
+        with np.errstate(invalid="ignore"):
+            lower = (np.asarray(target.lower, float) - origin) / scale
+            upper = (np.asarray(target.upper, float) - origin) / scale
+    return ConstrainedTarget(point, equalities, violation, d, target.num_equalities,
+                             target.has_gradient, lower, upper, equality_values,
+                             point_without_gradient, np.ones(d) if free is None else free,
+                             target.linear_equalities)
 
 
 # ------------------------------------------------------------------------------- chains
@@ -364,13 +543,14 @@ def _rejected_point(n: int, d: int, m: int, with_gradient: bool) -> Point:
 def _resolve_proposal(proposal: str, target: ConstrainedTarget) -> str:
     if proposal not in PROPOSALS:
         raise ValueError(f"`proposal` must be one of {PROPOSALS}, got {proposal!r}")
+    flat = target.num_equalities == 0 or target.linear_equalities
     if proposal == "auto":
-        return ("langevin" if target.num_equalities == 0 and target.has_gradient
-                else "random_walk")
-    if proposal == "langevin" and target.num_equalities:
-        raise ValueError("`proposal`='langevin' is for targets without equality constraints; "
-                         f"this one has {target.num_equalities} equality rows (use "
-                         "'random_walk', the projected move on {h = 0})")
+        return "langevin" if flat and target.has_gradient else "random_walk"
+    if proposal == "langevin" and not flat:
+        raise ValueError("`proposal`='langevin' is for targets without equality constraints "
+                         f"or with linear ones; this one has {target.num_equalities} "
+                         "nonlinear equality rows (use 'random_walk', the projected move on "
+                         "{h = 0})")
     if proposal == "langevin" and not target.has_gradient:
         raise ValueError("`proposal`='langevin' needs the cost gradient, which this target "
                          "does not give (use 'random_walk')")
@@ -436,6 +616,11 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     box = (reflect and not m and target.lower is not None
            and bool(np.any(np.isfinite(target.lower)) or np.any(np.isfinite(target.upper))))
     if proposal == "langevin":
+        if m:
+            # On an affine set the drift and the noise are tangent, and the proposal stays
+            # on it: a Gaussian on the set, no projection.
+            gradient = tangent_part(normals, gradient)
+            xi = tangent_part(normals, xi)
         with np.errstate(invalid="ignore", over="ignore"):
             mean_x = X - 0.5 * s2 * alpha * gradient
             Y = mean_x + s[:, None] * xi
@@ -465,6 +650,8 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     with np.errstate(invalid="ignore", over="ignore"):
         if proposal == "langevin":
             grad_y = Q.gradient if free is None else Q.gradient * free
+            if m:
+                grad_y = tangent_part(normals, np.where(ok[:, None], grad_y, 0.0))
             mean_y = Y - 0.5 * s2 * alpha * np.where(ok[:, None], grad_y, 0.0)
         else:
             mean_y = Y
@@ -486,7 +673,7 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
     probability = np.exp(np.minimum(log_ratio, 0.0))
     accept = ok & (log_u < log_ratio)
     reverse_rejected = np.zeros(n, dtype=bool)
-    if m and accept.any():
+    if m and proposal != "langevin" and accept.any():
         idx = np.flatnonzero(accept)
         back, ok_back = project_along_normals(target.equalities, Y[idx] + W[idx],
                                               _masked(Q.jacobian[idx], free),
@@ -559,6 +746,19 @@ class ChainRun(NamedTuple):
     num_reverse_rejected: int
     start_of_sampling: Optional[np.ndarray] = None
     num_accepted_burn_in: Optional[np.ndarray] = None
+    jumps: Optional["JumpRecord"] = None
+
+
+class JumpRecord(NamedTuple):
+    """The mode jumps of a :func:`run_chains` call: their acceptance rate, and for the
+    jumps after the burn-in each proposal's log importance weight and mode (flattened over
+    particles and moves), and each particle's mode at the end."""
+
+    acceptance: float
+    log_weights: np.ndarray
+    proposal_modes: np.ndarray
+    final_modes: np.ndarray
+    num_accepted: np.ndarray
 
 
 def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_moves: int,
@@ -566,7 +766,8 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
                target_acceptance: float = 0.4, projection_tolerance: float = 1e-10,
                max_newton: int = 30, active: Optional[np.ndarray] = None,
                record_every: Optional[int] = None, reflect: bool = True,
-               adaptation: str = "shared") -> ChainRun:
+               adaptation: str = "shared", jumps=None,
+               adaptation_offset: int = 0) -> ChainRun:
     """``num_moves`` moves of every chain, the step size adapted during the first ``burn_in``
     of them (:func:`adapt_step_size`) and fixed after; ``record_every`` k keeps the particles
     every k moves (and the start); ``reflect`` as in :func:`metropolis_move`.
@@ -576,7 +777,11 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     then nearly keeps the target). ``"per_particle"`` adapts each chain's step on its own
     acceptance: from a collapsed set the chains near the centre take longer steps and the
     set spreads out sooner, but a chain in a region of low acceptance (near a face, in a
-    tail) keeps a shorter step after the burn-in and lags behind."""
+    tail) keeps a shorter step after the burn-in and lags behind.
+
+    ``jumps`` (a ``modes.ModeMixture``) adds after every move a jump of every chain between
+    the modes (``modes.jump``), the mixture held fixed; ``adaptation_offset`` is the number
+    of adapting moves made before this call (the Robbins-Monro gain goes on from there)."""
     if adaptation not in ADAPTATIONS:
         raise ValueError(f"`adaptation` must be one of {ADAPTATIONS}, got {adaptation!r}")
     if not (isinstance(num_moves, (int, np.integer)) and num_moves >= 0):
@@ -592,6 +797,19 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     num_accepted_burn_in = np.zeros(n, dtype=int)
     num_reverse_rejected = 0
     start_of_sampling = state.X.copy()
+    if jumps is not None:
+        from .modes import jump, log_mode_density
+
+        def density(rows):
+            return log_mode_density(target, jumps, state.X[rows],
+                                    state.point.jacobian[rows] if target.num_equalities
+                                    else None, None, projection_tolerance, max_newton)
+
+        log_q = np.full(n, -np.inf)
+        log_q[active] = density(np.flatnonzero(active))[0]
+        jump_weights, jump_modes = [], []
+        jump_tried = jump_taken = 0
+        jump_accepted = np.zeros(n, dtype=int)
     for t in range(num_moves):
         if t == burn_in:
             start_of_sampling = state.X.copy()
@@ -604,7 +822,8 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
             probability = (np.full(n, np.mean(info.probability[active]))
                            if adaptation == "shared" and active.any() else info.probability)
             step = np.where(active, adapt_step_size(state.step, probability,
-                                                    target_acceptance, t), state.step)
+                                                    target_acceptance,
+                                                    t + adaptation_offset), state.step)
             state = state._replace(step=step)
             num_accepted_burn_in += info.accepted
         else:
@@ -612,16 +831,37 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
             num_accepted += info.accepted
         distances.append(info.distance[info.accepted])
         num_reverse_rejected += int(info.reverse_rejected.sum())
+        if jumps is not None:
+            changed = np.flatnonzero(info.accepted & active)
+            if changed.size:
+                log_q[changed] = density(changed)[0]
+            state, log_q, record = jump(target, state, jumps, log_q, alpha, rng, active,
+                                        projection_tolerance, max_newton)
+            jump_tried += int(active.sum())
+            jump_taken += int(record.accepted[active].sum())
+            jump_accepted += record.accepted
+            if t >= burn_in:
+                jump_weights.append(record.log_weights[active])
+                jump_modes.append(record.modes[active])
         if record_every and (t + 1) % record_every == 0:
             samples.append(state.X.copy())
     accepted_distances = np.concatenate(distances) if distances else np.zeros(0)
+    record = None
+    if jumps is not None:
+        final_modes = np.full(n, -1)
+        if active.any():
+            final_modes[active] = density(np.flatnonzero(active))[1]
+        record = JumpRecord(jump_taken / jump_tried if jump_tried else float("nan"),
+                            np.concatenate(jump_weights) if jump_weights else np.zeros(0),
+                            np.concatenate(jump_modes) if jump_modes else np.zeros(0, int),
+                            final_modes, jump_accepted)
     return ChainRun(state, np.array(samples),
                     float(np.mean(burn_rate)) if burn_rate else float("nan"),
                     float(np.mean(rate)) if rate else float("nan"), num_accepted,
                     float(accepted_distances.mean()) if accepted_distances.size else 0.0,
                     num_reverse_rejected,
                     start_of_sampling if burn_in < num_moves else state.X.copy(),
-                    num_accepted_burn_in)
+                    num_accepted_burn_in, record)
 
 
 # ---------------------------------------------------------------------------- finish part
@@ -684,6 +924,7 @@ class MetropolisMoves:
     reflect: bool = True
     search_step: bool = True
     adaptation: str = "shared"
+    jumps: Optional[ModeJumps] = ModeJumps()
     name = "metropolis"
 
     def __post_init__(self):
@@ -756,53 +997,129 @@ class MetropolisMoves:
             return X.copy(), {**report, "num_moved": 0, "acceptance_rate": float("nan"),
                               "burn_in_acceptance_rate": float("nan"),
                               "mean_move_distance": 0.0, "max_move_distance": 0.0,
-                              "median_step_size": float("nan")}
+                              "median_step_size": float("nan"), "num_modes": 1}
         burn_in = self.num_moves // 2 if self.burn_in is None else int(self.burn_in)
         accept_goal = (self.target_acceptance if self.target_acceptance is not None
                        else 0.55 if proposal == "langevin" else 0.4)
-        free = free_coordinates(target)
-        num_free = d if free is None else int(free.sum())
-        step = (self.step_size if self.step_size is not None else
-                initial_step_size(start[eligible][:, free > 0] if free is not None
-                                  else start[eligible], num_free - target.num_equalities,
-                                  proposal))
-        state = init_chains(target, start, step, with_gradient=proposal == "langevin")
-        num_trials = 0
-        if self.step_size is None and self.search_step:
-            step, num_trials = search_step_size(
-                target, state, self.alpha, rng, proposal, accept_goal, active=eligible,
-                reflect=self.reflect, projection_tolerance=projection_tolerance,
-                max_newton=self.max_newton)
+        hessian = getattr(problem, "constant_cost_hessian", None)
+        hessian = hessian() if callable(hessian) else None
+        # Two stretches: the first half of the burn-in in coordinates and modes fitted to
+        # the start, the rest in coordinates and modes fitted to where it ended (held
+        # fixed from there: only moves with fixed parts leave the target invariant).
+        first_stretch = burn_in // 2 if burn_in >= 4 else 0
+        rows = np.flatnonzero(eligible)
+        current, step, num_trials, offset = start, None, 0, 0
+        stretches = []
+        for length, adapting in ((first_stretch, first_stretch),
+                                 (int(self.num_moves) - first_stretch, burn_in - first_stretch)):
+            if length == 0:
+                continue
+            chain, metric, mixture = self._parts(target, current[rows], hessian)
+            Z = metric.to_chain(current)
+            state = init_chains(chain, Z, 1.0, with_gradient=proposal == "langevin")
+            free = free_coordinates(chain)
+            num_free = d if free is None else int(free.sum())
+            if self.step_size is not None and step is None:
+                step = float(self.step_size)
+            elif step is None:
+                step = initial_step_size(Z[rows] if free is None else Z[rows][:, free > 0],
+                                         num_free - target.num_equalities, proposal)
+            else:
+                step *= stretches[-1][1].scale_ratio(metric, free)
+            if self.step_size is None and self.search_step and not stretches:
+                step, trials = search_step_size(
+                    chain, state._replace(step=np.full(n, step)), self.alpha, rng, proposal,
+                    accept_goal, active=eligible, reflect=self.reflect,
+                    projection_tolerance=projection_tolerance, max_newton=self.max_newton)
+                num_trials += trials
+            if not stretches:
+                first_step = step
             state = state._replace(step=np.full(n, step))
-        run = run_chains(target, state, self.alpha, int(self.num_moves), rng, burn_in=burn_in,
-                         proposal=proposal, target_acceptance=accept_goal,
-                         projection_tolerance=projection_tolerance,
-                         max_newton=self.max_newton, active=eligible, reflect=self.reflect,
-                         adaptation=self.adaptation)
-        X_new = np.where(eligible[:, None], run.state.X, X)
+            run = run_chains(chain, state, self.alpha, length, rng, burn_in=adapting,
+                             proposal=proposal, target_acceptance=accept_goal,
+                             projection_tolerance=projection_tolerance,
+                             max_newton=self.max_newton, active=eligible, reflect=self.reflect,
+                             adaptation=self.adaptation, jumps=mixture,
+                             adaptation_offset=offset)
+            offset += adapting
+            step = float(np.median(run.state.step[eligible]))
+            current = np.where(eligible[:, None], metric.to_problem(run.state.X), current)
+            stretches.append((run, _MetricScale(metric), mixture))
+        run, scale, mixture = stretches[-1]
+        metric = scale.metric
+        X_new = np.where(eligible[:, None], current, X)
         # Every accepted point is in the support; this guards the contract regardless.
         worse = target.violation(X_new) > np.maximum(tolerance, target.violation(X))
         X_new[worse] = X[worse]
         moved = np.linalg.norm(X_new - X, axis=1)
         sampling = int(self.num_moves) - burn_in
-        accepted = np.where(eligible & ~worse, run.num_accepted, 0)
-        accepted_all = accepted + np.where(eligible & ~worse, run.num_accepted_burn_in, 0)
+        keep = eligible & ~worse
+        jumped = (run.jumps.num_accepted if run.jumps is not None else np.zeros(n, int))
+        accepted = np.where(keep, run.num_accepted + (jumped if sampling else 0), 0)
+        accepted_all = np.where(keep, sum(r.num_accepted + r.num_accepted_burn_in
+                                          + (r.jumps.num_accepted if r.jumps is not None
+                                             else 0) for r, _, _ in stretches), 0)
         all_rate = (np.sum(accepted_all) / max(eligible.sum() * int(self.num_moves), 1))
-        first = np.where(eligible[:, None] & ~worse[:, None], run.start_of_sampling, X)
+        first = np.where(keep[:, None], metric.to_problem(run.start_of_sampling), X)
+        modes = None
+        if mixture is not None and run.jumps is not None and sampling:
+            from .modes import mode_check
+            modes = mode_check(run.jumps.final_modes[keep], run.jumps.log_weights,
+                               run.jumps.proposal_modes, mixture.num_modes,
+                               run.jumps.acceptance)
         return X_new, {**report,
                        # The final set under the fixed-step moves, and the set they started
                        # from under all of them (stein.discrepancy.move_trust).
-                       "trust": move_trust(first, X_new, accepted, run.acceptance, sampling),
+                       "trust": move_trust(first, X_new, accepted, run.acceptance, sampling,
+                                           modes),
                        "start_trust": move_trust(X, X_new, accepted_all, float(all_rate),
-                                                 int(self.num_moves)),
+                                                 int(self.num_moves), modes),
                        "num_moved": int(np.sum(moved > 0)),
                        "acceptance_rate": run.acceptance,
-                       "burn_in_acceptance_rate": run.burn_in_acceptance,
+                       "burn_in_acceptance_rate": float(np.nanmean(
+                           [r.burn_in_acceptance for r, _, _ in stretches])),
                        "mean_move_distance": float(moved[eligible].mean()),
                        "max_move_distance": float(moved.max()),
                        "mean_accepted_step": run.mean_accepted_distance,
                        "median_step_size": float(np.median(run.state.step[eligible])),
-                       "first_step_size": float(np.median(state.step[eligible])),
+                       "first_step_size": float(first_step),
                        "num_step_trials": num_trials,
-                       "num_reverse_rejected": run.num_reverse_rejected,
-                       "num_reverted": int(worse.sum())}
+                       "num_reverse_rejected": int(sum(r.num_reverse_rejected
+                                                       for r, _, _ in stretches)),
+                       "num_reverted": int(worse.sum()),
+                       "num_modes": 1 if mixture is None else mixture.num_modes,
+                       "jump_acceptance_rate": (float("nan") if run.jumps is None
+                                                else run.jumps.acceptance),
+                       "modes": modes,
+                       "chain_metric": "diagonal" if metric.diagonal else "full"}
+
+    def _parts(self, target: ConstrainedTarget, X: np.ndarray, hessian):
+        """The chain's coordinates, the target in them and the mode mixture, fitted to the
+        eligible particles ``X``."""
+        free = free_coordinates(target)
+        labels = (self.jumps.labels(X, free) if self.jumps is not None
+                  else np.zeros(X.shape[0], dtype=int))
+        metric = chain_metric(target, X, labels, hessian, self.alpha)
+        chain = in_chain_coordinates(target, metric, self.alpha)
+        mixture = None
+        if self.jumps is not None and labels.max(initial=0) > 0:
+            mixture = self.jumps.fit(chain, metric.to_chain(X), labels)
+        return chain, metric, mixture
+
+
+class _MetricScale(NamedTuple):
+    """A chain metric and how a step in its coordinates compares with another's."""
+
+    metric: ChainMetric
+
+    def scale_ratio(self, other: ChainMetric, free: Optional[np.ndarray]) -> float:
+        """The factor that keeps a step's length in the problem's coordinates when the chain
+        moves from this metric's coordinates to ``other``'s: the ratio of the geometric mean
+        scales of the two maps on the free coordinates."""
+        idx = (np.arange(other.L.shape[0]) if free is None else np.flatnonzero(free > 0))
+        if idx.size == 0:
+            return 1.0
+        _, old = np.linalg.slogdet(self.metric.L[np.ix_(idx, idx)])
+        _, new = np.linalg.slogdet(other.L[np.ix_(idx, idx)])
+        ratio = float(np.exp((old - new) / idx.size))
+        return ratio if np.isfinite(ratio) and ratio > 0 else 1.0

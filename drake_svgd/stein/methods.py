@@ -177,6 +177,7 @@ RECIPES = {
     # particle infeasible.
     "hybrid": _CAPPED_P.replace(
         name="hybrid", box="project", penalty_start=1.0, penalty_growth=100.0,
+        kernel=RBFKernel(normalization="row"),
         start=(FeasibleStart(),), at_cap=(Restore(),), preconditioner="auto",
         # Growth 1.5 per step (not 2): with a Newton-like metric the accepted size settles,
         # and a trial at twice it is rejected every other step. Each particle moves at most
