@@ -22,24 +22,63 @@ Densities on an equality set are relative to its surface measure (arc length on 
   inequality row): the truncated von Mises on theta in [0, pi], whose mode theta = 0 is on the
   face. The density is symmetric about 0, so |theta| of a von Mises draw is exact; E x1 =
   I1/I0, E x2 = E|sin theta| = 2 sinh(kappa) / (pi kappa I0), E x2^2 = (1 - I2/I0)/2.
+
+Targets with several modes (``modes`` labels a point's mode, ``mode_masses`` is the exact
+share of each) and a stiff one:
+
+* ``double_well`` (d = 2 or 5, alpha = 1 or 3): f = 4 (x1^2 - 1)^2 + 0.3 x1 + |x_{2:}|^2 / 2
+  on the box [-3, 3]^d, a written ``Expression`` cost. The density factorises: x1 has two
+  wells, the tilt puts less mass in x1 > 0 (0.364 at alpha = 1, 0.146 at alpha = 3, by
+  quadrature); the others are N(0, 1/alpha) truncated at +-3. Exact draws: x1 by rejection
+  from the uniform on [-3, 3] under the density's maximum, the others by rejection from
+  the untruncated normal.
+* ``three_modes``: f = -log(10 N1 + 3 N2 + N3), N_k = exp(-|x - c_k|^2 / (2 0.5^2)) with
+  centres (-3, 0), (3, 0), (0, 3.5) on the box [-6, 6]^2, alpha = 1: a mixture whose modes
+  hold 10 : 3 : 1 of the mass (the box cuts less than 1e-8 of any).
+* ``hyperbola_arcs``: f = 0.3 x1 + x2^2 / 4 on x1^2 - x2^2 = 1 inside the box [-3, 3]^2,
+  alpha = 1: an equality set of two arcs (x1 >= 1 and x1 <= -1) that no path on the set
+  joins. On arc s = +-1, x = (s cosh t, sinh t) with |t| <= arccosh 3 and arc length
+  sqrt(cosh 2t) dt; masses and moments by quadrature in t, exact draws by choosing the arc
+  by its mass and t by rejection under the arc's maximum density.
+* ``linear_gaussian`` (d = 20 or 100, condition 1e2 or 1e4): f = x^T A x / 2, A = Q diag(l)
+  Q^T with l log-spaced from 1 to the condition number and Q a fixed random rotation, on
+  five fixed random linear equalities B x = c. With x = x_p + Z z (Z an orthonormal basis of
+  null(B)), z ~ N(-S Z^T A x_p, S), S = (Z^T A Z)^-1: the exact mean and covariance.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
 __all__ = [
     "ExactTarget",
     "EXACT_TARGET_NAMES",
+    "MULTIMODAL_TARGETS",
+    "STIFF_TARGETS",
     "make_exact_target",
     "exact_targets",
     "moment_scores",
+    "mode_scores",
+    "direction_scores",
 ]
 
 EXACT_TARGET_NAMES = ("gaussian", "half_line_exponential", "polytope_gaussian",
-                      "plane_gaussian", "von_mises_circle", "half_circle_von_mises")
+                      "plane_gaussian", "von_mises_circle", "half_circle_von_mises",
+                      "double_well", "three_modes", "hyperbola_arcs", "linear_gaussian")
+#: The targets with several modes, and the stiff one, with the parameters the benchmark and
+#: the tests use.
+MULTIMODAL_TARGETS = (("double_well", {"num_vars": 2, "alpha": 1.0}),
+                      ("double_well", {"num_vars": 2, "alpha": 3.0}),
+                      ("double_well", {"num_vars": 5, "alpha": 1.0}),
+                      ("double_well", {"num_vars": 5, "alpha": 3.0}),
+                      ("three_modes", {}),
+                      ("hyperbola_arcs", {}))
+STIFF_TARGETS = (("linear_gaussian", {"num_vars": 20, "condition": 1e2}),
+                 ("linear_gaussian", {"num_vars": 20, "condition": 1e4}),
+                 ("linear_gaussian", {"num_vars": 100, "condition": 1e2}),
+                 ("linear_gaussian", {"num_vars": 100, "condition": 1e4}))
 
 VON_MISES_KAPPA = 2.0
 POLYTOPE_CENTER = np.array([0.5, 0.5])
@@ -67,6 +106,14 @@ class ExactTarget:
         ``cost(X) -> (n,)``: f as a formula, for checking the program.
     mean, variance : (d,) arrays
         Exact per-coordinate moments.
+    modes : callable, optional
+        ``modes(X) -> (n,)`` the mode of each point (0..K-1), for targets with several.
+    mode_masses : (K,) array, optional
+        The exact share of the mass in each mode.
+    covariance : (d, d) array, optional
+        The exact covariance, where its eigen-directions are the question (a stiff target).
+    parameters : str
+        The builder's parameters in words (for labels).
     """
 
     name: str
@@ -77,10 +124,16 @@ class ExactTarget:
     cost: Callable[[np.ndarray], np.ndarray]
     mean: np.ndarray
     variance: np.ndarray
+    modes: Optional[Callable[[np.ndarray], np.ndarray]] = None
+    mode_masses: Optional[np.ndarray] = None
+    covariance: Optional[np.ndarray] = None
+    parameters: str = ""
 
     @property
     def label(self) -> str:
-        return f"{self.name} (d={self.num_vars})" if self.name == "gaussian" else self.name
+        if self.name == "gaussian":
+            return f"{self.name} (d={self.num_vars})"
+        return f"{self.name} ({self.parameters})" if self.parameters else self.name
 
 
 def _new_program(d: int):
@@ -231,6 +284,222 @@ def _von_mises(kappa: float, half_plane: bool) -> ExactTarget:
         mean=np.array([ex1, ex2]), variance=np.array([ex1sq - ex1 ** 2, ex2sq - ex2 ** 2]))
 
 
+def _rejection(density: Callable[[np.ndarray], np.ndarray], lo: float, hi: float,
+               ceiling: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n exact draws on [lo, hi] of the (unnormalised) 1-D ``density`` <= ``ceiling``."""
+    out, have = [], 0
+    while have < n:
+        t = rng.uniform(lo, hi, size=4 * n + 64)
+        keep = t[rng.uniform(0.0, ceiling, size=t.size) < density(t)]
+        out.append(keep)
+        have += keep.size
+    return np.concatenate(out)[:n]
+
+
+def _ceiling(density: Callable[[np.ndarray], np.ndarray], lo: float, hi: float) -> float:
+    """A bound on a smooth 1-D density on [lo, hi]: its maximum on a fine grid, refined
+    around the best grid point, with a 5 % margin."""
+    from scipy.optimize import minimize_scalar
+    grid = np.linspace(lo, hi, 20001)
+    values = density(grid)
+    i = int(np.argmax(values))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    top = minimize_scalar(lambda t: -float(density(np.array([t]))[0]), bounds=(a, b),
+                          method="bounded").fun
+    return 1.05 * max(float(values[i]), -float(top))
+
+
+def _double_well(num_vars: int = 2, alpha: float = 1.0) -> ExactTarget:
+    from scipy.integrate import quad
+    if not (isinstance(num_vars, int) and num_vars >= 1):
+        raise ValueError(f"`num_vars` of the double well must be a positive int, got "
+                         f"{num_vars!r}")
+    if not (np.isfinite(alpha) and alpha > 0):
+        raise ValueError(f"`alpha` of the double well must be positive, got {alpha!r}")
+    half = 3.0
+
+    def well(t):
+        return 4.0 * (t * t - 1.0) ** 2 + 0.3 * t
+
+    def density(t):
+        return np.exp(-alpha * (well(t) - well(-1.0)))
+
+    opts = dict(epsabs=0.0, epsrel=1e-12, limit=200, points=[-1.0, 1.0])
+    Z = quad(density, -half, half, **opts)[0]
+    mass_plus = quad(density, 0.0, half, epsabs=0.0, epsrel=1e-12, limit=200)[0] / Z
+    m1 = quad(lambda t: t * density(t), -half, half, **opts)[0] / Z
+    v1 = quad(lambda t: t * t * density(t), -half, half, **opts)[0] / Z - m1 ** 2
+    from scipy.stats import norm
+    sd = 1.0 / np.sqrt(alpha)
+    a = half / sd
+    # Variance of N(0, sd^2) truncated to [-a sd, a sd].
+    v_gauss = sd ** 2 * (1.0 - 2.0 * a * norm.pdf(a) / (2.0 * norm.cdf(a) - 1.0))
+    ceiling = _ceiling(density, -half, half)
+
+    def build():
+        prog, x = _new_program(num_vars)
+        expression = 4.0 * (x[0] * x[0] - 1.0) ** 2 + 0.3 * x[0]
+        for i in range(1, num_vars):
+            expression = expression + 0.5 * x[i] * x[i]
+        prog.AddCost(expression)
+        prog.AddBoundingBoxConstraint(-half, half, x)
+        return prog, x
+
+    def sample(n, rng):
+        X = np.empty((n, num_vars))
+        X[:, 0] = _rejection(density, -half, half, ceiling, n, rng)
+        for i in range(1, num_vars):
+            out, have = [], 0
+            while have < n:
+                z = sd * rng.standard_normal(n + 16)
+                out.append(z[np.abs(z) <= half])
+                have += out[-1].size
+            X[:, i] = np.concatenate(out)[:n]
+        return X
+
+    def cost(X):
+        X = np.asarray(X, float)
+        return well(X[:, 0]) + 0.5 * np.sum(X[:, 1:] ** 2, axis=1)
+
+    return ExactTarget(
+        name="double_well", num_vars=num_vars, alpha=float(alpha), build=build,
+        sample=sample, cost=cost,
+        mean=np.r_[m1, np.zeros(num_vars - 1)], variance=np.r_[v1, np.full(num_vars - 1,
+                                                                           v_gauss)],
+        modes=lambda X: (np.asarray(X)[:, 0] > 0.0).astype(int),
+        mode_masses=np.array([1.0 - mass_plus, mass_plus]),
+        parameters=f"d={num_vars}, alpha={alpha:g}")
+
+
+THREE_MODE_CENTRES = np.array([[-3.0, 0.0], [3.0, 0.0], [0.0, 3.5]])
+THREE_MODE_WEIGHTS = np.array([10.0, 3.0, 1.0])
+THREE_MODE_SD = 0.5
+
+
+def _three_modes() -> ExactTarget:
+    c, w, sd, half = THREE_MODE_CENTRES, THREE_MODE_WEIGHTS, THREE_MODE_SD, 6.0
+    masses = w / w.sum()
+
+    def build():
+        from pydrake.symbolic import exp, log
+        prog, x = _new_program(2)
+        mixture = sum(float(wk) * exp(-((x[0] - ck[0]) ** 2 + (x[1] - ck[1]) ** 2)
+                                      / (2.0 * sd ** 2)) for wk, ck in zip(w, c))
+        prog.AddCost(-log(mixture))
+        prog.AddBoundingBoxConstraint(-half, half, x)
+        return prog, x
+
+    def sample(n, rng):
+        out, have = [], 0
+        while have < n:
+            k = rng.choice(3, size=n + 16, p=masses)
+            X = c[k] + sd * rng.standard_normal((k.size, 2))
+            out.append(X[np.all(np.abs(X) <= half, axis=1)])
+            have += out[-1].shape[0]
+        return np.concatenate(out)[:n]
+
+    def cost(X):
+        X = np.asarray(X, float)
+        d2 = np.sum((X[:, None, :] - c[None]) ** 2, axis=2)
+        return -np.log(np.sum(w[None] * np.exp(-d2 / (2.0 * sd ** 2)), axis=1))
+
+    mean = masses @ c
+    second = masses @ (c ** 2 + sd ** 2)
+    return ExactTarget(
+        name="three_modes", num_vars=2, alpha=1.0, build=build, sample=sample, cost=cost,
+        mean=mean, variance=second - mean ** 2,
+        modes=lambda X: np.argmin(np.sum((np.asarray(X)[:, None, :] - c[None]) ** 2,
+                                         axis=2), axis=1),
+        mode_masses=masses)
+
+
+def _hyperbola_arcs() -> ExactTarget:
+    from scipy.integrate import quad
+    half = 3.0
+    t_max = float(np.arccosh(half))
+
+    def arc_density(sign):
+        def density(t):
+            x1, x2 = sign * np.cosh(t), np.sinh(t)
+            return np.exp(-(0.3 * x1 + 0.25 * x2 * x2)) * np.sqrt(np.cosh(2.0 * t))
+        return density
+
+    opts = dict(epsabs=0.0, epsrel=1e-10, limit=500)
+    masses, moments = [], []
+    for sign in (1.0, -1.0):
+        g = arc_density(sign)
+        Z = quad(g, -t_max, t_max, **opts)[0]
+        masses.append(Z)
+        moments.append([quad(lambda t: f(t) * g(t), -t_max, t_max, **opts)[0] for f in
+                        (lambda t: sign * np.cosh(t), lambda t: np.sinh(t),
+                         lambda t: np.cosh(t) ** 2, lambda t: np.sinh(t) ** 2)])
+    masses = np.array(masses)
+    total = masses.sum()
+    m = np.sum(np.array(moments), axis=0) / total
+    ceilings = [_ceiling(arc_density(sign), -t_max, t_max) for sign in (1.0, -1.0)]
+
+    def build():
+        prog, x = _new_program(2)
+        prog.AddLinearCost(np.array([0.3, 0.0]), 0.0, x)
+        prog.AddQuadraticCost(np.diag([0.0, 0.5]), np.zeros(2), x)
+        prog.AddConstraint(x[0] * x[0] - x[1] * x[1] == 1.0)
+        prog.AddBoundingBoxConstraint(-half, half, x)
+        return prog, x
+
+    def sample(n, rng):
+        arc = rng.choice(2, size=n, p=masses / total)
+        X = np.empty((n, 2))
+        for k, sign in enumerate((1.0, -1.0)):
+            rows = np.flatnonzero(arc == k)
+            t = _rejection(arc_density(sign), -t_max, t_max, ceilings[k], rows.size, rng)
+            X[rows, 0], X[rows, 1] = sign * np.cosh(t), np.sinh(t)
+        return X
+
+    return ExactTarget(
+        name="hyperbola_arcs", num_vars=2, alpha=1.0, build=build, sample=sample,
+        cost=lambda X: 0.3 * np.asarray(X)[:, 0] + 0.25 * np.asarray(X)[:, 1] ** 2,
+        mean=m[:2], variance=m[2:] - m[:2] ** 2,
+        # Arc 0 is x1 >= 1 (the cost's tilt makes it the lighter one).
+        modes=lambda X: (np.asarray(X)[:, 0] < 0.0).astype(int),
+        mode_masses=masses / total)
+
+
+def _linear_gaussian(num_vars: int = 20, condition: float = 1e2,
+                     num_equalities: int = 5, seed: int = 0) -> ExactTarget:
+    if not (isinstance(num_vars, int) and num_vars > num_equalities):
+        raise ValueError(f"`num_vars` of the linear Gaussian must be an int above "
+                         f"{num_equalities}, got {num_vars!r}")
+    if not (np.isfinite(condition) and condition >= 1.0):
+        raise ValueError(f"`condition` must be at least 1, got {condition!r}")
+    d, m = num_vars, num_equalities
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+    A = Q @ np.diag(np.logspace(0.0, np.log10(condition), d)) @ Q.T
+    A = 0.5 * (A + A.T)
+    B = rng.standard_normal((m, d))
+    c = rng.standard_normal(m)
+    x_p = np.linalg.lstsq(B, c, rcond=None)[0]
+    Z = np.linalg.svd(B)[2][m:].T
+    S = np.linalg.inv(Z.T @ A @ Z)
+    S = 0.5 * (S + S.T)
+    mean = x_p + Z @ (-S @ Z.T @ A @ x_p)
+    covariance = Z @ S @ Z.T
+    root = Z @ np.linalg.cholesky(S)
+
+    def build():
+        prog, x = _new_program(d)
+        prog.AddQuadraticCost(A, np.zeros(d), x)
+        prog.AddLinearEqualityConstraint(B, c, x)
+        return prog, x
+
+    return ExactTarget(
+        name="linear_gaussian", num_vars=d, alpha=1.0, build=build,
+        sample=lambda n, rng_: mean + rng_.standard_normal((n, d - m)) @ root.T,
+        cost=lambda X: 0.5 * np.einsum("ni,ij,nj->n", np.asarray(X), A, np.asarray(X)),
+        mean=mean, variance=np.diag(covariance).copy(), covariance=covariance,
+        parameters=f"d={d}, condition={condition:.0e}")
+
+
 _BUILDERS: Dict[str, Callable[..., ExactTarget]] = {
     "gaussian": _gaussian,
     "half_line_exponential": _half_line_exponential,
@@ -238,6 +507,10 @@ _BUILDERS: Dict[str, Callable[..., ExactTarget]] = {
     "plane_gaussian": _plane_gaussian,
     "von_mises_circle": lambda kappa=VON_MISES_KAPPA: _von_mises(kappa, half_plane=False),
     "half_circle_von_mises": lambda kappa=VON_MISES_KAPPA: _von_mises(kappa, half_plane=True),
+    "double_well": _double_well,
+    "three_modes": _three_modes,
+    "hyperbola_arcs": _hyperbola_arcs,
+    "linear_gaussian": _linear_gaussian,
 }
 
 
@@ -249,10 +522,17 @@ def make_exact_target(name: str, **parameters) -> ExactTarget:
     return _BUILDERS[name](**parameters)
 
 
-def exact_targets(gaussian_dims: Sequence[int] = (2, 10, 100)) -> list:
-    """Every target, the Gaussian once per dimension in ``gaussian_dims``."""
+def exact_targets(gaussian_dims: Sequence[int] = (2, 10, 100), multimodal: bool = False,
+                  stiff: bool = False) -> list:
+    """The unimodal targets, the Gaussian once per dimension in ``gaussian_dims``; with
+    ``multimodal`` and ``stiff`` also :data:`MULTIMODAL_TARGETS` and :data:`STIFF_TARGETS`."""
     out = [make_exact_target("gaussian", num_vars=int(d)) for d in gaussian_dims]
-    return out + [make_exact_target(name) for name in EXACT_TARGET_NAMES[1:]]
+    out += [make_exact_target(name) for name in EXACT_TARGET_NAMES[1:6]]
+    if multimodal:
+        out += [make_exact_target(name, **kw) for name, kw in MULTIMODAL_TARGETS]
+    if stiff:
+        out += [make_exact_target(name, **kw) for name, kw in STIFF_TARGETS]
+    return out
 
 
 def moment_scores(target: ExactTarget, X: np.ndarray) -> Dict[str, float]:
@@ -266,3 +546,32 @@ def moment_scores(target: ExactTarget, X: np.ndarray) -> Dict[str, float]:
     ratio = float(np.mean(X.var(axis=0) / target.variance))
     err = (X.mean(axis=0) - target.mean) / np.sqrt(target.variance)
     return {"variance_ratio": ratio, "mean_error": float(np.sqrt(np.mean(err ** 2)))}
+
+
+def mode_scores(target: ExactTarget, X: np.ndarray) -> Dict[str, np.ndarray]:
+    """The particles' share of each mode against the exact masses: ``shares``, ``masses``
+    and ``errors`` (K,) the difference in binomial standard errors of n independent draws
+    (sqrt(m (1 - m) / n)); empty for a target without modes."""
+    if target.modes is None:
+        return {"shares": np.zeros(0), "masses": np.zeros(0), "errors": np.zeros(0)}
+    labels = np.asarray(target.modes(np.asarray(X, float)))
+    K = target.mode_masses.size
+    n = labels.size
+    shares = np.bincount(labels, minlength=K)[:K] / max(n, 1)
+    se = np.sqrt(target.mode_masses * (1.0 - target.mode_masses) / max(n, 1))
+    return {"shares": shares, "masses": target.mode_masses.copy(),
+            "errors": np.abs(shares - target.mode_masses) / se}
+
+
+def direction_scores(target: ExactTarget, X: np.ndarray) -> Dict[str, np.ndarray]:
+    """Along each eigen-direction u of the exact covariance (nonzero eigenvalues l): the
+    particles' variance u^T C u / l (``variance_ratios``) and the mean's error u^T (x - mu)
+    / sqrt(l) in exact standard deviations (``mean_errors``)."""
+    if target.covariance is None:
+        return {"variance_ratios": np.zeros(0), "mean_errors": np.zeros(0)}
+    eigenvalues, U = np.linalg.eigh(target.covariance)
+    keep = eigenvalues > 1e-12 * eigenvalues.max()
+    U, eigenvalues = U[:, keep], eigenvalues[keep]
+    Y = (np.asarray(X, float) - target.mean) @ U
+    return {"variance_ratios": Y.var(axis=0) / eigenvalues,
+            "mean_errors": Y.mean(axis=0) / np.sqrt(eigenvalues)}

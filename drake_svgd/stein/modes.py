@@ -235,11 +235,11 @@ def fit_modes(target, X: np.ndarray, labels: np.ndarray, inflation: float = 1.25
 
 # ------------------------------------------------------------------ drawing and density
 def _gaussian_log_density(V: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
-    """log N(V; mean, L L^T) for rows V (..., k)."""
+    """log N(V; mean, L L^T) for rows V (n, k) of one component."""
     k = mean.shape[-1]
-    W = np.linalg.solve(chol, (V - mean)[..., None])[..., 0] if k else V[..., :0]
-    return (-0.5 * np.sum(W * W, axis=-1) - np.sum(np.log(np.diagonal(chol, axis1=-2,
-                                                                       axis2=-1)), axis=-1)
+    # A k x k inverse once beats a triangular solve's per-call overhead at these sizes.
+    W = (V - mean) @ np.linalg.inv(chol).T if k else V[:, :0]
+    return (-0.5 * np.sum(W * W, axis=-1) - np.sum(np.log(np.diag(chol)))
             - 0.5 * k * np.log(2.0 * np.pi))
 
 
@@ -277,10 +277,14 @@ def log_mode_density(target, mixture: ModeMixture, Z: np.ndarray,
     n, d = Z.shape
     K, _, k = mixture.bases.shape
     m = mixture.normals.shape[1]
-    V = np.einsum("ncd,cdk->nck", Z[:, None, :] - mixture.centers[None], mixture.bases)
-    terms = mixture.log_weights[None, :] + _gaussian_log_density(
-        V, mixture.means[None], mixture.chols[None])
-    if m:
+    V = np.empty((n, K, k))
+    terms = np.empty((n, K))
+    for c in range(K):
+        V[:, c] = (Z - mixture.centers[c]) @ mixture.bases[c]
+        terms[:, c] = mixture.log_weights[c] + _gaussian_log_density(
+            V[:, c], mixture.means[c], mixture.chols[c])
+    # On an affine set the projection's root is unique and the chart is an isometry.
+    if m and not target.linear_equalities:
         free = _free_mask(target, d)
         if jacobian is None:
             _, jacobian = target.equalities(Z)
