@@ -14,13 +14,16 @@ __all__ = ["SvgdStatus", "SvgdResult", "SvgdProgramResult", "svgd_solver_id"]  #
 
 class SvgdStatus(enum.Enum):
     SUCCESS = "success"
+    FEASIBLE_UNTRUSTED = "feasible_untrusted"
     FEASIBLE_NOT_CONVERGED = "feasible_not_converged"
     INFEASIBLE_PARTICLES = "infeasible_particles"
 
 
 _MESSAGES = {
-    SvgdStatus.SUCCESS: "every particle is feasible to the tolerance and the inner loop "
-                        "converged",
+    SvgdStatus.SUCCESS: "every particle is feasible to the tolerance, the run converged and "
+                        "the sample passed its check ({check})",
+    SvgdStatus.FEASIBLE_UNTRUSTED: "every particle is feasible to the tolerance and the run "
+                                   "converged, but the sample failed its check: {reasons}",
     SvgdStatus.FEASIBLE_NOT_CONVERGED: "every particle is feasible to the tolerance, but "
                                        "{ended} before the inner loop converged",
     SvgdStatus.INFEASIBLE_PARTICLES: "{ended} with {num_infeasible} of "
@@ -42,6 +45,9 @@ _ENDINGS = {
 #: Drake would call it one.
 _SOLUTION_RESULTS = {
     SvgdStatus.SUCCESS: "kSolutionFound",
+    # More moves (or particles) are what an untrusted sample needs: the iterations ran out
+    # before the distribution passed its check.
+    SvgdStatus.FEASIBLE_UNTRUSTED: "kIterationLimit",
     SvgdStatus.FEASIBLE_NOT_CONVERGED: "kIterationLimit",
     SvgdStatus.INFEASIBLE_PARTICLES: "kInfeasibleConstraints",
 }
@@ -62,6 +68,17 @@ def svgd_solver_id():
         from pydrake.solvers import SolverId
         _SOLVER_ID = SolverId(SOLVER_NAME)
     return _SOLVER_ID
+
+
+def _check_words(check) -> str:
+    """The check in a few words: its moves and, with several modes, their shares."""
+    if check is None:
+        return "none made"
+    words = f"{check.num_moves} exact moves kept the set's law"
+    modes = getattr(check, "modes", None)
+    if modes is not None:
+        words += f", {modes.num_modes} modes' shares match their masses"
+    return words
 
 
 def _pinned_result(variables, x, result=None):
@@ -182,6 +199,9 @@ class SvgdResult:
     num_restored : int, ``restoration["num_restored"]`` (0 without a restoration)
     recipe : the ``Recipe`` the run used, its "auto" parts resolved for this program (which
         metric and which stopping test)
+    check : the verdict on the distribution (a ``MoveTrust`` from exact Metropolis moves,
+        with the modes' weights where the particles found several), or None when the run
+        did not get that far (some particle infeasible, or not converged)
     """
 
     particles: np.ndarray
@@ -202,6 +222,7 @@ class SvgdResult:
     num_nonfinite: int = 0
     num_redrawn: int = 0
     recipe: Any = None
+    check: Any = None
     _index: Dict[int, int] = field(default_factory=dict, repr=False)
     _trust: Any = field(default=None, repr=False)
     _problem: Any = field(default=None, repr=False)
@@ -217,22 +238,28 @@ class SvgdResult:
 
     @property
     def message(self) -> str:
+        check = self.check
         return _MESSAGES[self.status].format(
             ended=_ENDINGS.get(self.stop_reason, self.stop_reason),
             num_infeasible=int(np.sum(~self.feasible)), num_particles=len(self.costs),
             max_violation=float(np.max(self.violations, initial=0.0)),
-            tolerance=self.tolerance)
+            tolerance=self.tolerance,
+            check=_check_words(check),
+            reasons="; ".join(getattr(check, "reasons", ()) or ("no check was made",)))
 
     def is_success(self) -> bool:
-        """True when every particle is feasible and the loops converged."""
+        """True when every particle is feasible, the run converged and the particles passed
+        the check of the distribution (``check``: exact moves kept their law, and the
+        modes' shares match their masses); a promise about the sample, not only about
+        feasibility."""
         return self.status is SvgdStatus.SUCCESS
 
     def get_solution_result(self):
         """The pydrake ``SolutionResult`` of the status (one table, ``_SOLUTION_RESULTS``).
 
-        Every particle feasible and converged: ``kSolutionFound``; feasible but the step
-        budget ended first: ``kIterationLimit``; some particle infeasible:
-        ``kInfeasibleConstraints``.
+        Every particle feasible, converged and the sample checked: ``kSolutionFound``;
+        feasible but the step budget ended first, or the sample failed its check:
+        ``kIterationLimit``; some particle infeasible: ``kInfeasibleConstraints``.
         """
         from pydrake.solvers import SolutionResult
         return getattr(SolutionResult, _SOLUTION_RESULTS[self.status])
@@ -367,14 +394,17 @@ class SvgdResult:
         reports = (self.restoration or {}).get("finish", [])
         return float(max((r.get("max_displacement", 0.0) for r in reports), default=0.0))
 
-    def trust(self, curvature: bool = False):
+    def trust(self, curvature: Optional[bool] = None):
         """How far the particles are from the target: the kernelized Stein discrepancy in
         the tangent space of the constraints (``stein.discrepancy``), computed on request.
 
         ``ratio`` about 1 reads as i.i.d. exact draws, well above 1 as a wrong set (e.g. a
         collapsed spread or a pile-up on a bound); ``trusted`` is the bootstrap test at the
-        1 % level. ``curvature=True`` adds the mean curvature of curved equality sets
-        (2 d more evaluations of the program; needed to pass exact draws on a circle).
+        1 % level. It sees the shape of the set within each mode, not the modes' weights
+        (the score is right on each mode): ``check`` and ``trust_summary()`` see those.
+        ``curvature``: add the mean curvature of a curved equality set (2 d more
+        evaluations; exact draws on a circle fail without it); by default exactly when
+        the equality set is curved (its Jacobian not constant).
         """
         if self._trust is None:
             raise ValueError("this result was built without its problem; trust() needs the "
@@ -394,6 +424,8 @@ class SvgdResult:
         program with gradients, seeded by ``seed``), and judge the particles as they are:
         a set the moves carry elsewhere was not the target's.
         """
+        if self.check is not None:
+            return self.check
         reports = [r for r in (self.restoration or {}).get("finish", [])
                    if r.get("trust") is not None]
         if reports:
@@ -421,10 +453,6 @@ class SvgdResult:
             notes.append(f"{self.num_nonfinite} particle-steps held back at non-finite values")
         if self.num_redrawn:
             notes.append(f"{self.num_redrawn} initial particles moved off non-finite values")
-        trust = [r["trust"] for r in (self.restoration or {}).get("finish", [])
-                 if r.get("trust") is not None]
-        if trust:
-            notes.append("moves " + ("trusted" if trust[-1].trusted else "NOT trusted"))
         extra = "".join(f", {note}" for note in notes)
         return (f"SVGD {self.status.value}: {self.message}; {len(self.costs)} particles, "
                 f"{self.num_gradient_steps} gradient steps, {self.num_outer_iterations} outer "

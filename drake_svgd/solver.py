@@ -66,8 +66,10 @@ def sample(problem: BatchedProblem, initial_guess=None,
     evaluation = evaluate_here(particles, gradients=False)
     violation = max_violation(evaluation, particles, problem.lower, problem.upper)
     all_feasible = bool(np.all(violation <= options.tolerance))
+    check = None
     if all_feasible and out.inner_converged:
-        status = SvgdStatus.SUCCESS
+        check = _check(problem, particles, options, moves, rng)
+        status = SvgdStatus.SUCCESS if check.trusted else SvgdStatus.FEASIBLE_UNTRUSTED
     elif all_feasible:
         status = SvgdStatus.FEASIBLE_NOT_CONVERGED
     else:
@@ -80,13 +82,56 @@ def sample(problem: BatchedProblem, initial_guess=None,
         decision_variables=decision_variables, num_evaluations=out.num_evaluations,
         restoration=moves, stop_reason=out.stop_reason,
         num_rejected_steps=out.num_rejected_steps, num_nonfinite=out.num_nonfinite,
-        num_redrawn=out.num_redrawn, recipe=recipe,
+        num_redrawn=out.num_redrawn, recipe=recipe, check=check,
         _trust=functools.partial(_trust, problem, particles, options.alpha), _problem=problem)
 
 
-def _trust(problem, particles, alpha, curvature=False):
+#: Moves the check makes from particles that no Metropolis finish has moved.
+CHECK_MOVES = 20
+
+
+def _check(problem, particles, options, moves, rng):
+    """The verdict on the distribution: the last Metropolis finish's own (the set under its
+    fixed-step moves, with the modes' weights), else ``CHECK_MOVES`` such moves made now from
+    the particles, on a copy (a set the moves carry elsewhere was not the target's). An
+    objective redrawn every step has no fixed target to check against."""
+    from .stein.discrepancy import MoveTrust
+    from .stein.exact import MetropolisMoves
+    if options.before_step is not None:
+        d = particles.shape[1]
+        return MoveTrust(float("nan"), np.zeros(d), 0.0, 0.0, float("nan"), float("nan"),
+                         False, ("the objective is redrawn every step (before_step): there "
+                                 "is no fixed target to check the particles against",), 0)
+    reports = [r for r in (moves or {}).get("finish", []) if r.get("trust") is not None]
+    if reports:
+        return reports[-1]["trust"]
+    seed = int(rng.integers(2 ** 31))
+    _, report = MetropolisMoves(alpha=options.alpha, num_moves=CHECK_MOVES)(
+        problem, particles, options.tolerance, np.random.default_rng(seed))
+    if report.get("start_trust") is None:
+        d = particles.shape[1]
+        return MoveTrust(float("nan"), np.zeros(d), 0.0, 1.0, float("nan"), float("nan"),
+                         False, ("no particle could be moved to check the set",), 0)
+    return report["start_trust"]
+
+
+def _trust(problem, particles, alpha, curvature=None):
     from .stein.discrepancy import problem_stein_discrepancy
+    if curvature is None:
+        curvature = _curved(problem, particles)
     return problem_stein_discrepancy(problem, particles, alpha, curvature=curvature)
+
+
+def _curved(problem, particles) -> bool:
+    """Whether the equality set is curved (its Jacobian not constant): the KSD then needs
+    the set's mean curvature to pass exact draws."""
+    if not problem.num_equalities:
+        return False
+    linear = getattr(problem, "linear_equalities", None)
+    if linear is not None:
+        return not linear
+    J = problem.evaluate(particles, gradients=True).equality_jacobian
+    return not np.allclose(J, J[:1], rtol=1e-9, atol=1e-12)
 
 
 @contextlib.contextmanager

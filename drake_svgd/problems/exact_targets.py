@@ -40,6 +40,18 @@ share of each) and a stiff one:
   joins. On arc s = +-1, x = (s cosh t, sinh t) with |t| <= arccosh 3 and arc length
   sqrt(cosh 2t) dt; masses and moments by quadrature in t, exact draws by choosing the arc
   by its mass and t by rejection under the arc's maximum density.
+* ``acrobot_reach``: ``InverseKinematics`` of Drake's acrobot (links 1 m and 2 m, from the
+  pydrake wheel) on the box [-pi, pi]^2: ``AddPositionCost`` pulling the arm's tip to
+  (1.5, -1.5) in the arm's plane (weight 4) and ``AddQuadraticErrorCost`` on the elbow toward
+  +1 rad (0.1 (q2 - 1)^2), alpha = 1. Two elbow branches (q2 > 0 and q2 < 0) reach the point,
+  the cost prefers one. With the tip at (-sin q1 - 2 sin(q1 + q2), -cos q1 - 2 cos(q1 + q2)),
+  masses and moments by quadrature on a fine grid of the box; exact draws by rejection from
+  the uniform on the box (exp(-alpha f) <= 1: both costs are squares).
+* ``acrobot_distance``: the same arm with the tip exactly 2.5 m from the shoulder
+  (``AddPointToPointDistanceConstraint``), which holds on two lines q2 = +-arccos(5/16) that
+  no path joins, the tip pulled toward (1.5, -1.5) (weight 1) and the elbow toward +1 rad
+  (the same 0.1 (q2 - 1)^2): masses and moments by quadrature in q1 on each line, exact draws by choosing
+  the line by its mass and q1 by rejection.
 * ``linear_gaussian`` (d = 20 or 100, condition 1e2 or 1e4): f = x^T A x / 2, A = Q diag(l)
   Q^T with l log-spaced from 1 to the condition number and Q a fixed random rotation, on
   five fixed random linear equalities B x = c. With x = x_p + Z z (Z an orthonormal basis of
@@ -66,7 +78,8 @@ __all__ = [
 
 EXACT_TARGET_NAMES = ("gaussian", "half_line_exponential", "polytope_gaussian",
                       "plane_gaussian", "von_mises_circle", "half_circle_von_mises",
-                      "double_well", "three_modes", "hyperbola_arcs", "linear_gaussian")
+                      "double_well", "three_modes", "hyperbola_arcs", "acrobot_reach",
+                      "acrobot_distance", "linear_gaussian")
 #: The targets with several modes, and the stiff one, with the parameters the benchmark and
 #: the tests use.
 MULTIMODAL_TARGETS = (("double_well", {"num_vars": 2, "alpha": 1.0}),
@@ -74,7 +87,9 @@ MULTIMODAL_TARGETS = (("double_well", {"num_vars": 2, "alpha": 1.0}),
                       ("double_well", {"num_vars": 5, "alpha": 1.0}),
                       ("double_well", {"num_vars": 5, "alpha": 3.0}),
                       ("three_modes", {}),
-                      ("hyperbola_arcs", {}))
+                      ("hyperbola_arcs", {}),
+                      ("acrobot_reach", {}),
+                      ("acrobot_distance", {}))
 STIFF_TARGETS = (("linear_gaussian", {"num_vars": 20, "condition": 1e2}),
                  ("linear_gaussian", {"num_vars": 20, "condition": 1e4}),
                  ("linear_gaussian", {"num_vars": 100, "condition": 1e2}),
@@ -464,6 +479,141 @@ def _hyperbola_arcs() -> ExactTarget:
         mode_masses=masses / total)
 
 
+ACROBOT_TIP_TARGET = np.array([1.5, -1.5])     # (x, z) in the arm's plane [m]
+ACROBOT_ELBOW_NOMINAL = 1.0                    # rad
+ACROBOT_ELBOW_WEIGHT = 0.1                     # f has 0.1 (q2 - 1)^2
+ACROBOT_DISTANCE = 2.5                         # m
+
+
+def _acrobot_tip(Q: np.ndarray) -> np.ndarray:
+    """(n, 2) the acrobot's tip (x, z) at joint angles Q (n, 2) (links 1 m and 2 m, hanging
+    down at 0, rotations about +y)."""
+    q1, q12 = Q[:, 0], Q[:, 0] + Q[:, 1]
+    return np.c_[-np.sin(q1) - 2.0 * np.sin(q12), -np.cos(q1) - 2.0 * np.cos(q12)]
+
+
+def _acrobot_ik(position_weight: float, distance: Optional[float]):
+    """The acrobot's ``InverseKinematics`` (see the module docstring); (prog, q, keepalive)."""
+    from pydrake.multibody.inverse_kinematics import InverseKinematics
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+
+    from .drake_programs import ACROBOT_SDF
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModelsFromUrl(ACROBOT_SDF)
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    ik = InverseKinematics(plant, context, with_joint_limits=False)
+    q = ik.q()
+    prog = ik.get_mutable_prog()
+    lower_link = plant.GetFrameByName("lower_link")
+    tip = np.array([0.0, 0.0, -2.0])
+    # The arm moves in the plane y = 0.25 (the lower link's offset): the target and the
+    # shoulder point are taken in it.
+    target = np.array([ACROBOT_TIP_TARGET[0], 0.25, ACROBOT_TIP_TARGET[1]])
+    ik.AddPositionCost(plant.world_frame(), target, lower_link, tip,
+                       position_weight * np.eye(3))
+    if distance is not None:
+        ik.AddPointToPointDistanceConstraint(plant.world_frame(), np.array([0.0, 0.25, 0.0]),
+                                             lower_link, tip, distance, distance)
+    prog.AddQuadraticErrorCost(np.diag([0.0, ACROBOT_ELBOW_WEIGHT]),
+                               np.array([0.0, ACROBOT_ELBOW_NOMINAL]), q)
+    prog.AddBoundingBoxConstraint(-np.pi, np.pi, q)
+    return prog, q, (ik, plant, context)
+
+
+def _acrobot_cost(Q: np.ndarray, position_weight: float) -> np.ndarray:
+    Q = np.asarray(Q, float)
+    miss = _acrobot_tip(Q) - ACROBOT_TIP_TARGET
+    return (position_weight * np.sum(miss * miss, axis=1)
+            + ACROBOT_ELBOW_WEIGHT * (Q[:, 1] - ACROBOT_ELBOW_NOMINAL) ** 2)
+
+
+def _acrobot_reach() -> ExactTarget:
+    weight = 4.0
+    grid = np.linspace(-np.pi, np.pi, 1201)
+    G1, G2 = np.meshgrid(grid, grid, indexing="ij")
+    Q = np.c_[G1.ravel(), G2.ravel()]
+    w = np.exp(-_acrobot_cost(Q, weight))
+    # Trapezoid weights on the grid.
+    t = np.ones(grid.size)
+    t[[0, -1]] = 0.5
+    w = w * np.outer(t, t).ravel()
+    total = w.sum()
+    mean = (w @ Q) / total
+    variance = (w @ Q ** 2) / total - mean ** 2
+    upper_branch = (w @ (Q[:, 1] > 0.0)) / total
+
+    def build():
+        prog, q, keepalive = _acrobot_ik(weight, None)
+        build.keepalive = keepalive
+        return prog, q
+
+    def sample(n, rng):
+        out, have = [], 0
+        while have < n:
+            Z = rng.uniform(-np.pi, np.pi, size=(20 * n + 64, 2))
+            keep = Z[rng.uniform(size=Z.shape[0]) < np.exp(-_acrobot_cost(Z, weight))]
+            out.append(keep)
+            have += keep.shape[0]
+        return np.concatenate(out)[:n]
+
+    return ExactTarget(
+        name="acrobot_reach", num_vars=2, alpha=1.0, build=build, sample=sample,
+        cost=lambda X: _acrobot_cost(X, weight), mean=mean, variance=variance,
+        modes=lambda X: (np.asarray(X)[:, 1] < 0.0).astype(int),
+        mode_masses=np.array([upper_branch, 1.0 - upper_branch]))
+
+
+def _acrobot_distance() -> ExactTarget:
+    from scipy.integrate import quad
+    weight, r = 1.0, ACROBOT_DISTANCE
+    elbow = float(np.arccos((r * r - 5.0) / 4.0))
+
+    def line_density(sign):
+        def density(q1):
+            q1 = np.atleast_1d(np.asarray(q1, float))
+            return np.exp(-_acrobot_cost(np.c_[q1, np.full(q1.size, sign * elbow)], weight))
+        return density
+
+    opts = dict(epsabs=0.0, epsrel=1e-11, limit=500)
+    masses, first, second = [], [], []
+    for sign in (1.0, -1.0):
+        g = line_density(sign)
+        Z = quad(lambda t: g(t)[0], -np.pi, np.pi, **opts)[0]
+        m1 = quad(lambda t: t * g(t)[0], -np.pi, np.pi, **opts)[0]
+        m2 = quad(lambda t: t * t * g(t)[0], -np.pi, np.pi, **opts)[0]
+        masses.append(Z)
+        first.append([m1, sign * elbow * Z])
+        second.append([m2, elbow * elbow * Z])
+    masses = np.array(masses)
+    total = masses.sum()
+    mean = np.sum(first, axis=0) / total
+    variance = np.sum(second, axis=0) / total - mean ** 2
+    ceilings = [_ceiling(line_density(sign), -np.pi, np.pi) for sign in (1.0, -1.0)]
+
+    def build():
+        prog, q, keepalive = _acrobot_ik(weight, r)
+        build.keepalive = keepalive
+        return prog, q
+
+    def sample(n, rng):
+        line = (rng.uniform(size=n) >= masses[0] / total).astype(int)
+        X = np.empty((n, 2))
+        for k, sign in enumerate((1.0, -1.0)):
+            rows = np.flatnonzero(line == k)
+            X[rows, 0] = _rejection(line_density(sign), -np.pi, np.pi, ceilings[k],
+                                    rows.size, rng)
+            X[rows, 1] = sign * elbow
+        return X
+
+    return ExactTarget(
+        name="acrobot_distance", num_vars=2, alpha=1.0, build=build, sample=sample,
+        cost=lambda X: _acrobot_cost(X, weight), mean=mean, variance=variance,
+        modes=lambda X: (np.asarray(X)[:, 1] < 0.0).astype(int),
+        mode_masses=masses / total)
+
+
 def _linear_gaussian(num_vars: int = 20, condition: float = 1e2,
                      num_equalities: int = 5, seed: int = 0) -> ExactTarget:
     if not (isinstance(num_vars, int) and num_vars > num_equalities):
@@ -510,6 +660,8 @@ _BUILDERS: Dict[str, Callable[..., ExactTarget]] = {
     "double_well": _double_well,
     "three_modes": _three_modes,
     "hyperbola_arcs": _hyperbola_arcs,
+    "acrobot_reach": _acrobot_reach,
+    "acrobot_distance": _acrobot_distance,
     "linear_gaussian": _linear_gaussian,
 }
 
