@@ -84,7 +84,7 @@ __all__ = [
 ]
 
 PROPOSALS = ("auto", "random_walk", "langevin")
-ADAPTATIONS = ("shared", "per_particle")
+ADAPTATIONS = ("jump_distance", "shared", "per_particle")
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -510,13 +510,15 @@ class ChainState(NamedTuple):
 
 class MoveInfo(NamedTuple):
     """What one move reports: accepted (n,) bool, the acceptance probability (n,) (0 for a
-    proposal outside the support or whose projection failed), the distance moved (n,), and
-    the moves the Metropolis test accepted but the reverse-projection check rejected (n,)."""
+    proposal outside the support or whose projection failed), the distance moved (n,), the
+    moves the Metropolis test accepted but the reverse-projection check rejected (n,), and
+    the distance to each proposal (n,)."""
 
     accepted: np.ndarray
     probability: np.ndarray
     distance: np.ndarray
     reverse_rejected: np.ndarray
+    proposal_distance: Optional[np.ndarray] = None
 
 
 def _take(point: Point, rows) -> Point:
@@ -686,9 +688,10 @@ def metropolis_move(target: ConstrainedTarget, state: ChainState, alpha: float,
         reverse_rejected[idx[~returned]] = True
     X_new = np.where(accept[:, None], Y, X)
     P_new = _put(P, accept, _take(Q, accept)) if accept.any() else P
-    distance = np.where(accept, np.linalg.norm(Y - X, axis=1), 0.0)
+    reach = np.where(ok, np.linalg.norm(np.nan_to_num(Y - X), axis=1), 0.0)
+    distance = np.where(accept, reach, 0.0)
     return ChainState(X_new, P_new, s), MoveInfo(accept, probability, distance,
-                                                 reverse_rejected)
+                                                 reverse_rejected, reach)
 
 
 def search_step_size(target: ConstrainedTarget, state: ChainState, alpha: float,
@@ -717,6 +720,35 @@ def search_step_size(target: ConstrainedTarget, state: ChainState, alpha: float,
             return (float(step / np.sqrt(2.0)) if tries > 1 else step), tries
         step *= 2.0
     return step / 2.0, max_doublings
+
+
+#: The split of the jump-distance adaptation: half the particles try the step times
+#: e^0.25, half divided by it.
+_SPLIT = 0.25
+
+
+def adapt_to_jump_distance(step: float, gain_signs: np.ndarray, probability: np.ndarray,
+                           proposal_distance: np.ndarray, iteration: int,
+                           rate: float = 2.0) -> float:
+    """One Robbins-Monro step on log s toward the largest expected squared jump
+    sum_i prob_i |y_i - x_i|^2 (Pasarica & Gelman 2010): the particles with ``gain_signs``
+    +1 tried s e^0.25, those with -1 tried s e^-0.25, and log s moves toward the better
+    half by at most ``rate / sqrt(t + 1)`` times the split (halved when no proposal of either
+    half was accepted). Unlike a target acceptance rate
+    it does not ask every particle to accept equally: particles on an inequality's face or
+    in a corner, which reject about half of all proposals at any step, no longer shrink the
+    step of the rest to nothing (the optimum it finds on a smooth target is the usual one,
+    about 0.23 acceptance for a random walk and 0.57 for Langevin)."""
+    jump = probability * proposal_distance ** 2
+    up, down = gain_signs > 0, gain_signs < 0
+    if not (up.any() and down.any()):
+        return step
+    a, b = float(np.mean(jump[up])), float(np.mean(jump[down]))
+    if not (np.isfinite(a) and np.isfinite(b)):
+        return step
+    if a + b <= 0.0:
+        return 0.5 * step          # nothing moved at either size: no slope to follow
+    return float(step * np.exp(_SPLIT * rate / np.sqrt(iteration + 1.0) * (a - b) / (a + b)))
 
 
 def adapt_step_size(step: np.ndarray, probability: np.ndarray, target_acceptance: float,
@@ -772,8 +804,9 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     of them (:func:`adapt_step_size`) and fixed after; ``record_every`` k keeps the particles
     every k moves (and the start); ``reflect`` as in :func:`metropolis_move`.
 
-    ``adaptation="shared"`` adapts one step for all chains on their mean acceptance
-    probability, so a chain's step barely depends on where that chain is (each burn-in move
+    ``adaptation="jump_distance"`` adapts one step for all chains toward the largest
+    expected squared jump (:func:`adapt_to_jump_distance`). ``"shared"`` adapts one step
+    for all chains on their mean acceptance probability, so a chain's step barely depends on where that chain is (each burn-in move
     then nearly keeps the target). ``"per_particle"`` adapts each chain's step on its own
     acceptance: from a collapsed set the chains near the centre take longer steps and the
     set spreads out sooner, but a chain in a region of low acceptance (near a face, in a
@@ -813,17 +846,31 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     for t in range(num_moves):
         if t == burn_in:
             start_of_sampling = state.X.copy()
+        split = t < burn_in and adaptation == "jump_distance"
+        if split:
+            signs = np.where(rng.uniform(size=n) < 0.5, -1.0, 1.0)
+            shared = float(np.median(state.step[active])) if active.any() else 1.0
+            state = state._replace(step=np.where(active, shared * np.exp(_SPLIT * signs),
+                                                 state.step))
         state, info = metropolis_move(target, state, alpha, rng, proposal,
                                       projection_tolerance, max_newton, active=active,
                                       reflect=reflect)
         moved = info.accepted[active]
         if t < burn_in:
             burn_rate.append(moved.mean() if moved.size else np.nan)
-            probability = (np.full(n, np.mean(info.probability[active]))
-                           if adaptation == "shared" and active.any() else info.probability)
-            step = np.where(active, adapt_step_size(state.step, probability,
-                                                    target_acceptance,
-                                                    t + adaptation_offset), state.step)
+            if split:
+                shared = adapt_to_jump_distance(shared, signs[active],
+                                                info.probability[active],
+                                                info.proposal_distance[active],
+                                                t + adaptation_offset)
+                step = np.where(active, shared, state.step)
+            else:
+                probability = (np.full(n, np.mean(info.probability[active]))
+                               if adaptation == "shared" and active.any()
+                               else info.probability)
+                step = np.where(active, adapt_step_size(state.step, probability,
+                                                        target_acceptance,
+                                                        t + adaptation_offset), state.step)
             state = state._replace(step=step)
             num_accepted_burn_in += info.accepted
         else:
@@ -895,8 +942,10 @@ class MetropolisMoves:
     search_step : bool
         Grow the first step by that search (only without ``step_size``).
     adaptation : str
-        ``"shared"`` (one step adapted on the particles' mean acceptance during the
-        burn-in) or ``"per_particle"`` (each particle's on its own); see
+        ``"jump_distance"`` (one step for all particles, adapted during the burn-in toward
+        the largest expected squared jump, :func:`adapt_to_jump_distance`), ``"shared"``
+        (one step adapted on the particles' mean acceptance toward
+        ``target_acceptance``) or ``"per_particle"`` (each particle's on its own); see
         :func:`run_chains`.
     reflect : bool
         Without equalities, fold a proposal that leaves the box back into it (with the folded
@@ -923,7 +972,7 @@ class MetropolisMoves:
     max_newton: int = 30
     reflect: bool = True
     search_step: bool = True
-    adaptation: str = "shared"
+    adaptation: str = "jump_distance"
     jumps: Optional[ModeJumps] = ModeJumps()
     name = "metropolis"
 
@@ -1021,12 +1070,15 @@ class MetropolisMoves:
             num_free = d if free is None else int(free.sum())
             if self.step_size is not None and step is None:
                 step = float(self.step_size)
-            elif step is None:
+            elif self.step_size is None:
+                # In coordinates fitted to the set the first step follows from its spread
+                # again; the search then grows it (a set still far from the target's
+                # concentration gives the first stretch a step that is too long).
                 step = initial_step_size(Z[rows] if free is None else Z[rows][:, free > 0],
                                          num_free - target.num_equalities, proposal)
             else:
                 step *= stretches[-1][1].scale_ratio(metric, free)
-            if self.step_size is None and self.search_step and not stretches:
+            if self.step_size is None and self.search_step:
                 step, trials = search_step_size(
                     chain, state._replace(step=np.full(n, step)), self.alpha, rng, proposal,
                     accept_goal, active=eligible, reflect=self.reflect,
