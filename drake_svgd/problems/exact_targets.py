@@ -50,8 +50,8 @@ share of each) and a stiff one:
 * ``acrobot_distance``: the same arm with the tip exactly 2.5 m from the shoulder
   (``AddPointToPointDistanceConstraint``), which holds on two lines q2 = +-arccos(5/16) that
   no path joins, the tip pulled toward (1.5, -1.5) (weight 1) and the elbow toward +1 rad
-  (the same 0.1 (q2 - 1)^2): masses and moments by quadrature in q1 on each line, exact draws by choosing
-  the line by its mass and q1 by rejection.
+  (the same 0.1 (q2 - 1)^2): masses and moments by quadrature in q1 on each line, exact
+  draws by choosing the line by its mass and q1 by rejection.
 * ``linear_gaussian`` (d = 20 or 100, condition 1e2 or 1e4): f = x^T A x / 2, A = Q diag(l)
   Q^T with l log-spaced from 1 to the condition number and Q a fixed random rotation, on
   five fixed random linear equalities B x = c. With x = x_p + Z z (Z an orthonormal basis of
@@ -445,9 +445,10 @@ def _hyperbola_arcs() -> ExactTarget:
         g = arc_density(sign)
         Z = quad(g, -t_max, t_max, **opts)[0]
         masses.append(Z)
-        moments.append([quad(lambda t: f(t) * g(t), -t_max, t_max, **opts)[0] for f in
-                        (lambda t: sign * np.cosh(t), lambda t: np.sinh(t),
-                         lambda t: np.cosh(t) ** 2, lambda t: np.sinh(t) ** 2)])
+        powers = (lambda t, s=sign: s * np.cosh(t), np.sinh, lambda t: np.cosh(t) ** 2,
+                  lambda t: np.sinh(t) ** 2)
+        moments.append([quad(lambda t, f=f, g=g: f(t) * g(t), -t_max, t_max, **opts)[0]
+                        for f in powers])
     masses = np.array(masses)
     total = masses.sum()
     m = np.sum(np.array(moments), axis=0) / total
@@ -580,9 +581,9 @@ def _acrobot_distance() -> ExactTarget:
     masses, first, second = [], [], []
     for sign in (1.0, -1.0):
         g = line_density(sign)
-        Z = quad(lambda t: g(t)[0], -np.pi, np.pi, **opts)[0]
-        m1 = quad(lambda t: t * g(t)[0], -np.pi, np.pi, **opts)[0]
-        m2 = quad(lambda t: t * t * g(t)[0], -np.pi, np.pi, **opts)[0]
+        Z = quad(lambda t, g=g: g(t)[0], -np.pi, np.pi, **opts)[0]
+        m1 = quad(lambda t, g=g: t * g(t)[0], -np.pi, np.pi, **opts)[0]
+        m2 = quad(lambda t, g=g: t * t * g(t)[0], -np.pi, np.pi, **opts)[0]
         masses.append(Z)
         first.append([m1, sign * elbow * Z])
         second.append([m2, elbow * elbow * Z])

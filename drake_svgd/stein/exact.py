@@ -806,11 +806,12 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
 
     ``adaptation="jump_distance"`` adapts one step for all chains toward the largest
     expected squared jump (:func:`adapt_to_jump_distance`). ``"shared"`` adapts one step
-    for all chains on their mean acceptance probability, so a chain's step barely depends on where that chain is (each burn-in move
-    then nearly keeps the target). ``"per_particle"`` adapts each chain's step on its own
-    acceptance: from a collapsed set the chains near the centre take longer steps and the
-    set spreads out sooner, but a chain in a region of low acceptance (near a face, in a
-    tail) keeps a shorter step after the burn-in and lags behind.
+    for all chains on their mean acceptance probability, so a chain's step barely depends
+    on where that chain is (each burn-in move then nearly keeps the target).
+    ``"per_particle"`` adapts each chain's step on its own acceptance: from a collapsed set
+    the chains near the centre take longer steps and the set spreads out sooner, but a
+    chain in a region of low acceptance (near a face, in a tail) keeps a shorter step
+    after the burn-in and lags behind.
 
     ``jumps`` (a ``modes.ModeMixture``) adds after every move a jump of every chain between
     the modes (``modes.jump``), the mixture held fixed; ``adaptation_offset`` is the number
