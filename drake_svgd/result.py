@@ -254,6 +254,12 @@ class SvgdResult:
         feasibility."""
         return self.status is SvgdStatus.SUCCESS
 
+    @property
+    def converged(self) -> bool:
+        """Every particle is feasible and the run converged (whatever the check of the
+        distribution said): the paper's notion of a finished run."""
+        return self.status in (SvgdStatus.SUCCESS, SvgdStatus.FEASIBLE_UNTRUSTED)
+
     def get_solution_result(self):
         """The pydrake ``SolutionResult`` of the status (one table, ``_SOLUTION_RESULTS``).
 

@@ -37,9 +37,25 @@ def test_every_particle_is_feasible_and_the_run_converges(name, n):
     feasible = program_feasible(program.prog, result.particles, 1e-6)
     assert feasible.all(), (f"{int((~feasible).sum())} of {n} particles fail CheckSatisfied "
                             f"at 1e-6; {result.summary()}")
-    assert result.status is SvgdStatus.SUCCESS, result.summary()
+    assert result.converged, result.summary()
     # The verdict is the program's own: the result's feasibility agrees with it.
     np.testing.assert_array_equal(result.feasible, feasible)
+    # Success is a claim about the distribution: it stands exactly when the check passed.
+    # Where 25 local moves cannot cross a set of answers this far apart at this n (the IK
+    # and trajectory programs), the check cannot vouch for it and says why.
+    assert result.is_success() == result.check.trusted
+    if not result.is_success():
+        assert result.status is SvgdStatus.FEASIBLE_UNTRUSTED
+        assert result.check.reasons and "failed its check" in result.message
+
+
+@pytest.mark.parametrize("name", ["norms_l1_linf", "norm_l2_lorentz", "circle_linear",
+                                  "plane_quadratic"])
+def test_the_check_passes_where_the_moves_cross_the_set(name):
+    # Small sets of answers (norm balls, a circle, a plane) at n = 10: the last 25 moves
+    # took every coordinate at least 30 % of the way to independence and kept the moments.
+    _, _, result = _solve(name, 10)
+    assert result.status is SvgdStatus.SUCCESS, result.summary()
 
 
 @needs_snopt

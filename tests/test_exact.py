@@ -110,9 +110,10 @@ def test_chord_projection_reaches_newtons_root_and_refreshes_only_where_slow():
 def test_moves_leave_fixed_variables_alone_and_still_move_the_others(with_circle):
     # x2 is fixed by its bounds (lower = upper = 0.5), as DirectCollocation's initial and
     # final states are. A step along it would leave the box and be rejected every time (the
-    # chain would never move); the moves step in the free coordinates only: they accept at
-    # about their goal (0.4 on the circle, 0.55 for Langevin; > 0.2 is far from 0), move
-    # every particle, and x2 stays 0.5 bit for bit (and the circle holds, with equalities).
+    # chain would never move); the moves step in the free coordinates only: they accept far
+    # from 0 (the steps that maximise the expected squared jump accept 0.17 on the circle,
+    # 0.5 for Langevin here), move every particle, and x2 stays 0.5 bit for bit (and the
+    # circle holds, with equalities).
     def cost(X):
         return 0.5 * np.sum(X[:, :2] ** 2, axis=1), np.c_[X[:, :2], np.zeros(len(X))]
 
@@ -130,7 +131,7 @@ def test_moves_leave_fixed_variables_alone_and_still_move_the_others(with_circle
     X, report = MetropolisMoves(alpha=1.0, num_moves=20)(problem, X0, TOLERANCE,
                                                          np.random.default_rng(1))
     assert report["proposal"] == ("random_walk" if with_circle else "langevin")
-    assert report["acceptance_rate"] > 0.2 and report["num_moved"] == 40
+    assert report["acceptance_rate"] > 0.1 and report["num_moved"] == 40
     assert np.all(X[:, 2] == 0.5)
     if with_circle:
         np.testing.assert_allclose(np.sum(X[:, :2] ** 2, axis=1), 1.0, atol=1e-8)
@@ -400,7 +401,8 @@ def test_metropolis_moves_as_a_finish_part_of_the_solver():
     assert [r["name"] for r in reports] == ["restore", "metropolis"]
     assert reports[1]["num_moved"] > 0 and 0.2 < reports[1]["acceptance_rate"] < 0.7
     assert np.all(result.violations <= options.tolerance)
-    assert result.is_success() or result.status.name == "FEASIBLE_NOT_CONVERGED"
+    # Converged and feasible; whether 30 particles passed the check is the check's to say.
+    assert result.converged and result.is_success() == result.check.trusted
     again = SvgdSolver().Solve(prog, None, options)
     np.testing.assert_array_equal(result.particles, again.particles)
 

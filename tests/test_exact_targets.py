@@ -9,7 +9,7 @@ from drake_svgd.problems.exact_targets import (
     moment_scores,
 )
 
-TARGETS = exact_targets(gaussian_dims=(2, 10, 100))
+TARGETS = exact_targets(gaussian_dims=(2, 10, 100), multimodal=True, stiff=True)
 IDS = [t.label for t in TARGETS]
 NUM_DRAWS = 40_000
 

@@ -127,10 +127,13 @@ def _check_consistent(ref, result):
     np.testing.assert_array_equal(drake_ok[clear], result.feasible[clear])
     assert result.is_success() == (result.status is SvgdStatus.SUCCESS)
     if result.feasible.all():
-        assert result.status in (SvgdStatus.SUCCESS, SvgdStatus.FEASIBLE_NOT_CONVERGED)
+        assert result.status in (SvgdStatus.SUCCESS, SvgdStatus.FEASIBLE_UNTRUSTED,
+                                 SvgdStatus.FEASIBLE_NOT_CONVERGED)
         assert result.message.startswith("every particle is feasible to the tolerance")
         converged = result.history[-1]["inner_converged"]
-        assert (result.status is SvgdStatus.SUCCESS) == converged
+        assert result.converged == converged
+        # A converged feasible run is a success exactly when its check passed.
+        assert (not converged) or (result.is_success() == result.check.trusted)
     else:
         assert result.status is SvgdStatus.INFEASIBLE_PARTICLES
         assert not result.is_success()
@@ -141,10 +144,29 @@ def _check_consistent(ref, result):
 
 
 def test_status_of_a_successful_run():
-    ref = bounds_only_program()   # box only: the Q method's projection converges in ~50 steps
+    # The default at alpha = 1 on the box: p is a product of Exp(4) laws into the corner,
+    # which its Metropolis finish samples; the check passes and says what it checked.
+    ref = bounds_only_program()
+    result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(num_particles=50, alpha=1.0,
+                                                            seed=0))
+    assert result.status is SvgdStatus.SUCCESS and result.is_success() and result.converged
+    assert result.check.trusted and "exact moves kept the set's law" in result.message
+    assert result.get_solution_result() == SolutionResult.kSolutionFound
+    _check_consistent(ref, result)
+
+
+def test_a_feasible_converged_set_that_fails_its_check_is_not_a_success():
+    # The paper's Q method at alpha = 1e3 projects every particle onto the corner (1, -1):
+    # feasible and converged, but 50 coinciding points are no sample of the product of
+    # Exp(4000) laws, and the 20 exact moves of the check carry them away.
+    ref = bounds_only_program()
     result = SvgdSolver().Solve(ref.prog, None, SvgdOptions(
         num_particles=N, method="Q", alpha=1e3, seed=0, max_steps=2000))
-    assert result.status is SvgdStatus.SUCCESS
+    assert result.status is SvgdStatus.FEASIBLE_UNTRUSTED
+    assert not result.is_success() and result.converged and result.feasible.all()
+    assert result.get_solution_result() == SolutionResult.kIterationLimit
+    assert "failed its check" in result.message and "drifted" in result.message
+    assert result.check is result.trust_summary() and not result.check.trusted
     _check_consistent(ref, result)
 
 
@@ -389,7 +411,7 @@ def test_trust_summary_flags_the_svgd_phase_alone_and_passes_the_default(name, p
     # its moments under the last 25 moves within 1.8 standard errors (seed 0).
     result = _solve_exact_target(name, **parameters)
     assert result.restoration["finish"][-1]["trust"] is result.trust_summary()
-    assert result.trust_summary().trusted and "moves trusted" in result.summary()
+    assert result.trust_summary().trusted and "passed its check" in result.summary()
     assert result.trust_summary().effective_size > 50
 
 

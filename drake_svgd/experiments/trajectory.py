@@ -402,7 +402,7 @@ def _study_trial(num_particles: int, num_waypoints: int, alpha: float, max_steps
         result = SvgdSolver().Solve(problem.prog, X_init, options)
         passed = check_trajectories(problem, result.particles)
         out.append({"converged": (result.num_gradient_steps
-                                  if result.is_success() and passed.all() else None),
+                                  if result.converged and passed.all() else None),
                     "feasible": first_feasible_step(result.history),
                     "wall_time": result.wall_time, "checks_passed": float(passed.mean())})
     return out

@@ -705,21 +705,32 @@ def search_step_size(target: ConstrainedTarget, state: ChainState, alpha: float,
 
     A set that has collapsed (SVGD's under-spread in dimension, a pile on a face) gives a
     first step from too little spread, which the burn-in's shrinking gains grow too slowly;
-    a step 2^k too short costs k + 1 batched evaluations here. It never shrinks the step:
-    particles on an inequality's face reject half the proposals at any step, and halving
-    for them would stop every chain; a step too long is left to the burn-in. Returns the
-    step and the number of trials."""
+    a step 2^k too short costs k + 1 batched evaluations here. It halves the step only
+    while almost nothing would move (mean acceptance below a tenth of the goal: a set
+    coinciding at a point where the target is concentrated far below that spread), not
+    down to the goal: particles on an inequality's face reject half the proposals at any
+    step, and halving for them would stop every chain; a step a little too long is left to
+    the burn-in. Returns the step and the number of trials."""
     active = (np.ones(state.X.shape[0], dtype=bool) if active is None
               else np.asarray(active, dtype=bool))
     step = float(np.median(state.step[active]))
+    shrinking = None
     for tries in range(1, max_doublings + 1):
         _, info = metropolis_move(target, state._replace(step=np.full_like(state.step, step)),
                                   alpha, rng, proposal, active=active, reflect=reflect,
                                   **move_options)
-        if not float(np.mean(info.probability[active])) > target_acceptance:
+        accepted = float(np.mean(info.probability[active]))
+        if shrinking is None:
+            shrinking = accepted < 0.1 * target_acceptance
+        if shrinking:
+            if accepted >= 0.1 * target_acceptance:
+                return step, tries
+            step *= 0.5
+            continue
+        if not accepted > target_acceptance:
             return (float(step / np.sqrt(2.0)) if tries > 1 else step), tries
         step *= 2.0
-    return step / 2.0, max_doublings
+    return (step if shrinking else step / 2.0), max_doublings
 
 
 #: The split of the jump-distance adaptation: half the particles try the step times
