@@ -279,7 +279,7 @@ def for_problem(recipe: Recipe, problem) -> Recipe:
             preconditioner = GaussNewton(SecantCurvature())
     stopping = recipe.stopping
     if isinstance(stopping, str) and stopping == "auto":
-        stopping = (StationarityTest(1e-2, stall_steps=25, early_tolerance=3e-2)
+        stopping = (StationarityTest(1e-1, stall_steps=25, early_tolerance=3e-1)
                     if isinstance(preconditioner, GaussNewton)
                     else RelativeStationarityTest(1e-6))
     if preconditioner is recipe.preconditioner and stopping is recipe.stopping:
