@@ -234,7 +234,8 @@ class ConstrainedTarget(NamedTuple):
     chains whose proposal does not use it (the random walk); ``free`` (d,) 1.0 on the
     coordinates a move may change (None: from the box, where lower < upper);
     ``linear_equalities`` when {h = 0} is affine (the Langevin move then stays on it
-    without a projection).
+    without a projection); ``values(Z) -> (cost (n,), allowed (n,))`` (optional) without any
+    derivative, for a proposal that is mostly rejected (a mode jump).
     """
 
     point: Callable[[np.ndarray], Point]
@@ -249,6 +250,7 @@ class ConstrainedTarget(NamedTuple):
     point_without_gradient: Optional[Callable[[np.ndarray], Point]] = None
     free: Optional[np.ndarray] = None
     linear_equalities: bool = False
+    values: Optional[Callable[[np.ndarray], Tuple[np.ndarray, np.ndarray]]] = None
 
 
 def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
@@ -301,11 +303,20 @@ def target_from_problem(problem: BatchedProblem) -> ConstrainedTarget:
             v = np.where(np.isfinite(E.cost), v, np.inf)
         return np.where(np.isfinite(v), v, np.inf)
 
+    def values(Z):
+        with np.errstate(invalid="ignore", over="ignore"):
+            E = problem.evaluate(Z, gradients=False)
+            ok = (np.isfinite(E.cost) & np.all(np.isfinite(E.equalities), axis=1)
+                  & np.all(E.inequalities <= 0.0, axis=1)
+                  & np.all((Z >= lower) & (Z <= upper), axis=1))
+        return E.cost, ok
+
     return ConstrainedTarget(point, equalities, violation, d, int(problem.num_equalities),
                              True, lower, upper, equality_values,
                              point_without_gradient if partial else None,
                              linear_equalities=bool(getattr(problem, "linear_equalities",
-                                                            False)))
+                                                            False)),
+                             values=values)
 
 
 def target_from_callables(equalities: Callable, cost: Callable, allowed: Callable,
@@ -486,6 +497,11 @@ def in_chain_coordinates(target: ConstrainedTarget, metric: ChainMetric,
     def violation(Z):
         return target.violation(metric.to_problem(Z))
 
+    values = None
+    if target.values is not None and not curved:
+        def values(Z):
+            return target.values(metric.to_problem(Z))
+
     lower = upper = None
     if metric.diagonal and target.lower is not None and target.upper is not None:
         scale = np.diag(L)
@@ -495,7 +511,7 @@ def in_chain_coordinates(target: ConstrainedTarget, metric: ChainMetric,
     return ConstrainedTarget(point, equalities, violation, d, target.num_equalities,
                              target.has_gradient, lower, upper, equality_values,
                              point_without_gradient, np.ones(d) if free is None else free,
-                             target.linear_equalities)
+                             target.linear_equalities, values)
 
 
 # ------------------------------------------------------------------------------- chains
@@ -1071,11 +1087,17 @@ class MetropolisMoves:
         rows = np.flatnonzero(eligible)
         current, step, num_trials, offset = start, None, 0, 0
         stretches = []
+        unjumped = 0       # modes between which no jump was accepted in the first stretch
         for length, adapting in ((first_stretch, first_stretch),
                                  (int(self.num_moves) - first_stretch, burn_in - first_stretch)):
             if length == 0:
                 continue
             chain, metric, mixture = self._parts(target, current[rows], hessian)
+            if stretches and mixture is not None and stretches[-1][0].jumps is not None \
+                    and stretches[-1][0].jumps.acceptance == 0.0:
+                # A mixture none of whose proposals was accepted cannot move mass between
+                # the modes, nor weigh them: its jumps would only cost evaluations.
+                unjumped, mixture = mixture.num_modes, None
             Z = metric.to_chain(current)
             state = init_chains(chain, Z, 1.0, with_gradient=proposal == "langevin")
             free = free_coordinates(chain)
@@ -1131,6 +1153,9 @@ class MetropolisMoves:
             modes = mode_check(run.jumps.final_modes[keep], run.jumps.log_weights,
                                run.jumps.proposal_modes, mixture.num_modes,
                                run.jumps.acceptance)
+        elif unjumped:
+            from .modes import unchecked_modes
+            modes = unchecked_modes(unjumped)
         return X_new, {**report,
                        # The final set under the fixed-step moves, and the set they started
                        # from under all of them (stein.discrepancy.move_trust).
@@ -1151,7 +1176,7 @@ class MetropolisMoves:
                        "num_reverse_rejected": int(sum(r.num_reverse_rejected
                                                        for r, _, _ in stretches)),
                        "num_reverted": int(worse.sum()),
-                       "num_modes": 1 if mixture is None else mixture.num_modes,
+                       "num_modes": (unjumped or 1) if mixture is None else mixture.num_modes,
                        "jump_acceptance_rate": (float("nan") if run.jumps is None
                                                 else run.jumps.acceptance),
                        "modes": modes,

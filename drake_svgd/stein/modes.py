@@ -43,6 +43,7 @@ __all__ = [
     "log_mode_density",
     "jump",
     "mode_check",
+    "unchecked_modes",
     "MODE_LIMIT",
 ]
 
@@ -357,23 +358,34 @@ def jump(target, state, mixture: ModeMixture, log_q: np.ndarray, alpha: float,
         ok &= np.asarray(active, dtype=bool)
     point = (target.point if P.gradient is not None or target.point_without_gradient is None
              else target.point_without_gradient)
-    Q = _rejected_point(n, d, m, P.gradient is not None)
+    # Most jumps are rejected: without an equality chart to check, the proposals' values
+    # come first, derivatives only for the accepted.
+    cheap = target.values is not None and (m == 0 or target.linear_equalities)
+    cost_y = np.full(n, np.inf)
+    Q = None
     rows = np.flatnonzero(ok)
-    if rows.size:
-        Q = _put(Q, rows, point(Y[rows]))
-    ok &= Q.allowed
+    if rows.size and cheap:
+        cost_y[rows], allowed = target.values(Y[rows])
+        ok[rows] &= allowed
+    elif rows.size:
+        Q = _put(_rejected_point(n, d, m, P.gradient is not None), rows, point(Y[rows]))
+        ok &= Q.allowed
+        cost_y = Q.cost
     log_qy = np.full(n, -np.inf)
     modes_y = np.full(n, -1)
     rows = np.flatnonzero(ok)
     if rows.size:
         log_qy[rows], modes_y[rows] = log_mode_density(
-            target, mixture, Y[rows], Q.jacobian[rows] if m else None, comp[rows],
-            projection_tolerance, max_newton)
+            target, mixture, Y[rows], Q.jacobian[rows] if m and Q is not None else None,
+            comp[rows], projection_tolerance, max_newton)
     ok &= np.isfinite(log_qy)
     with np.errstate(invalid="ignore", over="ignore"):
-        log_w = np.where(ok, -alpha * Q.cost - log_qy, -np.inf)
-        log_ratio = np.where(ok, -alpha * (Q.cost - P.cost) + log_q - log_qy, -np.inf)
+        log_w = np.where(ok, -alpha * cost_y - log_qy, -np.inf)
+        log_ratio = np.where(ok, -alpha * (cost_y - P.cost) + log_q - log_qy, -np.inf)
     accept = ok & np.isfinite(log_q) & (log_u < log_ratio)
+    if accept.any() and Q is None:
+        Q = _put(_rejected_point(n, d, m, P.gradient is not None), accept,
+                 point(Y[accept]))
     X_new = np.where(accept[:, None], Y, X)
     P_new = _put(P, accept, _take(Q, accept)) if accept.any() else P
     log_q = np.where(accept, log_qy, log_q)
@@ -465,3 +477,13 @@ class ModeJumps:
 
     def fit(self, target, X: np.ndarray, labels: np.ndarray) -> Optional[ModeMixture]:
         return fit_modes(target, X, labels, self.inflation)
+
+
+def unchecked_modes(num_modes: int) -> ModeCheck:
+    """The :class:`ModeCheck` of modes between which no jump was ever accepted: the mixture
+    fitted to them proposes nowhere the target allows (a thin or curved set), so their
+    weights can be neither moved nor weighed."""
+    nan = np.full(num_modes, np.nan)
+    return ModeCheck(num_modes, nan, nan, nan, 0.0, 0.0, False,
+                     (f"no jump between the {num_modes} modes the particles fill was "
+                      "accepted: their weights are unchecked",))
