@@ -48,6 +48,7 @@ __all__ = [
     "build_all",
     "make_ik_shelf",
     "make_ik_shelf_point",
+    "make_ik_free_wrist",
     "make_pendulum_swingup",
     "make_acrobot_obstacle",
     "make_point_disc",
@@ -174,7 +175,8 @@ def _shelf_scene():
     return diagram, context, plant, plant.GetMyMutableContextFromRoot(context)
 
 
-def make_ik_shelf(position_half_width: float = 0.05, point: bool = False) -> DrakeProgram:
+def make_ik_shelf(position_half_width: float = 0.05, point: bool = False,
+                  orientation: bool = True) -> DrakeProgram:
     """``InverseKinematics`` of the iiwa reaching into a shelf on the table.
 
     Constraints: end-effector origin in a ±``position_half_width`` box around
@@ -183,7 +185,8 @@ def make_ik_shelf(position_half_width: float = 0.05, point: bool = False) -> Dra
     ``AddOrientationConstraint``), every unfiltered geometry pair at
     least 0.01 m apart (``AddMinimumDistanceLowerBoundConstraint(0.01, 0.05)``: arm-table,
     arm-shelf and arm self pairs), joint limits (bounding box). Cost: ``|q - q_nominal|²``
-    (``AddQuadraticErrorCost``). Starts: uniform in the joint limits.
+    (``AddQuadraticErrorCost``). Starts: uniform in the joint limits. ``orientation=False``
+    leaves the orientation constraint out (:func:`make_ik_free_wrist`).
     """
     from pydrake.math import RollPitchYaw, RotationMatrix
     from pydrake.multibody.inverse_kinematics import InverseKinematics
@@ -198,7 +201,8 @@ def make_ik_shelf(position_half_width: float = 0.05, point: bool = False) -> Dra
     ik.AddPositionConstraint(ee, np.zeros(3), plant.world_frame(), target - half, target + half)
     # R_WE with +z_E along world +x: a rotation of +pi/2 about world y.
     R_WE = RotationMatrix(RollPitchYaw(0.0, math.pi / 2, 0.0))
-    ik.AddOrientationConstraint(plant.world_frame(), R_WE, ee, RotationMatrix(), 0.25)
+    if orientation:
+        ik.AddOrientationConstraint(plant.world_frame(), R_WE, ee, RotationMatrix(), 0.25)
     ik.AddMinimumDistanceLowerBoundConstraint(0.01, 0.05)
     q = ik.q()
     prog = ik.get_mutable_prog()
@@ -207,10 +211,19 @@ def make_ik_shelf(position_half_width: float = 0.05, point: bool = False) -> Dra
     cols = _columns(prog, q)
     if not np.array_equal(cols, np.arange(7)):
         raise RuntimeError("InverseKinematics' q is expected to be the program's variables")
-    return DrakeProgram("ik_shelf_point" if point else "ik_shelf", prog,
+    name = "ik_shelf_point" if point else "ik_shelf" if orientation else "ik_free_wrist"
+    return DrakeProgram(name, prog,
                         prog.decision_variables(), _uniform_in_bounds(lower, upper),
                         distinct_tolerance=0.1, alpha=1.0,
                         keepalive=(ik, diagram, context, plant, plant_context))
+
+
+def make_ik_free_wrist() -> DrakeProgram:
+    """:func:`make_ik_shelf` without the orientation constraint: the hand's origin and the
+    link-7 sphere lie on joint 7's axis, so no constraint sees q7 and its marginal is the
+    cost's own, N(0, 1 / (2 alpha)) (the joint limits cut 1e-5 of it): a known answer inside
+    a real IK program."""
+    return make_ik_shelf(orientation=False)
 
 
 def make_ik_shelf_point() -> DrakeProgram:
