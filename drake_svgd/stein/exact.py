@@ -1142,27 +1142,34 @@ class MetropolisMoves:
         keep = eligible & ~worse
         jumped = (run.jumps.num_accepted if run.jumps is not None else np.zeros(n, int))
         accepted = np.where(keep, run.num_accepted + (jumped if sampling else 0), 0)
-        accepted_all = np.where(keep, sum(r.num_accepted + r.num_accepted_burn_in
-                                          + (r.jumps.num_accepted if r.jumps is not None
-                                             else 0) for r, _, _ in stretches), 0)
-        all_rate = (np.sum(accepted_all) / max(eligible.sum() * int(self.num_moves), 1))
+        local_all = sum(r.num_accepted + r.num_accepted_burn_in for r, _, _ in stretches)
+        accepted_all = np.where(keep, local_all + sum(
+            r.jumps.num_accepted if r.jumps is not None else 0 for r, _, _ in stretches), 0)
+        all_rate = (np.sum(np.where(keep, local_all, 0))
+                    / max(eligible.sum() * int(self.num_moves), 1))
         first = np.where(keep[:, None], metric.to_problem(run.start_of_sampling), X)
-        modes = None
+        modes = start_modes = None
         if mixture is not None and run.jumps is not None and sampling:
-            from .modes import mode_check
+            from .modes import log_mode_density, mode_check
             modes = mode_check(run.jumps.final_modes[keep], run.jumps.log_weights,
                                run.jumps.proposal_modes, mixture.num_modes,
                                run.jumps.acceptance)
+            # The particles as they were given, against the same masses: a set whose
+            # shares the jumps had to change was not the target's.
+            chain = in_chain_coordinates(target, metric, self.alpha)
+            given = log_mode_density(chain, mixture, metric.to_chain(X[keep]))[1]
+            start_modes = mode_check(given, run.jumps.log_weights, run.jumps.proposal_modes,
+                                     mixture.num_modes, run.jumps.acceptance)
         elif unjumped:
             from .modes import unchecked_modes
-            modes = unchecked_modes(unjumped)
+            modes = start_modes = unchecked_modes(unjumped)
         return X_new, {**report,
                        # The final set under the fixed-step moves, and the set they started
                        # from under all of them (stein.discrepancy.move_trust).
                        "trust": move_trust(first, X_new, accepted, run.acceptance, sampling,
                                            modes),
                        "start_trust": move_trust(X, X_new, accepted_all, float(all_rate),
-                                                 int(self.num_moves), modes),
+                                                 int(self.num_moves), start_modes),
                        "num_moved": int(np.sum(moved > 0)),
                        "acceptance_rate": run.acceptance,
                        "burn_in_acceptance_rate": float(np.nanmean(

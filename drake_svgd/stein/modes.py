@@ -258,9 +258,10 @@ def sample_modes(target, mixture: ModeMixture, num: int, rng: np.random.Generato
     Y0 = mixture.centers[comp] + np.einsum("ndk,nk->nd", mixture.bases[comp], V)
     if mixture.normals.shape[1] == 0:
         return Y0, np.ones(num, dtype=bool), comp
+    # Full Newton, not the chord iteration: a jump's projection starts far from the set,
+    # where the chord steps can overshoot onto another sheet or stall.
     Y, ok = project_along_normals(target.equalities, Y0, mixture.normals[comp],
-                                  projection_tolerance, max_newton,
-                                  target.equality_values)
+                                  projection_tolerance, max_newton)
     return Y, ok, comp
 
 
@@ -299,8 +300,7 @@ def log_mode_density(target, mixture: ModeMixture, Z: np.ndarray,
             Y0 = mixture.centers[comps] + np.einsum("pdk,pk->pd", mixture.bases[comps],
                                                     V[rows, comps])
             back, ok = project_along_normals(target.equalities, Y0, mixture.normals[comps],
-                                             projection_tolerance, max_newton,
-                                             target.equality_values)
+                                             projection_tolerance, max_newton)
             scale = 1.0 + np.max(np.abs(Z[rows]), axis=1)
             hit = ok & (np.max(np.abs(back - Z[rows]), axis=1) <= 1e-6 * scale)
             terms[rows[~hit], comps[~hit]] = -np.inf
