@@ -355,6 +355,12 @@ class SvgdResult:
         return out
 
     @property
+    def nonfinite_particles(self) -> np.ndarray:
+        """Indices of the particles whose final cost or violation is not finite: the verdict
+        reports them infeasible (cost NaN, violation inf) instead of raising."""
+        return np.flatnonzero(~(np.isfinite(self.costs) & np.isfinite(self.violations)))
+
+    @property
     def num_restored(self) -> int:
         """Particles the finishing moves (restoration, re-seeding) started on after SVGD."""
         reports = (self.restoration or {}).get("finish", [])
@@ -419,6 +425,9 @@ class SvgdResult:
             notes.append(f"{self.num_rejected_steps} rejected steps")
         if self.num_nonfinite:
             notes.append(f"{self.num_nonfinite} particle-steps held back at non-finite values")
+        if self.nonfinite_particles.size:
+            notes.append(f"{self.nonfinite_particles.size} particles end at non-finite "
+                         f"values (reported infeasible)")
         if self.num_redrawn:
             notes.append(f"{self.num_redrawn} initial particles moved off non-finite values")
         trust = [r["trust"] for r in (self.restoration or {}).get("finish", [])

@@ -61,10 +61,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
     with _run_mode(problem, X0, options.alpha):
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
                                             inequality_names)
-    # The verdict: exact values, in this process, from the user's own program.
-    evaluate_here = getattr(problem, "evaluate_here", problem.evaluate)
-    evaluation = evaluate_here(particles, gradients=False)
-    violation = max_violation(evaluation, particles, problem.lower, problem.upper)
+    costs, violation = _verdict(problem, particles)
     all_feasible = bool(np.all(violation <= options.tolerance))
     if all_feasible and out.inner_converged:
         status = SvgdStatus.SUCCESS
@@ -73,7 +70,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
     else:
         status = SvgdStatus.INFEASIBLE_PARTICLES
     return SvgdResult(
-        particles=particles, costs=evaluation.cost.copy(), violations=violation,
+        particles=particles, costs=costs, violations=violation,
         tolerance=options.tolerance, num_gradient_steps=out.num_steps,
         num_outer_iterations=out.num_outer_iterations, status=status, history=out.history,
         wall_time=time.perf_counter() - start, options=options,
@@ -82,6 +79,41 @@ def sample(problem: BatchedProblem, initial_guess=None,
         num_rejected_steps=out.num_rejected_steps, num_nonfinite=out.num_nonfinite,
         num_redrawn=out.num_redrawn, recipe=recipe,
         _trust=functools.partial(_trust, problem, particles, options.alpha), _problem=problem)
+
+
+def _verdict(problem, particles: np.ndarray):
+    """Exact costs and violations (n,), in this process, from the user's own program.
+
+    A particle whose point or values are not finite is reported (cost NaN, violation inf:
+    infeasible), never an exception: the run has finished, and one particle's fault must not
+    discard the others.
+    """
+    n = particles.shape[0]
+    costs, violation = np.full(n, np.nan), np.full(n, np.inf)
+    rows = np.flatnonzero(np.isfinite(particles).all(axis=1))
+    if rows.size:
+        evaluate_here = getattr(problem, "evaluate_here", problem.evaluate)
+        with _nonfinite_marked(problem), np.errstate(invalid="ignore", over="ignore"):
+            E = evaluate_here(particles[rows], gradients=False)
+            v = max_violation(E, particles[rows], problem.lower, problem.upper)
+        finite = np.isfinite(E.cost) & np.isfinite(v)
+        costs[rows] = E.cost
+        violation[rows[finite]] = v[finite]
+    return costs, violation
+
+
+@contextlib.contextmanager
+def _nonfinite_marked(problem):
+    """A Drake adapter leaves non-finite values in its evaluation instead of raising."""
+    mode = getattr(problem, "nonfinite", None)
+    if mode is None:
+        yield
+        return
+    problem.nonfinite = "mark"
+    try:
+        yield
+    finally:
+        problem.nonfinite = mode
 
 
 def _trust(problem, particles, alpha, curvature=False):

@@ -30,11 +30,16 @@ __all__ = ["Restore", "Reflect", "Reseed", "FeasibleStart", "Project", "Interior
 
 
 def violations_of(problem: BatchedProblem, X: np.ndarray) -> np.ndarray:
-    """Per-particle max violation (n,), non-finite evaluations counted as infinite."""
+    """Per-particle max violation (n,), non-finite evaluations counted as infinite.
+
+    A particle whose cost is not finite counts as infinitely violating too, whatever its
+    constraints say: no part after this one (SVGD, the moves, the verdict) can use it, so
+    the parts that repair infeasible particles (``Reseed``) take it up.
+    """
     with np.errstate(invalid="ignore", over="ignore"):
         E = problem.evaluate(X, gradients=False)
         v = max_violation(E, X, problem.lower, problem.upper)
-    return np.where(np.isfinite(v), v, np.inf)
+    return np.where(np.isfinite(v) & np.isfinite(E.cost), v, np.inf)
 
 
 @dataclass(frozen=True)
@@ -166,7 +171,13 @@ class Project:
         todo = violations_of(problem, X) > tolerance
         X_new = np.array(X, dtype=float)
         if todo.any():
-            X_new[todo] = np.asarray(self.fn(X_new[todo]), dtype=float)
+            projected = np.asarray(self.fn(X_new[todo]), dtype=float)
+            if projected.shape != X_new[todo].shape:
+                raise ValueError(f"Project: `fn` must return an array of the shape it is "
+                                 f"given, {X_new[todo].shape}; got {projected.shape}")
+            # A row the projection sends to a non-finite point stays where it was.
+            finite = np.isfinite(projected).all(axis=1)
+            X_new[np.flatnonzero(todo)[finite]] = projected[finite]
         moved = np.linalg.norm(X_new - X, axis=1)[todo]
         return X_new, {"name": self.name, "num_projected": int(todo.sum()),
                        "max_displacement": float(moved.max(initial=0.0)),

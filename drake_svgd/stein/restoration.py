@@ -25,10 +25,11 @@ one needs no second evaluation. Coordinates at a box bound that the step would p
 are frozen and the step re-solved without them; trial points are clipped into the box.
 
 A non-finite value or Jacobian is the particle's own problem, never the run's: at a trial
-point it rejects the trial (larger damping); at the start the particle is left where it is
-and reported (``feasible`` False, infinite violation). An evaluator that raises
-``FloatingPointError`` for non-finite output (the Drake adapter does) is retried on halves of
-the batch to find the particles responsible.
+point it rejects the trial (larger damping), and so does a non-finite cost or cost gradient
+there (the restoration does not use the cost, the parts after it do); at the start the
+particle is left where it is and reported (``feasible`` False, infinite violation). An
+evaluator that raises ``FloatingPointError`` for non-finite output (the Drake adapter does) is
+retried on halves of the batch to find the particles responsible.
 """
 from __future__ import annotations
 
@@ -87,6 +88,16 @@ def _residuals(E: Evaluation, margin) -> Tuple[np.ndarray, np.ndarray, np.ndarra
     r[~finite] = 0.0
     J[~finite] = 0.0
     return r, J, finite
+
+
+def _lands_finite(E: Evaluation) -> np.ndarray:
+    """(n,) True where the cost and its gradient are finite too: a trial point that the
+    restoration itself does not need the cost of is still refused where the cost is not
+    finite, so a particle never lands where the run's next part cannot evaluate it."""
+    finite = np.isfinite(E.cost)
+    if E.cost_gradient is not None:
+        finite &= np.isfinite(E.cost_gradient).all(axis=1)
+    return finite
 
 
 def _violation(E: Evaluation, X: np.ndarray, lower, upper, margin,
@@ -283,6 +294,7 @@ def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float
             E = _evaluate(problem, Z)
             evaluations += 1
             rz, Jz, finite = _residuals(E, margins[todo[p]])
+            finite &= _lands_finite(E)
             merit_z = np.where(finite, np.einsum("nm,nm->n", rz, rz), np.inf)
             better = merit_z < merit[p]
             # Gain ratio: actual over predicted decrease of the merit along the move made.
