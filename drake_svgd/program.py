@@ -147,9 +147,10 @@ class ProgramAdapter:
     Raises
     ------
     ValueError
-        Non-continuous decision variables; empty box (lower > upper); a finite box whose
-        width overflows float64 (e.g. ``[-1e308, 1e308]``: use ``-inf``/``inf`` for an
-        unbounded side); ``lb > ub`` rows; an improper target (below).
+        No decision variables; non-continuous decision variables; empty box (lower >
+        upper); a finite box whose width overflows float64 (e.g. ``[-1e308, 1e308]``: use
+        ``-inf``/``inf`` for an unbounded side); ``lb > ub`` rows; an improper target
+        (below).
     NotImplementedError
         PSD, LMI or linear-complementarity constraints (a 2x2 PSD constraint is a rotated
         Lorentz cone; the error says how to write it).
@@ -180,6 +181,9 @@ class ProgramAdapter:
             binding.variables())) for binding in prog.visualization_callbacks()]
         self.nonfinite_counts: Dict[str, int] = {}
         d = self.num_vars = int(prog.num_vars())
+        if d == 0:
+            raise ValueError("the program has no decision variables, so there is nothing to "
+                             "sample; add them with prog.NewContinuousVariables(...)")
         for i in range(d):
             v = prog.decision_variable(i)
             if v.get_type() != Variable.Type.CONTINUOUS:

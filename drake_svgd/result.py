@@ -1,15 +1,23 @@
 """SvgdResult: the particles and what happened, with pydrake-like accessors."""
 from __future__ import annotations
 
+import copy
+import dataclasses
 import enum
+import json
+import os
+import pickle
+import uuid
+import weakref
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 
 from .options import SOLVER_NAME
 
-__all__ = ["SvgdStatus", "SvgdResult", "SvgdProgramResult", "svgd_solver_id"]  # noqa: F822  (lazy, __getattr__)
+__all__ = ["SvgdStatus", "SvgdResult", "SvgdProgramResult", "svgd_solver_id", "NotKept"]  # noqa: F822  (lazy, __getattr__)
 
 
 class SvgdStatus(enum.Enum):
@@ -205,6 +213,8 @@ class SvgdResult:
     _index: Dict[int, int] = field(default_factory=dict, repr=False)
     _trust: Any = field(default=None, repr=False)
     _problem: Any = field(default=None, repr=False)
+    _names: Optional[tuple] = field(default=None, repr=False)
+    _by_name: Dict[str, int] = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         if self.decision_variables is not None and not self._index:
@@ -255,15 +265,22 @@ class SvgdResult:
 
     # --- particles by variable -----------------------------------------------------------
     def _columns(self, variables):
+        """The particle columns of ``variables``: by variable id in the process that ran the
+        solve; by name for a result from another process or a file (ids are per process)."""
         arr = np.asarray(variables, dtype=object)
+        flat = arr.ravel()
         try:
-            cols = [self._index[v.get_id()] for v in arr.ravel()]
-        except KeyError:
-            raise ValueError("GetParticles/GetSolution: a variable is not a decision variable "
-                             "of the solved program") from None
+            ids = [v.get_id() for v in flat]
         except AttributeError:
             raise TypeError("expected pydrake symbolic Variable(s), got "
-                            f"{type(arr.ravel()[0]).__name__}") from None
+                            f"{type(flat[0]).__name__}") from None
+        if all(i in self._index for i in ids):
+            cols = [self._index[i] for i in ids]
+        elif self._by_name and all(v.get_name() in self._by_name for v in flat):
+            cols = [self._by_name[v.get_name()] for v in flat]
+        else:
+            raise ValueError("GetParticles/GetSolution: a variable is not a decision variable "
+                             "of the solved program") from None
         return arr.shape, np.array(cols, dtype=int)
 
     def GetParticles(self, variables=None) -> np.ndarray:
@@ -296,6 +313,10 @@ class SvgdResult:
         """
         from pydrake.solvers import SolutionResult
         variables = prog.decision_variables()
+        if len(variables) == 0:
+            raise ValueError(f"ToMathematicalProgramResult: the program has no decision "
+                             f"variables, the result {self.particles.shape[1]}; pass the "
+                             "program that was solved")
         if len(variables) != self.particles.shape[1]:
             raise ValueError(f"program has {len(variables)} decision variables, the result "
                              f"{self.particles.shape[1]}")
@@ -310,7 +331,7 @@ class SvgdResult:
 
     def _particles_for(self, variables) -> np.ndarray:
         """(n, len(variables)) particles in the columns of ``variables``."""
-        if not self._index:
+        if not self._index and not self._by_name:
             return self.particles.copy()
         _, cols = self._columns(variables)
         return self.particles[:, cols]
@@ -438,3 +459,315 @@ class SvgdResult:
         return (f"SVGD {self.status.value}: {self.message}; {len(self.costs)} particles, "
                 f"{self.num_gradient_steps} gradient steps, {self.num_outer_iterations} outer "
                 f"iterations{extra}, {self.wall_time:.2f} s")
+
+    # --- results you can keep ------------------------------------------------------------
+    @property
+    def variable_names(self) -> Optional[tuple]:
+        """The decision variables' names, in particle-column order (None if unknown)."""
+        if self.decision_variables is not None:
+            return tuple(v.get_name() for v in self.decision_variables)
+        return self._names
+
+    def __getstate__(self) -> dict:
+        """What a pickle keeps (see :func:`_portable`): the arrays and reports; the variables
+        by name and id; the program only as a key to this process's live results, so a copy
+        made here refers to the same program while the original result exists."""
+        state = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                 if f.name not in _PROCESS_ONLY}
+        for name in ("options", "recipe", "history", "restoration"):
+            state[name] = _portable(state[name])
+        state["_names"] = self.variable_names
+        state["_ids"] = (None if self.decision_variables is None
+                         else tuple(int(v.get_id()) for v in self.decision_variables))
+        state["_origin"] = _origin()
+        state["_live"] = _register_live(self)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        ids, origin, key = state.pop("_ids"), state.pop("_origin"), state.pop("_live")
+        for f in dataclasses.fields(self):
+            if f.name not in state:
+                object.__setattr__(self, f.name, f.default_factory() if callable(
+                    f.default_factory) else f.default)
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+        here = origin == _origin()
+        live = _LIVE.get(key) if here else None
+        if live is not None:
+            self._live = live
+            self.decision_variables, self._problem, self._trust = (
+                live.decision_variables, live.problem, live.trust)
+        if here and ids is not None:
+            self._index = {i: k for k, i in enumerate(ids)}
+        elif self._names is not None:
+            self._by_name = _unique_names(self._names)
+
+    def __deepcopy__(self, memo) -> "SvgdResult":
+        """An independent copy of the arrays, history and reports; the options, recipe,
+        variables and program (objects the result does not own) shared by reference."""
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        memo[id(self)] = new
+        for name in ("particles", "costs", "violations", "history", "restoration", "_index",
+                     "_by_name"):
+            object.__setattr__(new, name, copy.deepcopy(getattr(self, name), memo))
+        return new
+
+    def save(self, path) -> None:
+        """Write the result to ``path`` (a ``.npz`` file, numpy's own format; read it back with
+        :meth:`SvgdResult.load`, no pickle involved).
+
+        Arrays: ``particles`` (n, d), ``costs`` (n,), ``violations`` (n,), ``variable_names``
+        (d,) and, for a run with ``record_particles``, ``history_particles_<k>`` for history
+        entry k. ``meta``: one JSON string with ``format`` ("drake_svgd.SvgdResult"),
+        ``version``, the scalars (``tolerance``, ``status``, ``stop_reason``, counts,
+        ``wall_time``), ``options`` and ``recipe`` (their fields; an object is written as
+        ``{"__object__": repr}``), ``history`` and ``restoration`` (numbers, strings, lists).
+        The program and its variables are not written: the loaded result finds particles by
+        variable name.
+        """
+        arrays = {"particles": np.asarray(self.particles, float),
+                  "costs": np.asarray(self.costs, float),
+                  "violations": np.asarray(self.violations, float)}
+        names = self.variable_names
+        if names is not None:
+            arrays["variable_names"] = np.array(names, dtype=str)
+        history = []
+        for k, entry in enumerate(self.history or []):
+            entry = dict(entry)
+            if "particles" in entry:
+                arrays[f"history_particles_{k}"] = np.asarray(entry.pop("particles"), float)
+            history.append(entry)
+        meta = {"format": _FORMAT, "version": _FORMAT_VERSION,
+                "status": self.status.value, "history": history,
+                **{name: getattr(self, name) for name in _SAVED_SCALARS},
+                "options": self.options, "recipe": self.recipe,
+                "restoration": self.restoration}
+        arrays["meta"] = np.array(json.dumps(_json_data(meta)))
+        with open(path, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    @classmethod
+    def load(cls, path) -> "SvgdResult":
+        """A result written by :meth:`save`. Its particles are found by variable name
+        (``GetParticles(x)``, ``ToMathematicalProgramResult(prog)`` with the program
+        rebuilt); options and recipe are rebuilt from their fields, an object that was not
+        plain data standing as a :class:`NotKept`; ``trust()`` needs the run and raises."""
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"{path} is not a saved SvgdResult (no readable `meta`)") from exc
+        if meta.get("format") != _FORMAT or meta.get("version") != _FORMAT_VERSION:
+            raise ValueError(f"{path} is not a saved SvgdResult of format {_FORMAT} version "
+                             f"{_FORMAT_VERSION}; got {meta.get('format')!r} version "
+                             f"{meta.get('version')!r}")
+        history = [_from_json(e) for e in meta["history"]]
+        for k, entry in enumerate(history):
+            if f"history_particles_{k}" in arrays:
+                entry["particles"] = arrays[f"history_particles_{k}"]
+        names = arrays.get("variable_names")
+        names = None if names is None else tuple(str(v) for v in names)
+        return cls(particles=arrays["particles"], costs=arrays["costs"],
+                   violations=arrays["violations"], status=SvgdStatus(meta["status"]),
+                   history=history, options=_from_json(meta["options"]),
+                   recipe=_from_json(meta["recipe"]),
+                   restoration=_from_json(meta["restoration"]),
+                   _names=names, _by_name={} if names is None else _unique_names(names),
+                   **{name: meta[name] for name in _SAVED_SCALARS})
+
+
+# --- persistence helpers ---------------------------------------------------------------------
+
+_FORMAT, _FORMAT_VERSION = "drake_svgd.SvgdResult", 1
+
+#: Scalar fields written by ``save`` as they are.
+_SAVED_SCALARS = ("tolerance", "num_gradient_steps", "num_outer_iterations", "wall_time",
+                  "num_evaluations", "stop_reason", "num_rejected_steps", "num_nonfinite",
+                  "num_redrawn")
+
+#: Fields that only mean something in the process that ran the solve.
+_PROCESS_ONLY = ("decision_variables", "_index", "_trust", "_problem", "_by_name")
+
+_TOKEN = uuid.uuid4().hex
+
+
+def _origin() -> tuple:
+    """This process: its pid (a forked child has another) and a token (a later process with
+    the same pid has another)."""
+    return (os.getpid(), _TOKEN)
+
+
+class _Live:
+    """What a result refers to in the process that made it (held by the result; found by
+    its copies while the result exists)."""
+
+    __slots__ = ("decision_variables", "problem", "trust", "key", "__weakref__")
+
+    def __init__(self, result: SvgdResult):
+        self.decision_variables = result.decision_variables
+        self.problem = result._problem
+        self.trust = result._trust
+        self.key = uuid.uuid4().hex
+
+
+_LIVE: "weakref.WeakValueDictionary[str, _Live]" = weakref.WeakValueDictionary()
+
+
+def _register_live(result: SvgdResult) -> str:
+    """The key under which this result's live references are found in this process."""
+    live = result.__dict__.get("_live")
+    if live is None:
+        live = _Live(result)
+        object.__setattr__(result, "_live", live)
+        _LIVE[live.key] = live
+    return live.key
+
+
+def _unique_names(names) -> Dict[str, int]:
+    """Name -> column for the names that occur once (a repeated name finds nothing)."""
+    counts: Dict[str, int] = {}
+    for name in names:
+        counts[name] = counts.get(name, 0) + 1
+    return {name: k for k, name in enumerate(names) if counts[name] == 1}
+
+
+class NotKept:
+    """Stands in, in a pickled, copied or loaded result, for an object that could not be
+    kept (a lambda ``before_step``, a part holding a program): its description, and a
+    clear error if it is called."""
+
+    def __init__(self, description: str):
+        self.description = str(description)
+
+    def __repr__(self) -> str:
+        return f"NotKept({self.description!r})"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, NotKept) and other.description == self.description
+
+    def __hash__(self) -> int:
+        return hash(self.description)
+
+    def __call__(self, *args, **kwargs):
+        raise TypeError(f"{self.description} was not kept with the result (it could not be "
+                        "pickled or saved); pass the object itself again")
+
+
+class _Rebuild:
+    """Pickled as ``function(fields)``: an options or recipe object rebuilt on load."""
+
+    def __init__(self, function, fields: dict):
+        self.function, self.fields = function, fields
+
+    def __reduce__(self):
+        return (self.function, (self.fields,))
+
+
+def _options_from_fields(fields: dict):
+    """An ``SvgdOptions`` with these field values, not validated again (a field may be a
+    :class:`NotKept`)."""
+    from .options import SvgdOptions
+    options = object.__new__(SvgdOptions)
+    for f in dataclasses.fields(SvgdOptions):
+        object.__setattr__(options, f.name, fields.get(f.name, f.default))
+    return options
+
+
+def _recipe_from_fields(fields: dict):
+    from .stein.methods import Recipe
+    return Recipe(**fields)
+
+
+def _kind(value) -> Optional[str]:
+    name = type(value).__name__
+    module = type(value).__module__
+    if name == "SvgdOptions" and module == "drake_svgd.options":
+        return "options"
+    if name == "Recipe" and module == "drake_svgd.stein.methods":
+        return "recipe"
+    return None
+
+
+def _portable(value):
+    """``value`` with everything pickle cannot take replaced: mapping proxies by dicts,
+    options and recipes by their rebuild, any other unpicklable object by a NotKept."""
+    if value is None or isinstance(value, (bool, int, float, str, np.ndarray, np.generic,
+                                           enum.Enum)):
+        return value
+    kind = _kind(value)
+    if kind is not None:
+        fields = {f.name: _portable(getattr(value, f.name))
+                  for f in dataclasses.fields(value)}
+        return _Rebuild(_options_from_fields if kind == "options" else _recipe_from_fields,
+                        fields)
+    if isinstance(value, (dict, MappingProxyType)):
+        return {k: _portable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_portable(v) for v in value]
+    if isinstance(value, tuple) and not hasattr(value, "_fields"):
+        return tuple(_portable(v) for v in value)
+    try:
+        pickle.dumps(value)
+    except Exception:  # noqa: BLE001  any reason it cannot travel: keep its description
+        return NotKept(repr(value))
+    return value
+
+
+def _json_data(value):
+    """``value`` as JSON data: numbers, strings, lists, dicts; a named tuple of the package
+    as ``{"__namedtuple__": "module.Name", "fields": {...}}``; options and recipes as
+    ``{"__options__" / "__recipe__": fields}``; any other object as ``{"__object__": repr}``."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, enum.Enum):
+        return _json_data(value.value)
+    if isinstance(value, NotKept):
+        return {"__object__": value.description}
+    kind = _kind(value)
+    if kind is not None:
+        return {f"__{kind}__": {f.name: _json_data(getattr(value, f.name))
+                                for f in dataclasses.fields(value)}}
+    if isinstance(value, (dict, MappingProxyType)):
+        return {str(k): _json_data(v) for k, v in value.items()}
+    if isinstance(value, tuple) and hasattr(value, "_fields"):
+        cls = type(value)
+        if cls.__module__.startswith("drake_svgd."):
+            return {"__namedtuple__": f"{cls.__module__}.{cls.__qualname__}",
+                    "fields": {k: _json_data(v) for k, v in value._asdict().items()}}
+    if isinstance(value, (list, tuple)):
+        return [_json_data(v) for v in value]
+    return {"__object__": repr(value)}
+
+
+def _from_json(value):
+    """The inverse of :func:`_json_data` as far as data goes (lists stay lists; an object
+    comes back as a NotKept)."""
+    if isinstance(value, list):
+        return [_from_json(v) for v in value]
+    if not isinstance(value, dict):
+        return value
+    if set(value) == {"__object__"}:
+        return NotKept(value["__object__"])
+    if set(value) == {"__options__"}:
+        return _options_from_fields(_from_json(value["__options__"]))
+    if set(value) == {"__recipe__"}:
+        fields = _from_json(value["__recipe__"])
+        for name in ("start", "at_cap", "finish"):
+            if isinstance(fields.get(name), list):
+                fields[name] = tuple(fields[name])
+        return _recipe_from_fields(fields)
+    if set(value) == {"__namedtuple__", "fields"}:
+        import importlib
+        module, _, name = value["__namedtuple__"].rpartition(".")
+        if module.startswith("drake_svgd."):
+            cls = getattr(importlib.import_module(module), name, None)
+            if isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields"):
+                return cls(**_from_json(value["fields"]))
+    return {k: _from_json(v) for k, v in value.items()}

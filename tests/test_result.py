@@ -9,7 +9,7 @@ from pydrake.symbolic import Variable
 from reference_programs import bounds_only_program, equality_program, inequality_program
 
 from drake_svgd.options import SOLVER_NAME, SvgdOptions
-from drake_svgd.result import SvgdResult, SvgdStatus
+from drake_svgd.result import NotKept, SvgdResult, SvgdStatus
 from drake_svgd.solver import SvgdSolver
 from drake_svgd.stein.formulations import AugmentedLagrangian
 
@@ -397,3 +397,136 @@ def test_trust_summary_needs_the_problem():
     result = _crafted([0.0, 1.0], [0.0, 0.0])
     with pytest.raises(ValueError, match="trust_summary\\(\\) needs the run"):
         result.trust_summary()
+
+
+# ------------------------------------------------------------- results you can keep
+@pytest.fixture(scope="module")
+def kept_run():
+    """A default run with recorded particles and an object option (a lambda before_step)."""
+    ref = inequality_program()
+    options = SvgdOptions(num_particles=12, seed=1, max_steps=15, record_particles=True,
+                          before_step=lambda step: None)
+    return ref, SvgdSolver().Solve(ref.prog, None, options)
+
+
+def _same_report(a, b):
+    assert a.status is b.status and a.stop_reason == b.stop_reason
+    np.testing.assert_array_equal(a.particles, b.particles)
+    np.testing.assert_array_equal(a.costs, b.costs)
+    np.testing.assert_array_equal(a.violations, b.violations)
+    assert a.summary() == b.summary()
+
+
+def test_a_result_pickles_with_its_variables_and_program_while_they_exist(kept_run):
+    import pickle
+    ref, result = kept_run
+    copy_ = pickle.loads(pickle.dumps(result))
+    _same_report(copy_, result)
+    # In this process the variables are the same objects and the problem the same one, so
+    # everything that needs the run still works.
+    assert copy_.decision_variables is result.decision_variables
+    np.testing.assert_array_equal(copy_.GetParticles(ref.x), result.GetParticles(ref.x))
+    assert copy_.trust().ratio == result.trust().ratio
+    # An object option that cannot be pickled is kept by description and says so if used.
+    assert copy_.options.num_particles == 12 and copy_.options.seed == 1
+    with pytest.raises(TypeError, match="<lambda>.* was not kept with the result"):
+        copy_.options.before_step(0)
+    assert copy_.recipe.name == result.recipe.name
+
+
+def test_a_pickled_result_finds_variables_by_id_after_the_original_is_gone():
+    import gc
+    import pickle
+    ref = inequality_program()
+    blob = pickle.dumps(SvgdSolver().Solve(ref.prog, None, SvgdOptions(
+        num_particles=6, seed=0, max_steps=5)))
+    gc.collect()
+    copy_ = pickle.loads(blob)
+    assert copy_.decision_variables is None
+    assert copy_.GetParticles(ref.x).shape == (6, len(ref.x))
+    with pytest.raises(ValueError, match="built without its problem"):
+        copy_.trust()
+
+
+def test_a_deep_copy_owns_its_arrays_and_shares_the_program(kept_run):
+    import copy
+    ref, result = kept_run
+    twin = copy.deepcopy(result)
+    _same_report(twin, result)
+    twin.particles[0, 0] += 1.0
+    twin.history[0]["particles"][0, 0] += 1.0
+    assert twin.particles[0, 0] != result.particles[0, 0]
+    assert twin.history[0]["particles"][0, 0] != result.history[0]["particles"][0, 0]
+    assert twin.options is result.options and twin._problem is result._problem
+
+
+def test_save_and_load_give_the_result_back_by_variable_name(kept_run, tmp_path):
+    ref, result = kept_run
+    path = tmp_path / "run.npz"
+    result.save(path)
+    loaded = SvgdResult.load(path)
+    _same_report(loaded, result)
+    assert loaded.variable_names == result.variable_names
+    # A program rebuilt the same way has new variables (new ids) with the same names.
+    rebuilt = inequality_program()
+    np.testing.assert_array_equal(loaded.GetParticles(rebuilt.x),
+                                  result.GetParticles(ref.x))
+    assert loaded.ToMathematicalProgramResult(rebuilt.prog).GetSolution(rebuilt.x) == \
+        pytest.approx(result.GetSolution(ref.x), abs=0)
+    for a, b in zip(loaded.history, result.history):
+        np.testing.assert_array_equal(a.get("particles", 0), b.get("particles", 0))
+        assert a["max_violation"] == b["max_violation"]
+    trust = loaded.restoration["finish"][-1]["trust"]
+    assert type(trust) is type(result.trust_summary())
+    assert trust.trusted == result.trust_summary().trusted
+    # Options and recipe: plain fields as they were, objects by description.
+    assert loaded.options.seed == 1 and loaded.options.num_particles == 12
+    assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
+        (result.recipe.name, result.recipe.penalty_cap, result.recipe.max_steps)
+    assert loaded.recipe.finish[0] == NotKept(repr(result.recipe.finish[0]))
+    with pytest.raises(TypeError, match="<lambda>.* was not kept with the result"):
+        loaded.options.before_step(0)
+
+
+def test_the_saved_file_is_plain_npz_and_json(kept_run, tmp_path):
+    import json
+    _, result = kept_run
+    path = tmp_path / "run.npz"
+    result.save(path)
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        names = [str(v) for v in data["variable_names"]]
+        particles = data["particles"]
+    assert meta["format"] == "drake_svgd.SvgdResult" and meta["version"] == 1
+    assert meta["status"] == result.status.value and meta["options"]["__options__"][
+        "num_particles"] == 12
+    assert names == list(result.variable_names)
+    np.testing.assert_array_equal(particles, result.particles)
+
+
+def test_loading_something_else_raises(tmp_path):
+    path = tmp_path / "other.npz"
+    np.savez(path, particles=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="is not a saved SvgdResult"):
+        SvgdResult.load(path)
+
+
+def test_variables_with_a_repeated_name_are_not_found_by_name(tmp_path):
+    prog = MathematicalProgram()
+    a = prog.NewContinuousVariables(1, "x")
+    b = prog.NewContinuousVariables(1, "x")          # the same name twice
+    prog.AddQuadraticCost(np.eye(2), np.zeros(2), np.concatenate([a, b]))
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=4, max_steps=3))
+    result.save(tmp_path / "r.npz")
+    loaded = SvgdResult.load(tmp_path / "r.npz")
+    with pytest.raises(ValueError, match="is not a decision variable of the solved program"):
+        loaded.GetParticles(a)
+
+
+def test_an_empty_program_is_a_clear_error(run):
+    with pytest.raises(ValueError, match="the program has no decision variables"):
+        SvgdSolver().Solve(MathematicalProgram(), None, SvgdOptions(num_particles=3))
+    _, result = run
+    with pytest.raises(ValueError, match="ToMathematicalProgramResult: the program has no "
+                                         "decision variables"):
+        result.ToMathematicalProgramResult(MathematicalProgram())
