@@ -89,6 +89,10 @@ class SvgdOptions:
     before_step : callable, optional
         ``before_step(step_index)`` before every gradient step, to redraw a stochastic
         objective (e.g. a point subset); pair it with ``step_rule="adam"`` or ``"fixed"``.
+    max_wall_time : float, optional
+        Seconds from the start of ``Solve``: the SVGD phase stops at the first step after
+        it, the finish parts still run (restoring what is near the set), and the result
+        keeps every particle, with ``stop_reason="max_wall_time"``.
     record_particles : bool
         Keep a copy of the particles in each history entry (for figures).
     verbose : bool
@@ -111,6 +115,7 @@ class SvgdOptions:
     max_steps: Optional[int] = None
     initial_std: float = 1.0
     before_step: Any = None
+    max_wall_time: Optional[float] = None
     record_particles: bool = False
     verbose: bool = False
 
@@ -121,8 +126,8 @@ class SvgdOptions:
                 raise TypeError(f"SvgdOptions has no field `{name}` any more; use "
                                 f"{REMOVED_FIELDS[name]}")
             if name not in fields:
-                raise TypeError(f"SvgdOptions got an unknown field `{name}`; known: "
-                                f"{sorted(fields)}")
+                raise TypeError(f"SvgdOptions got an unknown field `{name}`"
+                                f"{_time_hint([name])}; known: {sorted(fields)}")
         for name, f in fields.items():
             object.__setattr__(self, name, kwargs.get(name, f.default))
         self.__post_init__()
@@ -137,6 +142,10 @@ class SvgdOptions:
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
         if self.max_steps is not None and not (_is_int(self.max_steps) and self.max_steps >= 1):
             raise ValueError(f"`max_steps` must be a positive int, got {self.max_steps!r}")
+        if self.max_wall_time is not None and not (
+                _is_number(self.max_wall_time) and 0 < self.max_wall_time < float("inf")):
+            raise ValueError(f"`max_wall_time` must be a positive finite number of seconds "
+                             f"or None, got {self.max_wall_time!r}")
         for name in ("record_particles", "verbose"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False, got {getattr(self, name)!r}")
@@ -210,7 +219,8 @@ class SvgdOptions:
             given["verbose"] = True          # CommonSolverOption.kPrintToConsole
         unknown = sorted(set(given) - set(fields))
         if unknown:
-            raise ValueError(f"unknown SVGD option(s) {unknown} in SolverOptions; known: "
+            raise ValueError(f"unknown SVGD option(s) {unknown} in SolverOptions"
+                             f"{_time_hint(unknown)}; known: "
                              f"{sorted(fields)}")
         kwargs = {}
         for key, value in given.items():
@@ -221,6 +231,17 @@ class SvgdOptions:
                 value = float(value)
             kwargs[key] = value
         return cls(**kwargs)
+
+
+#: Other solvers' names for a time limit; an unknown field spelt so is pointed to ours.
+_TIME_LIMIT_SPELLINGS = ("time_limit", "max_time", "max_cpu_time", "timeout", "wall_time",
+                         "time_budget", "max_seconds", "Time limit")
+
+
+def _time_hint(names) -> str:
+    if any(name in _TIME_LIMIT_SPELLINGS for name in names):
+        return " (a time budget is `max_wall_time`, in seconds)"
+    return ""
 
 
 def _same(a, b) -> bool:

@@ -43,6 +43,7 @@ _ENDINGS = {
     "max_steps": "the step budget (max_steps) ended",
     "max_outer_iterations": "the outer-iteration budget (max_outer_iterations) ended",
     "saturated": "the penalty schedule reached its cap",
+    "max_wall_time": "the time budget (max_wall_time) ended",
 }
 
 

@@ -60,7 +60,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
                            program_guess)
     with _run_mode(problem, X0, options.alpha):
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
-                                            inequality_names)
+                                            inequality_names, start)
     costs, violation = _verdict(problem, particles)
     all_feasible = bool(np.all(violation <= options.tolerance))
     if all_feasible and out.inner_converged:
@@ -149,7 +149,16 @@ def _run_mode(problem, X0, alpha: float):
         problem.smooth_costs(0.0)
 
 
-def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
+def _budget(recipe, options, started: float):
+    """The recipe's budget, with what is left of ``max_wall_time`` since ``started``."""
+    budget = recipe.budget()
+    if options.max_wall_time is None:
+        return budget
+    left = options.max_wall_time - (time.perf_counter() - started)
+    return budget._replace(max_wall_time=max(left, 0.0))
+
+
+def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names, started):
     """Start parts, the SVGD run, finish parts; the particles, the run, their reports."""
     X0, start_reports = apply_all(with_alpha(recipe.start, options.alpha), problem, X0,
                                   options.tolerance, rng)
@@ -172,8 +181,9 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
             # the exact cones.
             smooth_cones(1e-3)
         out = run(problem, X0, parts, alpha=options.alpha, tolerance=phase_tolerance,
-                  budget=recipe.budget(), record_particles=options.record_particles,
-                  progress=progress, rng=rng, on_step=getattr(problem, "visualize", None))
+                  budget=_budget(recipe, options, started),
+                  record_particles=options.record_particles, progress=progress, rng=rng,
+                  on_step=getattr(problem, "visualize", None))
     finally:
         if smooth_cones is not None:
             smooth_cones(0.0)

@@ -7,6 +7,7 @@ a fault of the machinery (a hung or dead worker, a time budget, Ctrl-C) ends the
 named error or a result that says why it ended.
 """
 import hashlib
+import time
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from pydrake.solvers import MathematicalProgram
 
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.result import SvgdStatus
+from drake_svgd.stein.finish import Restore
 
 
 def _values(z) -> np.ndarray:
@@ -81,3 +83,42 @@ def test_a_particle_ending_at_a_nan_is_reported_not_raised():
     assert result.status is SvgdStatus.INFEASIBLE_PARTICLES
     assert f"{right.size} particles end at non-finite values" in result.summary()
     assert result.best_index not in right
+
+
+# --- the time budget -------------------------------------------------------------------------
+
+def slow_program(seconds_per_call: float = 2e-3):
+    """A smooth cost that takes ``seconds_per_call`` per particle, on the unit disk."""
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+
+    def cost(z):
+        time.sleep(seconds_per_call)
+        return (z[0] - 0.3) ** 2 + (z[1] + 0.2) ** 2
+
+    prog.AddCost(cost, vars=x, description="slow")
+    prog.AddConstraint(lambda z: np.array([z[0] ** 2 + z[1] ** 2]), [-np.inf], [1.0], vars=x,
+                       description="disk")
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+def test_the_time_budget_ends_the_run_and_keeps_every_particle():
+    # About 20 ms per evaluation of the 10 particles: the default needs several seconds to
+    # converge, so a budget of 0.4 s is what ends the SVGD phase; the finish (a restoration)
+    # still runs.
+    budget = 0.4
+    options = SvgdOptions(num_particles=10, seed=0, max_wall_time=budget,
+                          finish=(Restore(),))
+    started = time.perf_counter()
+    result = SvgdSolver().Solve(slow_program(), None, options)
+    elapsed = time.perf_counter() - started
+    assert result.stop_reason == "max_wall_time"
+    assert "the time budget (max_wall_time) ended" in result.message
+    assert result.particles.shape == (10, 2) and np.all(np.isfinite(result.particles))
+    assert result.num_gradient_steps >= 1
+    assert result.restoration["finish"][0]["name"] == "restore"
+    # The SVGD phase stopped at the first step past the budget: its last record is within
+    # a generous bound of it (one step here is about 0.05 s).
+    assert result.history[-1]["wall_time"] < budget + 2.0
+    assert elapsed < budget + 10.0

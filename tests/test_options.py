@@ -77,6 +77,10 @@ def test_fields_given_replace_the_recipes():
                     r"'inequalities'\) or None, got 'Tanh'"),
     ("finish", Restore(), r"`finish` must be a tuple of parts"),
     ("verbose", "yes", r"`verbose` must be True or False, got 'yes'"),
+    ("max_wall_time", 0, r"`max_wall_time` must be a positive finite number of seconds or "
+                         r"None, got 0"),
+    ("max_wall_time", np.inf, r"`max_wall_time` must be a positive finite number .* got inf"),
+    ("max_wall_time", "60", r"`max_wall_time` must be a positive finite number .* got '60'"),
 ])
 def test_bad_values_raise_naming_the_option(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -101,6 +105,25 @@ def test_removed_fields_name_their_replacement(field, replacement):
 def test_unknown_field_raises():
     with pytest.raises(TypeError, match=r"unknown field `num_particle`; known: \[.*'alpha'"):
         SvgdOptions(num_particle=3)
+
+
+@pytest.mark.parametrize("spelling", ["time_limit", "max_time", "max_cpu_time", "timeout"])
+def test_other_solvers_spellings_of_a_time_limit_name_max_wall_time(spelling):
+    with pytest.raises(TypeError, match=rf"unknown field `{spelling}` \(a time budget is "
+                                        r"`max_wall_time`, in seconds\)"):
+        SvgdOptions(**{spelling: 10.0})
+    opts = SolverOptions()
+    opts.SetOption(SvgdSolver.id(), spelling, 10.0)
+    with pytest.raises(ValueError, match=r"in SolverOptions \(a time budget is `max_wall_time`"):
+        SvgdOptions.from_solver_options(opts)
+
+
+def test_max_wall_time_through_solver_options():
+    opts = SolverOptions()
+    opts.SetOption(SvgdSolver.id(), "max_wall_time", 2)
+    assert SvgdOptions.from_solver_options(opts).max_wall_time == 2
+    opts.SetOption(SvgdSolver.id(), "max_wall_time", 0.5)
+    assert SvgdOptions.from_solver_options(opts) == SvgdOptions(max_wall_time=0.5)
 
 
 def test_q_with_projection_is_fine():

@@ -73,6 +73,7 @@ class Budget(NamedTuple):
     inner_max_steps: int = 200
     inner_min_steps: int = 10
     inner_patience: int = 3
+    max_wall_time: Optional[float] = None    # seconds from the run's start; None: no limit
 
 
 @dataclass
@@ -88,7 +89,7 @@ class DriverOutput:
     num_evaluations: int
     wall_time: float
     stop_reason: str = "converged"   # "converged", "max_steps", "max_outer_iterations",
-                                     # "saturated"
+                                     # "saturated", "max_wall_time"
     num_rejected_steps: int = 0
     num_nonfinite: int = 0           # particle-steps held back by a non-finite value
     num_redrawn: int = 0             # initial particles moved off a non-finite point
@@ -459,6 +460,10 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
     def all_feasible(s: SteinState) -> bool:
         return bool(np.all(run_.violation(s.evaluation, s.points) <= tolerance))
 
+    def out_of_time() -> bool:
+        return (budget.max_wall_time is not None
+                and time.perf_counter() - start >= budget.max_wall_time)
+
     if all_feasible(state):
         first_feasible = 0
     if record_particles:
@@ -495,6 +500,8 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
                 num_rejected += 1
                 inner_converged = parts.stopping.converged_when_rejected(last)
                 break
+            if out_of_time():
+                break
         outer += 1
         if not fresh:
             Y, E = run_.space.evaluate(state.particles, gradients=True)
@@ -511,6 +518,9 @@ def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float =
             break
         if state.num_steps >= budget.max_steps:
             stop_reason = "max_steps"
+            break
+        if out_of_time():
+            stop_reason = "max_wall_time"
             break
         if outer >= budget.max_outer_iterations:
             stop_reason = "max_outer_iterations"
