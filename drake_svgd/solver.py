@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
-from typing import Optional, Union
+from typing import Callable, Optional, Union
 
 import numpy as np
 
@@ -48,13 +48,18 @@ def _check_interior(problem, X, formulation, names):
 
 def sample(problem: BatchedProblem, initial_guess=None,
            options: Optional[SvgdOptions] = None, *, program_guess=None,
-           inequality_names=None, decision_variables=None) -> SvgdResult:
-    """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed)."""
+           inequality_names=None, decision_variables=None,
+           before_step: Optional[Callable[[int], None]] = None) -> SvgdResult:
+    """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed).
+
+    ``before_step`` is called instead of ``options.before_step`` (the solver's, which also
+    tells an executor's workers to redraw); the result keeps ``options`` as given.
+    """
     options = options or SvgdOptions()
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
-    parts = recipe.parts(options.alpha, resample=options.before_step)
+    parts = recipe.parts(options.alpha, resample=before_step or options.before_step)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
                            initial_guess, options.num_particles, rng, options.initial_std,
                            program_guess)
@@ -199,6 +204,12 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names, star
     return particles, out, moves
 
 
+def _redraw_everywhere(before_step, parallel, step: int) -> None:
+    """The user's redraw here, then the workers' (they replay it before their next chunk)."""
+    before_step(step)
+    parallel.redrawn(step)
+
+
 class SvgdSolver:
     """Constrained Stein variational gradient descent for a pydrake MathematicalProgram.
 
@@ -219,6 +230,19 @@ class SvgdSolver:
     max_workers : int or pydrake ``Parallelism``, optional
         The most processes evaluating at once, this one included (default: the pool's
         size plus this process).
+    worker_timeout : float, optional
+        Seconds a worker may take for its chunk beyond the time this process takes for its
+        own: then the run ends with a ``TimeoutError`` naming the worker, the binding and
+        the particles (a process pool's worker is interrupted in the binding; one that
+        cannot be, and a Dask worker's task, is abandoned, a process pool's processes
+        ended so the pool can still be shut down). Default: the options' ``max_wall_time``
+        where set, else 100 times this process's own chunk time and at least 60 s.
+
+    With an executor, ``SvgdOptions.before_step`` reaches the workers: it is pickled at
+    the start of ``Solve`` and each worker calls its copy for every step, in order, before
+    it evaluates (so it must change state that the factory's program reads, e.g. a
+    module-level variable, the same at the same step index); the workers' values at the
+    probe points are checked against this process's after each redraw.
 
     Why here and not in :class:`SvgdOptions`: the options describe the algorithm and stay
     plain data (comparable, replaceable, readable from pydrake ``SolverOptions``); how the
@@ -228,7 +252,8 @@ class SvgdSolver:
     checked against, and bound to, that one program.
     """
 
-    def __init__(self, executor=None, program_factory=None, max_workers=None):
+    def __init__(self, executor=None, program_factory=None, max_workers=None,
+                 worker_timeout: Optional[float] = None):
         if executor is not None and not callable(getattr(executor, "submit", None)):
             raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
                              f"submit()), got {type(executor).__name__}")
@@ -250,9 +275,15 @@ class SvgdSolver:
                 and max_workers >= 1):
             raise ValueError(f"`max_workers` must be a positive int or None, got "
                              f"{max_workers!r}")
+        from .parallel import check_timeout
+        check_timeout(worker_timeout)
+        if worker_timeout is not None and executor is None:
+            raise ValueError("`worker_timeout` is only used with `executor`; pass an "
+                             "executor or drop the timeout")
         self.executor = executor
         self.program_factory = program_factory
         self.max_workers = max_workers
+        self.worker_timeout = worker_timeout
 
     @staticmethod
     def id():
@@ -294,12 +325,18 @@ class SvgdSolver:
         parallel = None
         if self.executor is not None:
             from .parallel import ExecutorEvaluation
+            timeout = (self.worker_timeout if self.worker_timeout is not None
+                       else options.max_wall_time)
             parallel = ExecutorEvaluation(self.executor, self.program_factory,
-                                          self.max_workers)
+                                          self.max_workers, timeout=timeout)
         adapter = ProgramAdapter(prog, parallel=parallel)
+        before_step = None
+        if parallel is not None and parallel.active and options.before_step is not None:
+            parallel.replay_redraws(options.before_step)
+            before_step = functools.partial(_redraw_everywhere, options.before_step, parallel)
         return sample(adapter, initial_guess, options, program_guess=adapter.initial_guess,
                       inequality_names=getattr(adapter, "inequality_names", None),
-                      decision_variables=prog.decision_variables())
+                      decision_variables=prog.decision_variables(), before_step=before_step)
 
     @staticmethod
     def _options(solver_options, prog=None) -> SvgdOptions:

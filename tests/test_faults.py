@@ -6,8 +6,17 @@ fault at one particle (a NaN region) is handled at that particle and never disca
 a fault of the machinery (a hung or dead worker, a time budget, Ctrl-C) ends the run with a
 named error or a result that says why it ended.
 """
+import concurrent.futures
+import functools
 import hashlib
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -15,6 +24,7 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.solvers import MathematicalProgram
 
 from drake_svgd import SvgdOptions, SvgdSolver
+from drake_svgd.parallel import WorkerTimeout
 from drake_svgd.result import SvgdStatus
 from drake_svgd.stein.finish import Restore
 
@@ -122,3 +132,209 @@ def test_the_time_budget_ends_the_run_and_keeps_every_particle():
     # a generous bound of it (one step here is about 0.05 s).
     assert result.history[-1]["wall_time"] < budget + 2.0
     assert elapsed < budget + 10.0
+
+
+# --- workers: hung, dead, raising, noisy ----------------------------------------------------
+#
+# Every pool here has one worker process and ``max_workers=2``: of 20 particles, 0-9 go to
+# the worker and 10-19 are evaluated in this process (``max_workers=3`` with two workers:
+# 0-9 and 10-19 to the workers, 20-29 here). A particle at x0 = 1.9 sits where a fault is;
+# the probe points that check a worker's program stay below x0 = 1.6.
+
+def _start(n: int = 20, faulty=(3,)):
+    X0 = np.random.default_rng(0).uniform(-1, 1, (n, 2))
+    X0[list(faulty)] = [1.9, 0.0]
+    return X0
+
+
+def faulty_program(fault: str = "none", main_pid: int = 0, marker: str = ""):
+    """x0² + x1² on the box [-2, 2]², with a fault right of x0 = 1.7, away from ``main_pid``
+    (the calling process, so only a worker meets it): "hang" sleeps (an alarm interrupts
+    the sleep), "hard_hang" sleeps with the alarm signal blocked (as compiled code that
+    never returns to Python), "die" ends the worker process (once, where ``marker`` names a
+    file that does not exist yet), "raise" raises (in any process)."""
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+
+    def cost(z):
+        here = os.getpid() == main_pid
+        if _values(z)[0] > 1.7:
+            if fault == "raise":
+                raise ValueError("bad region")
+            if fault == "hang" and not here:
+                time.sleep(60.0)
+            if fault == "hard_hang" and not here:
+                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+                time.sleep(60.0)
+            if fault == "die" and not here and not (marker and os.path.exists(marker)):
+                if marker:
+                    pathlib.Path(marker).touch()
+                os._exit(3)
+        return z[0] ** 2 + z[1] ** 2
+
+    prog.AddCost(cost, vars=x, description="faulty")
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+def _solver(executor, fault, max_workers=2, **kwargs):
+    factory = functools.partial(faulty_program, fault, os.getpid())
+    return SvgdSolver(executor=executor, program_factory=factory, max_workers=max_workers,
+                      **kwargs), factory()
+
+
+QUICK = SvgdOptions(max_steps=5, seed=0)
+
+
+def _dead(pid: int) -> bool:
+    try:
+        status = pathlib.Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return True
+    return "\nState:\tZ" in status
+
+
+def test_a_hung_worker_is_interrupted_naming_the_binding_and_the_pool_lives_on():
+    with ProcessPoolExecutor(1) as pool:
+        solver, prog = _solver(pool, "hang", worker_timeout=2)
+        with pytest.raises(WorkerTimeout, match=r"binding PyFunctionCost\[0\] 'faulty' did not "
+                                                r"return within 2 s at particles 0-9 \(worker "
+                                                r"pid \d+\); it was interrupted there"):
+            solver.Solve(prog, _start(), QUICK)
+        # Interrupted in its binding, the worker is free for the next job.
+        assert pool.submit(int, 7).result(timeout=10) == 7
+
+
+def test_a_worker_hung_beyond_interruption_is_abandoned_and_the_pool_closes():
+    pool = ProcessPoolExecutor(1)
+    try:
+        solver, prog = _solver(pool, "hard_hang", worker_timeout=2)
+        with pytest.raises(WorkerTimeout, match=r"a worker of the process pool \(pids \[\d+\]\) "
+                                                r"did not answer within 2 s .* evaluating "
+                                                r"PyFunctionCost\[0\] 'faulty' at particles "
+                                                r"0-9; the run is ended\. The pool's processes "
+                                                r"were ended"):
+            solver.Solve(prog, _start(), QUICK)
+        pids = list(pool._processes or ())
+    finally:
+        began = time.perf_counter()
+        pool.shutdown(wait=True)
+    assert time.perf_counter() - began < 30.0       # closable: nothing left to join
+    assert all(_dead(pid) for pid in pids)
+
+
+def test_a_dead_pool_worker_is_named_with_what_it_evaluated():
+    pool = ProcessPoolExecutor(1)
+    try:
+        solver, prog = _solver(pool, "die")
+        with pytest.raises(concurrent.futures.process.BrokenProcessPool,
+                           match=r"a worker process of the pool died while evaluating "
+                                 r"PyFunctionCost\[0\] 'faulty' at particles 0-9 .*shut it "
+                                 r"down and make a new one"):
+            solver.Solve(prog, _start(), QUICK)
+    finally:
+        pool.shutdown(wait=True)
+
+
+def test_an_error_in_a_chunk_names_the_global_particle_index():
+    # Particle 13 is the worker's 4th of its chunk 10-19; particle 23 is this process's.
+    with ProcessPoolExecutor(2) as pool:
+        for faulty, where in ((13, r"in worker pid \d+, particles 10-19"),
+                              (23, r"in this process, particles 20-29")):
+            solver, prog = _solver(pool, "raise", max_workers=3)
+            with pytest.raises(ValueError, match=rf"binding PyFunctionCost\[0\] 'faulty' "
+                                                 rf"\(generic path\) raised at particle "
+                                                 rf"{faulty}: ValueError: bad region \({where}\)"):
+                solver.Solve(prog, _start(30, (faulty,)), QUICK)
+
+
+def noisy_program():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    noise = np.random.default_rng()
+    prog.AddCost(lambda z: z[0] ** 2 + z[1] ** 2 + 0.01 * noise.standard_normal(), vars=x,
+                 description="noisy")
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+def test_a_noisy_cost_with_an_executor_is_refused_saying_what_differs():
+    with ProcessPoolExecutor(1) as pool:
+        solver = SvgdSolver(executor=pool, program_factory=noisy_program, max_workers=2)
+        with pytest.raises(ValueError, match=r"the program is not deterministic, so .*the program "
+                                             r"itself, not the factory, differs .*cost binding "
+                                             r"PyFunctionCost\[0\] 'noisy' values differ at "
+                                             r"probe point 0") as raised:
+            solver.Solve(noisy_program(), None, QUICK)
+    assert "does not match" not in str(raised.value)
+
+
+@pytest.mark.parametrize("timeout", [0, -1.0, float("inf"), "2", True])
+def test_a_bad_worker_timeout_raises(timeout):
+    with ProcessPoolExecutor(1) as pool:
+        with pytest.raises(ValueError, match=r"`worker_timeout` must be a positive finite "
+                                             r"number of seconds or None"):
+            SvgdSolver(executor=pool, program_factory=noisy_program, worker_timeout=timeout)
+    with pytest.raises(ValueError, match=r"`worker_timeout` is only used with `executor`"):
+        SvgdSolver(worker_timeout=5.0)
+
+
+_CTRL_C_SCRIPT = """
+import os, sys, time
+import numpy as np
+from concurrent.futures import ProcessPoolExecutor
+from pydrake.autodiffutils import AutoDiffXd
+from pydrake.solvers import MathematicalProgram
+from drake_svgd import SvgdOptions, SvgdSolver
+
+MARKER, MAIN = sys.argv[1], os.getpid()
+
+
+def program():
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+
+    def cost(z):
+        x0 = z[0].value() if isinstance(z[0], AutoDiffXd) else float(z[0])
+        if x0 > 1.7 and os.getpid() != MAIN:
+            with open(MARKER, "w") as f:
+                f.write(str(os.getpid()))
+            time.sleep(3600)
+        return z[0] ** 2 + z[1] ** 2
+
+    prog.AddCost(cost, vars=x)
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+if __name__ == "__main__":
+    X0 = np.random.default_rng(0).uniform(-1, 1, (20, 2))
+    X0[3] = [1.9, 0.0]
+    with ProcessPoolExecutor(1) as pool:
+        SvgdSolver(executor=pool, program_factory=program, max_workers=2).Solve(
+            program(), X0, SvgdOptions(max_steps=5))
+"""
+
+
+def test_ctrl_c_with_a_hung_worker_lets_the_interpreter_exit(tmp_path):
+    # A worker sleeps for an hour (no worker_timeout: the default waits 60 s); Ctrl-C in
+    # the caller must end the run and the interpreter, which joins the pool's workers.
+    script, marker = tmp_path / "hung.py", tmp_path / "worker_pid"
+    script.write_text(textwrap.dedent(_CTRL_C_SCRIPT))
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
+    child = subprocess.Popen([sys.executable, str(script), str(marker)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while not marker.exists() or not marker.read_text():
+            assert child.poll() is None and time.monotonic() < deadline, child.stderr.read()
+            time.sleep(0.1)
+        worker = int(marker.read_text())
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=30.0)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    assert child.returncode != 0 and "KeyboardInterrupt" in err
+    assert _dead(worker)
