@@ -16,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import uuid
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -25,7 +26,7 @@ from pydrake.solvers import MathematicalProgram
 
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.parallel import WorkerTimeout
-from drake_svgd.result import SvgdStatus
+from drake_svgd.result import SvgdResult, SvgdStatus
 from drake_svgd.stein.finish import Restore
 
 
@@ -338,3 +339,191 @@ def test_ctrl_c_with_a_hung_worker_lets_the_interpreter_exit(tmp_path):
             child.communicate()
     assert child.returncode != 0 and "KeyboardInterrupt" in err
     assert _dead(worker)
+
+
+# --- a redrawn objective (before_step) reaches the workers ----------------------------------
+
+_REDRAWN: dict = {}
+
+
+class Redrawer:
+    """A before_step with state: each step draws a new cost scale from its own generator
+    (so a worker must call it for every step, in order, from the caller's start state)."""
+
+    def __init__(self, key: str, seed: int = 7):
+        self.key, self.rng = key, np.random.default_rng(seed)
+
+    def __call__(self, step: int) -> None:
+        _REDRAWN[self.key] = 1.0 + float(self.rng.uniform(0.0, 3.0))
+
+
+def redrawn_program(key: str, state: dict = _REDRAWN):
+    """A cost whose scale ``state[key]`` a before_step redraws (1 before the first redraw)."""
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddCost(lambda z: state.get(key, 1.0) * ((z[0] - 0.5) ** 2 + z[1] ** 2), vars=x,
+                 description="redrawn")
+    prog.AddBoundingBoxConstraint(-2, 2, x)
+    return prog
+
+
+def _redrawn_runs(executor):
+    """The same redrawn run serially and over ``executor`` (fresh state keys for each)."""
+    results = []
+    for ex in (None, executor):
+        key = uuid.uuid4().hex
+        options = SvgdOptions(num_particles=20, max_steps=30, seed=0, step_rule="adam",
+                              before_step=Redrawer(key))
+        solver = (SvgdSolver() if ex is None else SvgdSolver(
+            executor=ex, program_factory=functools.partial(redrawn_program, key),
+            max_workers=2))
+        results.append(solver.Solve(redrawn_program(key), None, options))
+    return results
+
+
+def test_before_step_reaches_the_pool_workers_bit_for_bit():
+    with ProcessPoolExecutor(1) as pool:
+        serial, parallel = _redrawn_runs(pool)
+    np.testing.assert_array_equal(parallel.particles, serial.particles)
+    assert parallel.num_gradient_steps == serial.num_gradient_steps == 30
+
+
+def test_a_before_step_that_cannot_reach_the_workers_is_refused_by_name():
+    key = uuid.uuid4().hex
+    with ProcessPoolExecutor(1) as pool:
+        factory = functools.partial(redrawn_program, key)
+        solver = SvgdSolver(executor=pool, program_factory=factory, max_workers=2)
+        with pytest.raises(TypeError, match=r"`before_step` must be picklable to reach the "
+                                            r"executor's workers"):
+            solver.Solve(factory(), None, QUICK.replace(before_step=lambda step: None))
+        # A redraw of state that only this process's program reads (its own dict): the
+        # workers' copy of the hook changes their copy of the dict, which their program
+        # does not read. The probe check sees it after the first redraw.
+        own = {}
+        mine = functools.partial(redrawn_program, key, own)
+        with pytest.raises(ValueError, match=r"`before_step` does not reach the workers: after "
+                                             r"the redraw of step 0, binding "
+                                             r"PyFunctionCost\[0\] 'redrawn' gives"):
+            SvgdSolver(executor=pool, program_factory=mine, max_workers=2).Solve(
+                mine(), None, QUICK.replace(before_step=functools.partial(_set_scale, own,
+                                                                          key)))
+
+
+def _set_scale(state: dict, key: str, step: int) -> None:
+    state[key] = 2.0 + step
+
+
+# --- NaN regions, budgets and results over a process pool ---------------------------------
+
+def test_a_nan_region_over_a_pool_gives_the_serial_run():
+    prog = nan_region_program(5)
+    options = SvgdOptions(num_particles=30, seed=1, max_steps=40)
+    serial = SvgdSolver().Solve(prog, None, options)
+    with ProcessPoolExecutor(1) as pool:
+        parallel = SvgdSolver(executor=pool, program_factory=functools.partial(
+            nan_region_program, 5), max_workers=2).Solve(nan_region_program(5), None, options)
+    np.testing.assert_array_equal(parallel.particles, serial.particles)
+    assert parallel.nonfinite_particles.size == 0
+
+
+def test_the_time_budget_over_a_pool():
+    with ProcessPoolExecutor(1) as pool:
+        solver = SvgdSolver(executor=pool, program_factory=slow_program, max_workers=2)
+        result = solver.Solve(slow_program(), None, SvgdOptions(
+            num_particles=10, seed=0, max_wall_time=0.4, finish=(Restore(),)))
+    assert result.stop_reason == "max_wall_time" and result.particles.shape == (10, 2)
+
+
+def solve_here(seed: int = 0) -> SvgdResult:
+    """A run made in whatever process calls it (a pool worker, a Dask worker)."""
+    return SvgdSolver().Solve(faulty_program(), None, SvgdOptions(num_particles=8, seed=seed,
+                                                                  max_steps=10))
+
+
+def _check_returned(remote: SvgdResult) -> None:
+    local = solve_here()
+    np.testing.assert_array_equal(remote.particles, local.particles)
+    assert remote.status is local.status
+    # Its variables are found by name: a program built the same way here has others.
+    prog = faulty_program()
+    x = prog.decision_variables()
+    np.testing.assert_array_equal(remote.GetParticles(x), local.GetParticles(
+        local.decision_variables))
+    assert remote.ToMathematicalProgramResult(prog).num_suboptimal_solution() == 8
+    with pytest.raises(ValueError, match="built without its problem"):
+        remote.trust()
+
+
+def test_a_result_returns_from_a_pool_worker():
+    with ProcessPoolExecutor(1) as pool:
+        remote = pool.submit(solve_here).result(timeout=120)
+    _check_returned(remote)
+
+
+# --- Dask: a real LocalCluster --------------------------------------------------------------
+
+def _cluster(**config):
+    distributed = pytest.importorskip("distributed")
+    import dask
+    with dask.config.set(config):
+        cluster = distributed.LocalCluster(processes=True, n_workers=1, threads_per_worker=1,
+                                           dashboard_address=":0")
+    return distributed, cluster
+
+
+@pytest.fixture(scope="module")
+def dask_executor():
+    distributed, cluster = _cluster()
+    with cluster, distributed.Client(cluster) as client:
+        yield client.get_executor()
+
+
+def test_before_step_reaches_the_dask_workers_bit_for_bit(dask_executor):
+    serial, parallel = _redrawn_runs(dask_executor)
+    np.testing.assert_array_equal(parallel.particles, serial.particles)
+
+
+def test_nan_regions_budgets_and_results_over_dask(dask_executor):
+    options = SvgdOptions(num_particles=30, seed=2, max_steps=40)
+    serial = SvgdSolver().Solve(nan_region_program(50), None, options)
+    parallel = SvgdSolver(executor=dask_executor, program_factory=functools.partial(
+        nan_region_program, 50), max_workers=2).Solve(nan_region_program(50), None, options)
+    np.testing.assert_array_equal(parallel.particles, serial.particles)
+    budgeted = SvgdSolver(executor=dask_executor, program_factory=slow_program,
+                          max_workers=2).Solve(slow_program(), None, SvgdOptions(
+                              num_particles=10, seed=0, max_wall_time=0.4,
+                              finish=(Restore(),)))
+    assert budgeted.stop_reason == "max_wall_time"
+    _check_returned(dask_executor.submit(solve_here).result(timeout=120))
+
+
+def test_a_hung_dask_worker_is_named_and_the_cluster_closes():
+    distributed, cluster = _cluster()
+    with cluster, distributed.Client(cluster) as client:
+        solver, prog = _solver(client.get_executor(), "hang", worker_timeout=2)
+        with pytest.raises(WorkerTimeout, match=r"Dask worker tcp://[\d.:]+ did not answer "
+                                                r"within 2 s .* evaluating PyFunctionCost\[0\] "
+                                                r"'faulty' at particles 0-9"):
+            solver.Solve(prog, _start(), QUICK)
+        began = time.perf_counter()
+    assert time.perf_counter() - began < 30.0       # the busy worker does not hold it open
+
+
+def test_a_dask_worker_that_dies_once_is_retried_bit_for_bit(tmp_path):
+    serial = SvgdSolver().Solve(faulty_program(), _start(), QUICK)
+    distributed, cluster = _cluster()
+    with cluster, distributed.Client(cluster) as client:
+        factory = functools.partial(faulty_program, "die", os.getpid(),
+                                    str(tmp_path / "died"))
+        result = SvgdSolver(executor=client.get_executor(), program_factory=factory,
+                            max_workers=2).Solve(factory(), _start(), QUICK)
+    assert (tmp_path / "died").exists()             # a worker did die
+    np.testing.assert_array_equal(result.particles, serial.particles)
+
+
+def test_a_dask_worker_that_always_dies_is_a_clear_killed_worker():
+    distributed, cluster = _cluster(**{"distributed.scheduler.allowed-failures": 0})
+    with cluster, distributed.Client(cluster) as client:
+        solver, prog = _solver(client.get_executor(), "die")
+        with pytest.raises(distributed.KilledWorker, match=r"_evaluate_chunk.*died"):
+            solver.Solve(prog, _start(), QUICK)
