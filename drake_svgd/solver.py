@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import threading
 import time
 from typing import Callable, Optional, Union
 
@@ -56,6 +57,13 @@ def sample(problem: BatchedProblem, initial_guess=None,
     tells an executor's workers to redraw); the result keeps ``options`` as given.
     """
     options = options or SvgdOptions()
+    with _process_state_kept():
+        return _sample(problem, initial_guess, options, program_guess, inequality_names,
+                       decision_variables, before_step)
+
+
+def _sample(problem, initial_guess, options, program_guess, inequality_names,
+            decision_variables, before_step) -> SvgdResult:
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
@@ -84,6 +92,43 @@ def sample(problem: BatchedProblem, initial_guess=None,
         num_rejected_steps=out.num_rejected_steps, num_nonfinite=out.num_nonfinite,
         num_redrawn=out.num_redrawn, recipe=recipe,
         _trust=functools.partial(_trust, problem, particles, options.alpha), _problem=problem)
+
+
+_RUNNING = threading.Lock()
+_RUNS = {"count": 0, "limits": None}
+
+
+@contextlib.contextmanager
+def _process_state_kept():
+    """The process's BLAS/OpenMP thread limits as they were before the first of the runs
+    going on in this process, restored when the last one ends, also on error.
+
+    Why counted over runs and not per run: a run limits BLAS to one thread around its
+    kernel tiles (``threadpoolctl``, process-wide for OpenBLAS), and two runs in two
+    threads interleave those limits, so the one that exits last would otherwise restore
+    the other's limit of one thread for the whole process.
+    """
+    with _RUNNING:
+        if _RUNS["count"] == 0:
+            _RUNS["limits"] = _thread_limits()
+        _RUNS["count"] += 1
+    try:
+        yield
+    finally:
+        with _RUNNING:
+            _RUNS["count"] -= 1
+            if _RUNS["count"] == 0 and _RUNS["limits"] is not None:
+                _RUNS["limits"].restore_original_limits()
+                _RUNS["limits"] = None
+
+
+def _thread_limits():
+    """A record of the current thread-pool limits (None without threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional dependency: nothing is limited then
+        return None
+    return threadpool_limits(limits=None)
 
 
 def _verdict(problem, particles: np.ndarray):

@@ -527,3 +527,60 @@ def test_a_dask_worker_that_always_dies_is_a_clear_killed_worker():
         solver, prog = _solver(client.get_executor(), "die")
         with pytest.raises(distributed.KilledWorker, match=r"_evaluate_chunk.*died"):
             solver.Solve(prog, _start(), QUICK)
+
+
+# --- process state ----------------------------------------------------------------------
+
+_THREADS_SCRIPT = """
+import concurrent.futures, json
+import numpy as np
+from threadpoolctl import threadpool_info
+from pydrake.solvers import MathematicalProgram
+from drake_svgd import SvgdOptions, SvgdSolver
+
+
+def blas():
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def program(d=10):
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(d, "x")
+    prog.AddQuadraticCost(np.eye(d), np.zeros(d), x)
+    return prog
+
+
+def fails_at_step_5(step):
+    if step == 5:
+        raise RuntimeError("redraw failed")
+
+
+before = blas()
+runs = [SvgdOptions(num_particles=400, seed=0, max_steps=40),
+        SvgdOptions(num_particles=400, seed=1, max_steps=40, step_rule="adam",
+                    before_step=fails_at_step_5)]
+with concurrent.futures.ThreadPoolExecutor(2) as threads:
+    futures = [threads.submit(SvgdSolver().Solve, program(), None, o) for o in runs]
+    ok = futures[0].result().particles.shape == (400, 10)
+    failed = type(futures[1].exception()).__name__
+print(json.dumps({"before": before, "after": blas(), "ok": ok, "failed": failed}))
+"""
+
+
+def test_two_solves_in_two_threads_leave_the_blas_threads_as_they_were(tmp_path):
+    # In a fresh interpreter (BLAS at its own default): 400 particles in d = 10, so the
+    # kernel's tiles run with BLAS limited to one thread; one run finishes, the other
+    # raises mid-run, their limits interleave. The process keeps its BLAS threads.
+    import json
+    pytest.importorskip("threadpoolctl")
+    script = tmp_path / "threads.py"
+    script.write_text(_THREADS_SCRIPT)
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
+    done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["ok"] and report["failed"] == "RuntimeError"
+    if max(report["before"], default=1) < 2:
+        pytest.skip("BLAS runs on one thread here: there is no limit to restore")
+    assert report["after"] == report["before"]
