@@ -118,17 +118,31 @@ def _process_state_kept():
         with _RUNNING:
             _RUNS["count"] -= 1
             if _RUNS["count"] == 0 and _RUNS["limits"] is not None:
-                _RUNS["limits"].restore_original_limits()
+                for library, num_threads in _RUNS["limits"]:
+                    if library.get_num_threads() != num_threads:
+                        library.set_num_threads(num_threads)
                 _RUNS["limits"] = None
 
 
+_CONTROLLER = []
+
+
 def _thread_limits():
-    """A record of the current thread-pool limits (None without threadpoolctl)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional dependency: nothing is limited then
+    """The thread-pool libraries and their thread counts now (None without threadpoolctl).
+
+    The libraries are found once per process (a few milliseconds); reading their counts
+    then takes microseconds.
+    """
+    if not _CONTROLLER:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _CONTROLLER.append(ThreadpoolController())
+        except ImportError:  # optional dependency: nothing is limited then
+            _CONTROLLER.append(None)
+    if _CONTROLLER[0] is None:
         return None
-    return threadpool_limits(limits=None)
+    return [(library, library.get_num_threads())
+            for library in _CONTROLLER[0].lib_controllers]
 
 
 def _verdict(problem, particles: np.ndarray):
