@@ -308,22 +308,37 @@ def program():
     return prog
 
 
-if __name__ == "__main__":
+def solve(executor):
     X0 = np.random.default_rng(0).uniform(-1, 1, (20, 2))
     X0[3] = [1.9, 0.0]
-    with ProcessPoolExecutor(1) as pool:
-        SvgdSolver(executor=pool, program_factory=program, max_workers=2).Solve(
-            program(), X0, SvgdOptions(max_steps=5))
+    SvgdSolver(executor=executor, program_factory=program, max_workers=2).Solve(
+        program(), X0, SvgdOptions(max_steps=5))
+
+
+if __name__ == "__main__":
+    if sys.argv[2] == "pool":
+        with ProcessPoolExecutor(1) as pool:
+            solve(pool)
+    else:
+        import distributed
+        with distributed.LocalCluster(processes=True, n_workers=1, threads_per_worker=1,
+                                      dashboard_address=":0") as cluster, \
+                distributed.Client(cluster) as client:
+            solve(client.get_executor())
 """
 
 
-def test_ctrl_c_with_a_hung_worker_lets_the_interpreter_exit(tmp_path):
+@pytest.mark.parametrize("executor", ["pool", "dask"])
+def test_ctrl_c_with_a_hung_worker_lets_the_interpreter_exit(tmp_path, executor):
     # A worker sleeps for an hour (no worker_timeout: the default waits 60 s); Ctrl-C in
-    # the caller must end the run and the interpreter, which joins the pool's workers.
+    # the caller must end the run and the interpreter, which joins a pool's workers (and
+    # closes a Dask cluster whose worker is busy).
+    if executor == "dask":
+        pytest.importorskip("distributed")
     script, marker = tmp_path / "hung.py", tmp_path / "worker_pid"
     script.write_text(textwrap.dedent(_CTRL_C_SCRIPT))
     env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
-    child = subprocess.Popen([sys.executable, str(script), str(marker)], env=env,
+    child = subprocess.Popen([sys.executable, str(script), str(marker), executor], env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60.0
