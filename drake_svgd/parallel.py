@@ -307,7 +307,7 @@ def _evaluate_chunk(token: str, program_factory: Callable, signature: Tuple,
                            f"at particles {chunk.start}-{chunk.stop - 1} (worker pid "
                            f"{os.getpid()}); it was interrupted there") from None
     except Exception as exc:
-        raise _with_global_index(exc, chunk, f"in worker pid {os.getpid()}") from None
+        raise _with_global_index(exc, chunk, f"in worker pid {os.getpid()}") from exc
     return out, probed
 
 
@@ -362,11 +362,15 @@ class ExecutorEvaluation:
         cannot be interrupted (a hang in compiled code, a Dask worker's thread) is
         abandoned: its chunk cancelled and, for a process pool, the pool's processes
         ended so the pool can still be shut down. Default: 100 times this process's own
-        chunk time, at least 60 s.
+        chunk time, at least 60 s, and at most ``time_budget``.
+    time_budget : float, optional
+        The run's time budget (``SvgdOptions.max_wall_time``): a worker that has not
+        answered after that long has spent it all, so the default timeout is not longer.
     """
 
     def __init__(self, executor, program_factory: Callable, max_workers: Optional[int] = None,
-                 min_chunk: int = 2, timeout: Optional[float] = None):
+                 min_chunk: int = 2, timeout: Optional[float] = None,
+                 time_budget: Optional[float] = None):
         if executor is None or not callable(getattr(executor, "submit", None)):
             raise TypeError(f"`executor` must be a concurrent.futures.Executor (with submit()), "
                             f"got {type(executor).__name__}")
@@ -388,6 +392,7 @@ class ExecutorEvaluation:
         self.max_workers = int(max_workers)
         self.min_chunk = int(min_chunk)
         self.timeout = None if timeout is None else float(timeout)
+        self.time_budget = None if time_budget is None else float(time_budget)
         self.token = uuid.uuid4().hex
         self.signature: Optional[Tuple] = None
         self.probe: Optional[Tuple[np.ndarray, List[Any]]] = None
@@ -466,7 +471,8 @@ class ExecutorEvaluation:
     def _patience(self, own_seconds: float) -> float:
         if self.timeout is not None:
             return self.timeout
-        return max(_LEAST_PATIENCE, _PATIENCE_FACTOR * own_seconds)
+        patience = max(_LEAST_PATIENCE, _PATIENCE_FACTOR * own_seconds)
+        return patience if self.time_budget is None else min(patience, self.time_budget)
 
     def _shipped_names(self) -> str:
         names = ([self._adapter._costs[i].name for i in self.cost_indices]
@@ -500,7 +506,7 @@ class ExecutorEvaluation:
                                          self.constraint_indices,
                                          np.ascontiguousarray(X[own.start:]), gradients)
             except Exception as exc:
-                raise _with_global_index(exc, own, "in this process") from None
+                raise _with_global_index(exc, own, "in this process") from exc
             self._own_seconds = time.perf_counter() - began
             parts = self._collect(futures, sent) + [mine]
         except BaseException as exc:
@@ -532,7 +538,7 @@ class ExecutorEvaluation:
             return_when=concurrent.futures.FIRST_EXCEPTION)
         for f, c in zip(futures, sent):
             if f in done and f.exception() is not None:
-                raise self._worker_error(f.exception(), c, len(sent) + 1)
+                raise self._worker_error(f.exception(), c)
         if late:
             c = next(c for f, c in zip(futures, sent) if f in late)
             who = self._who(late)
@@ -549,7 +555,7 @@ class ExecutorEvaluation:
             parts.append(values)
         return parts
 
-    def _worker_error(self, exc: BaseException, chunk: Chunk, num_chunks: int):
+    def _worker_error(self, exc: BaseException, chunk: Chunk):
         """A dead process pool worker named with what it was evaluating; other errors as
         they came (a worker's own are already named and indexed)."""
         if isinstance(exc, concurrent.futures.process.BrokenProcessPool):
@@ -607,16 +613,20 @@ class ExecutorEvaluation:
         names = ([self._adapter._costs[i].name for i in self.cost_indices]
                  + [self._adapter._constraints[i].name for i in self.constraint_indices])
         for name, here, there in zip(names, self._redrawn_probe, probed):
-            if here.shape != there.shape or not np.allclose(
-                    here, there, rtol=_PROBE_RTOL, atol=_PROBE_ATOL, equal_nan=True):
+            close = (np.isclose(here, there, rtol=_PROBE_RTOL, atol=_PROBE_ATOL,
+                                equal_nan=True).all(axis=1)
+                     if here.shape == there.shape else np.zeros(len(P), dtype=bool))
+            if not close.all():
+                k = int(np.flatnonzero(~close)[0])
                 raise ValueError(
                     f"`before_step` does not reach the workers: after the redraw of step "
-                    f"{self._redraw.step}, binding {name} gives {here.ravel()[:3].tolist()} "
-                    f"at the probe points {P[:1].tolist()}... in this process and "
-                    f"{there.ravel()[:3].tolist()} in the worker of particles "
-                    f"{chunk.start}-{chunk.stop - 1}; the redraw must change state that the "
-                    "factory's program reads (e.g. a module-level variable set by a "
-                    "module-level before_step), the same at the same step index")
+                    f"{self._redraw.step}, binding {name} gives {here[k].tolist()} at probe "
+                    f"point {k} (x = {P[k].tolist()}) in this process and "
+                    f"{there[k].tolist() if here.shape == there.shape else there.shape} in "
+                    f"the worker of particles {chunk.start}-{chunk.stop - 1}; the redraw "
+                    "must change state that the factory's program reads (e.g. a "
+                    "module-level variable set by a module-level before_step), the same at "
+                    "the same step index")
 
 
 def check_timeout(timeout) -> None:

@@ -291,11 +291,12 @@ class SvgdSolver:
         size plus this process).
     worker_timeout : float, optional
         Seconds a worker may take for its chunk beyond the time this process takes for its
-        own: then the run ends with a ``TimeoutError`` naming the worker, the binding and
-        the particles (a process pool's worker is interrupted in the binding; one that
-        cannot be, and a Dask worker's task, is abandoned, a process pool's processes
-        ended so the pool can still be shut down). Default: the options' ``max_wall_time``
-        where set, else 100 times this process's own chunk time and at least 60 s.
+        own: then the run ends with a ``parallel.WorkerTimeout`` (a ``TimeoutError``)
+        naming the worker, the binding and the particles (a process pool's worker is
+        interrupted in the binding; one that cannot be, and a Dask worker's task, is
+        abandoned, a process pool's processes ended so the pool can still be shut down).
+        Default: 100 times this process's own chunk time, at least 60 s and at most the
+        options' ``max_wall_time``.
 
     With an executor, ``SvgdOptions.before_step`` reaches the workers: it is pickled at
     the start of ``Solve`` and each worker calls its copy for every step, in order, before
@@ -384,10 +385,9 @@ class SvgdSolver:
         parallel = None
         if self.executor is not None:
             from .parallel import ExecutorEvaluation
-            timeout = (self.worker_timeout if self.worker_timeout is not None
-                       else options.max_wall_time)
             parallel = ExecutorEvaluation(self.executor, self.program_factory,
-                                          self.max_workers, timeout=timeout)
+                                          self.max_workers, timeout=self.worker_timeout,
+                                          time_budget=options.max_wall_time)
         adapter = ProgramAdapter(prog, parallel=parallel)
         before_step = None
         if parallel is not None and parallel.active and options.before_step is not None:

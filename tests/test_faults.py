@@ -590,7 +590,11 @@ def test_two_solves_in_two_threads_leave_the_blas_threads_as_they_were(tmp_path)
     pytest.importorskip("threadpoolctl")
     script = tmp_path / "threads.py"
     script.write_text(_THREADS_SCRIPT)
-    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1]))
+    # A Dask LocalCluster sets these in its caller's environment (for its workers) and
+    # leaves them: without them BLAS takes its own default.
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["PYTHONPATH"] = str(pathlib.Path(__file__).parents[1])
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
