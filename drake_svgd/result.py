@@ -478,8 +478,9 @@ class SvgdResult:
         for name in ("options", "recipe", "history", "restoration"):
             state[name] = _portable(state[name])
         state["_names"] = self.variable_names
-        state["_ids"] = (None if self.decision_variables is None
-                         else tuple(int(v.get_id()) for v in self.decision_variables))
+        # Variable ids of this process, by column (a copy of a copy keeps them too).
+        state["_ids"] = (tuple(int(i) for i in sorted(self._index, key=self._index.get))
+                         if self._index else None)
         state["_origin"] = _origin()
         state["_live"] = _register_live(self)
         return state

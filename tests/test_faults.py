@@ -524,24 +524,29 @@ def test_a_hung_dask_worker_is_named_and_the_cluster_closes():
     assert time.perf_counter() - began < 30.0       # the busy worker does not hold it open
 
 
-def test_a_dask_worker_that_dies_once_is_retried_bit_for_bit(tmp_path):
-    serial = SvgdSolver().Solve(faulty_program(), _start(), QUICK)
-    distributed, cluster = _cluster()
+@pytest.fixture(scope="module")
+def dying_executor():
+    """A cluster that retries a task once after its worker died (then KilledWorker)."""
+    distributed, cluster = _cluster(**{"distributed.scheduler.allowed-failures": 1})
     with cluster, distributed.Client(cluster) as client:
-        factory = functools.partial(faulty_program, "die", os.getpid(),
-                                    str(tmp_path / "died"))
-        result = SvgdSolver(executor=client.get_executor(), program_factory=factory,
-                            max_workers=2).Solve(factory(), _start(), QUICK)
+        yield distributed, client.get_executor()
+
+
+def test_a_dask_worker_that_dies_once_is_retried_bit_for_bit(dying_executor, tmp_path):
+    _, executor = dying_executor
+    serial = SvgdSolver().Solve(faulty_program(), _start(), QUICK)
+    factory = functools.partial(faulty_program, "die", os.getpid(), str(tmp_path / "died"))
+    result = SvgdSolver(executor=executor, program_factory=factory, max_workers=2).Solve(
+        factory(), _start(), QUICK)
     assert (tmp_path / "died").exists()             # a worker did die
     np.testing.assert_array_equal(result.particles, serial.particles)
 
 
-def test_a_dask_worker_that_always_dies_is_a_clear_killed_worker():
-    distributed, cluster = _cluster(**{"distributed.scheduler.allowed-failures": 0})
-    with cluster, distributed.Client(cluster) as client:
-        solver, prog = _solver(client.get_executor(), "die")
-        with pytest.raises(distributed.KilledWorker, match=r"_evaluate_chunk.*died"):
-            solver.Solve(prog, _start(), QUICK)
+def test_a_dask_worker_that_always_dies_is_a_clear_killed_worker(dying_executor):
+    distributed, executor = dying_executor
+    solver, prog = _solver(executor, "die")
+    with pytest.raises(distributed.KilledWorker, match=r"_evaluate_chunk.*died"):
+        solver.Solve(prog, _start(), QUICK)
 
 
 # --- process state ----------------------------------------------------------------------
