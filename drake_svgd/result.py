@@ -579,7 +579,7 @@ class SvgdResult:
                 "status": self.status.value, "history": history,
                 **{name: getattr(self, name) for name in _SAVED_SCALARS},
                 "options": self.options, "recipe": self.recipe,
-                "restoration": self.restoration}
+                "restoration": self.restoration, "check": _check_data(self.check)}
         arrays["meta"] = np.array(json.dumps(_json_data(meta)))
         with open(path, "wb") as f:
             np.savez_compressed(f, **arrays)
@@ -611,11 +611,43 @@ class SvgdResult:
                    history=history, options=_from_json(meta["options"]),
                    recipe=_from_json(meta["recipe"]),
                    restoration=_from_json(meta["restoration"]),
-                   _names=names, _by_name={} if names is None else _unique_names(names),
+                   check=_check_from_data(meta.get("check")), _names=names, _by_name={} if names is None else _unique_names(names),
                    **{name: meta[name] for name in _SAVED_SCALARS})
 
 
 # --- persistence helpers ---------------------------------------------------------------------
+
+def _check_data(check) -> Optional[dict]:
+    """The check (a ``MoveTrust``, its ``ModeCheck`` inside) as plain data."""
+    if check is None:
+        return None
+    data = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in check._asdict().items() if k != "modes"}
+    data["reasons"] = list(check.reasons)
+    modes = getattr(check, "modes", None)
+    if modes is not None:
+        data["modes"] = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else
+                             list(v) if isinstance(v, tuple) else v)
+                         for k, v in modes._asdict().items()}
+    return data
+
+
+def _check_from_data(data: Optional[dict]):
+    """The check rebuilt from :func:`_check_data`."""
+    if data is None:
+        return None
+    from .stein.discrepancy import MoveTrust
+    from .stein.modes import ModeCheck
+    data = dict(data)
+    modes = data.pop("modes", None)
+    if modes is not None:
+        modes = ModeCheck(**{k: (np.asarray(v, float) if k in ("shares", "masses", "errors")
+                                 else tuple(v) if k == "reasons" else v)
+                             for k, v in modes.items()})
+    data["jump_ratio"] = np.asarray(data["jump_ratio"], float)
+    data["reasons"] = tuple(data["reasons"])
+    return MoveTrust(**data, modes=modes)
+
 
 _FORMAT, _FORMAT_VERSION = "drake_svgd.SvgdResult", 1
 

@@ -501,6 +501,9 @@ def test_save_and_load_give_the_result_back_by_variable_name(kept_run, tmp_path)
     trust = loaded.restoration["finish"][-1]["trust"]
     assert type(trust) is type(result.trust_summary())
     assert trust.trusted == result.trust_summary().trusted
+    # The verdict travels with it: the check, and so the status's message.
+    assert loaded.check.trusted == result.check.trusted
+    assert loaded.check.reasons == result.check.reasons and loaded.message == result.message
     # Options and recipe: plain fields as they were, objects by description.
     assert loaded.options.seed == 1 and loaded.options.num_particles == 12
     assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
