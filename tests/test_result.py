@@ -501,9 +501,23 @@ def test_save_and_load_give_the_result_back_by_variable_name(kept_run, tmp_path)
     trust = loaded.restoration["finish"][-1]["trust"]
     assert type(trust) is type(result.trust_summary())
     assert trust.trusted == result.trust_summary().trusted
-    # The verdict travels with it: the check, and so the status's message.
-    assert loaded.check.trusted == result.check.trusted
+    assert loaded.check is None and result.check is None and loaded.message == result.message
+
+
+def test_save_and_load_keep_the_check_behind_the_status(tmp_path):
+    # A converged default run on two modes: its check (moves and the modes' weights) is
+    # what its status says; the loaded result says the same.
+    from drake_svgd.problems.exact_targets import make_exact_target
+    target = make_exact_target("double_well", num_vars=2, alpha=3.0)
+    prog, _ = target.build()
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=100, alpha=3.0,
+                                                        seed=0))
+    result.save(tmp_path / "r.npz")
+    loaded = SvgdResult.load(tmp_path / "r.npz")
+    assert result.check is not None and result.check.modes is not None
+    assert loaded.check.trusted == result.check.trusted == loaded.is_success()
     assert loaded.check.reasons == result.check.reasons and loaded.message == result.message
+    np.testing.assert_array_equal(loaded.check.modes.shares, result.check.modes.shares)
     # Options and recipe: plain fields as they were, objects by description.
     assert loaded.options.seed == 1 and loaded.options.num_particles == 12
     assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
