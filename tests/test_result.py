@@ -502,6 +502,13 @@ def test_save_and_load_give_the_result_back_by_variable_name(kept_run, tmp_path)
     assert type(trust) is type(result.trust_summary())
     assert trust.trusted == result.trust_summary().trusted
     assert loaded.check is None and result.check is None and loaded.message == result.message
+    # Options and recipe: plain fields as they were, objects by description.
+    assert loaded.options.seed == 1 and loaded.options.num_particles == 12
+    assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
+        (result.recipe.name, result.recipe.penalty_cap, result.recipe.max_steps)
+    assert loaded.recipe.finish[0] == NotKept(repr(result.recipe.finish[0]))
+    with pytest.raises(TypeError, match="<lambda>.* was not kept with the result"):
+        loaded.options.before_step(0)
 
 
 def test_save_and_load_keep_the_check_behind_the_status(tmp_path):
@@ -518,13 +525,6 @@ def test_save_and_load_keep_the_check_behind_the_status(tmp_path):
     assert loaded.check.trusted == result.check.trusted == loaded.is_success()
     assert loaded.check.reasons == result.check.reasons and loaded.message == result.message
     np.testing.assert_array_equal(loaded.check.modes.shares, result.check.modes.shares)
-    # Options and recipe: plain fields as they were, objects by description.
-    assert loaded.options.seed == 1 and loaded.options.num_particles == 12
-    assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
-        (result.recipe.name, result.recipe.penalty_cap, result.recipe.max_steps)
-    assert loaded.recipe.finish[0] == NotKept(repr(result.recipe.finish[0]))
-    with pytest.raises(TypeError, match="<lambda>.* was not kept with the result"):
-        loaded.options.before_step(0)
 
 
 def test_the_saved_file_is_plain_npz_and_json(kept_run, tmp_path):
