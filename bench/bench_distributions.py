@@ -30,10 +30,18 @@ An ``exact`` row under each target scores one exact set the same way (what a per
 sampler gets), and ``--null-sets`` further exact sets give the trust measure's false-alarm
 count (1 % expected).
 
+Then two more tables (``bench/modes_and_stiffness.py``): the share of each mode against its
+exact mass on the double wells, the 10 : 3 : 1 mixture, the hyperbola's arcs and the
+acrobot's elbow branches (n = 300, ``--mode-seeds`` seeds), beside BlackJAX's adaptive
+tempered SMC and SVGD where JAX can write the target, with the time to the mass target;
+and each eigen-direction's variance on the Gaussians on linear equalities (condition 1e2
+and 1e4, d = 20; d = 100 with ``--full``) beside exact draws of the same size.
+
 Usage::
 
     python bench/bench_distributions.py [--n 100] [--dims 2 10] [--full]
                                         [--option max_steps=2000 --option method=p]
+                                        [--mode-seeds 5] [--stiff-seeds 2] [--no-peers]
                                         [--json bench/results/distributions.json]
 """
 from __future__ import annotations
@@ -49,6 +57,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from modes_and_stiffness import mode_markdown, mode_rows, stiff_markdown, stiff_rows  # noqa: E402,I001
 from reporting import machine, write_json  # noqa: E402
 
 from drake_svgd import SvgdOptions, SvgdSolver  # noqa: E402
@@ -198,6 +207,14 @@ def main(argv=None) -> int:
                     help="further exact sets per target for the trust measure's false alarms")
     ap.add_argument("--no-exact-rows", action="store_true",
                     help="leave out the exact-sample sanity rows")
+    ap.add_argument("--mode-seeds", type=int, default=5,
+                    help="seeds of the mode-weight rows (n = 300 each)")
+    ap.add_argument("--stiff-seeds", type=int, default=2,
+                    help="seeds of the stiff rows (n = 200 each; d = 100 with --full)")
+    ap.add_argument("--no-modes", action="store_true",
+                    help="leave out the mode-weight and stiff tables")
+    ap.add_argument("--no-peers", action="store_true",
+                    help="the mode-weight table without BlackJAX")
     ap.add_argument("--json", default=os.path.join(
         os.path.dirname(os.path.abspath(__file__)), "results", "distributions.json"))
     args = ap.parse_args(argv)
@@ -233,6 +250,20 @@ def main(argv=None) -> int:
             f"{r['target']} {r['null_flagged']}/{r['null_sets']}" for r in nulls))
     out = {"n": args.n, "dims": dims, "options": {k: repr(v) for k, v in options.items()},
            "references": args.references, **machine(), "rows": rows}
+    if not args.no_modes:
+        def say(text):
+            print(text, file=sys.stderr, flush=True)
+        modes = mode_rows(300, args.mode_seeds, peers=not args.no_peers, log=say)
+        print(f"\nMode weights: the default (n = 300, {args.mode_seeds} seeds) against exact "
+              "masses, beside BlackJAX; error = mean share minus mass over one run's "
+              "binomial standard error\n")
+        print(mode_markdown(modes))
+        stiff = stiff_rows(200, args.stiff_seeds, dims=(20, 100) if args.full else (20,),
+                           log=say)
+        print(f"\nStiff directions: Gaussians on five linear equalities (n = 200, "
+              f"{args.stiff_seeds} seeds pooled; in brackets the same for exact draws)\n")
+        print(stiff_markdown(stiff))
+        out.update({"modes": modes, "stiff": stiff})
     if args.json:
         write_json(args.json, out)
     return 0

@@ -611,7 +611,8 @@ class SvgdResult:
                    history=history, options=_from_json(meta["options"]),
                    recipe=_from_json(meta["recipe"]),
                    restoration=_from_json(meta["restoration"]),
-                   check=_check_from_data(meta.get("check")), _names=names, _by_name={} if names is None else _unique_names(names),
+                   check=_check_from_data(meta.get("check")), _names=names,
+                   _by_name={} if names is None else _unique_names(names),
                    **{name: meta[name] for name in _SAVED_SCALARS})
 
 
