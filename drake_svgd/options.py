@@ -2,9 +2,9 @@
 
 A run is a recipe (``method``: a name in ``stein.methods.RECIPES`` or a ``Recipe``) plus the
 user's size, temperature and seed. The part fields (``formulation``, ``kernel``,
-``step_rule``, ``preconditioner``, ``stopping``, ``box``, ``start``, ``finish``) and the
-step budget default to None, meaning "the recipe's"; a value given here replaces the
-recipe's. The rest of a recipe (its schedule, its p-method settings) changes through
+``step_rule``, ``preconditioner``, ``stopping``, ``start``, ``finish``) and the step budget
+default to None, meaning "the recipe's"; a value given here replaces the recipe's (each a
+configured object, or a name). The rest of a recipe (its box, its budgets) changes through
 ``method=RECIPES[name].replace(...)``; how the program is evaluated (an executor) is the
 solver object's (``SvgdSolver(executor=...)``).
 """
@@ -22,7 +22,6 @@ SOLVER_NAME = "SVGD"
 #: and 2.
 METHODS = ("hybrid", "Q", "p")
 KERNELS = ("rbf", "independent")
-BOX_CHOICES = ("project", "reflect", "tanh", "sigmoid", "sin", "inequalities")
 
 #: Fields that hold objects (parts, callables): not representable in pydrake SolverOptions.
 OBJECT_FIELDS = ("start", "finish", "preconditioner", "stopping", "before_step")
@@ -33,15 +32,17 @@ REMOVED_FIELDS = {
                               "formulation=AugmentedLagrangian(initial_penalty=10.0)",
     "step_parameters": "a configured object, e.g. step_rule=Adam(step_size=1e-2)",
     "bandwidth_factor": "kernel=RBFKernel(bandwidth_factor=...)",
-    "include_log_det": "method=RECIPES['p'].replace(include_log_det=...)",
-    "pooling": "method=RECIPES['p'].replace(pooling=...)",
-    "inner_max_steps": "method=RECIPES[name].replace(inner_max_steps=...)",
-    "max_outer_iterations": "method=RECIPES[name].replace(max_outer_iterations=...) (the "
-                            "outer loop's length belongs to the recipe's penalty schedule; "
-                            "the run's budget is `max_steps`)",
+    "include_log_det": "method=RECIPES['p'].replace(box=Tanh(include_log_det=...))",
+    "pooling": "formulation=AugmentedLagrangian(pooling=...)",
+    "inner_max_steps": "method=RECIPES[name].replace(budget=Budget(inner_max_steps=...))",
+    "max_outer_iterations": "method=RECIPES[name].replace(budget=Budget("
+                            "max_outer_iterations=...)) (the outer loop's length belongs to "
+                            "the recipe's penalty schedule; the run's budget is `max_steps`)",
     "inner_tolerance": "stopping=DisplacementTest(tolerance=...)",
-    "hybrid_max_penalty": "method=RECIPES['hybrid'].replace(penalty_cap=...)",
-    "hybrid_tolerance": "method=RECIPES['hybrid'].replace(phase_tolerance=...)",
+    "hybrid_max_penalty": "formulation=AugmentedLagrangian(max_penalty=PerAlpha(...))",
+    "hybrid_tolerance": "stopping=StationarityTest(phase_tolerance=...)",
+    "box": "method=RECIPES[name].replace(box=...) (how bounds are kept is the method's)",
+    "initial_std": "initial_guess=<an (n, d) array of initial particles>",
     "restore_infeasible": "finish=(Restore(),)",
     "feasibility_phase": "start=(InteriorStart(),)",
     "cost_hessian": "preconditioner=GaussNewton(cost_hessian)",
@@ -76,7 +77,6 @@ class SvgdOptions:
         ``GaussNewton(cost_hessian)``, ``ConstantMetric(P)`` or a constant SPD matrix P.
     stopping : object, optional
         The inner-loop test: ``StationarityTest(tolerance)``, ``DisplacementTest(tolerance)``.
-    box : {"project", "tanh", "sigmoid", "sin", "inequalities"}, optional
     start, finish : tuple of parts, optional
         Moves before / after SVGD (``stein.finish``: ``Restore()``, ``Reseed()``,
         ``Project(fn)``, ``InteriorStart()``); they never move a feasible particle.
@@ -84,8 +84,6 @@ class SvgdOptions:
         Max violation (equalities, inequalities, box) for a particle to count as feasible.
     max_steps : int, optional
         The budget of gradient steps in total.
-    initial_std : float
-        Standard deviation of the initial draw in unbounded coordinates.
     before_step : callable, optional
         ``before_step(step_index)`` before every gradient step, to redraw a stochastic
         objective (e.g. a point subset); pair it with ``step_rule="adam"`` or ``"fixed"``.
@@ -108,12 +106,10 @@ class SvgdOptions:
     step_rule: Any = None
     preconditioner: Any = None
     stopping: Any = None
-    box: Optional[str] = None
     start: Any = None
     finish: Any = None
     tolerance: float = 1e-6
     max_steps: Optional[int] = None
-    initial_std: float = 1.0
     before_step: Any = None
     max_wall_time: Optional[float] = None
     record_particles: bool = False
@@ -136,7 +132,7 @@ class SvgdOptions:
         from .stein.methods import get_recipe
         if not (_is_int(self.num_particles) and self.num_particles >= 1):
             raise ValueError(f"`num_particles` must be a positive int, got {self.num_particles!r}")
-        for name in ("alpha", "tolerance", "initial_std"):
+        for name in ("alpha", "tolerance"):
             value = getattr(self, name)
             if not (_is_number(value) and 0 < value < float("inf")):
                 raise ValueError(f"`{name}` must be a positive finite number, got {value!r}")
@@ -149,15 +145,10 @@ class SvgdOptions:
         for name in ("record_particles", "verbose"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be True or False, got {getattr(self, name)!r}")
-        recipe = get_recipe(self.method)
+        get_recipe(self.method)
         if isinstance(self.kernel, str) and self.kernel not in KERNELS:
             raise ValueError(f"`kernel` must be one of {KERNELS} or a kernel object, "
                              f"got {self.kernel!r}")
-        if self.box is not None and self.box not in BOX_CHOICES:
-            raise ValueError(f"`box` must be one of {BOX_CHOICES} or None, got {self.box!r}")
-        if recipe.direction == "Q" and self.box not in (None, "project", "reflect"):
-            raise ValueError(f"the Q method handles the box by projection; `box`={self.box!r} "
-                             "is for the p method")
         for name in ("start", "finish"):
             value = getattr(self, name)
             if value is not None:
@@ -174,15 +165,10 @@ class SvgdOptions:
         from .stein.methods import get_recipe
         recipe = get_recipe(self.method)
         changes = {name: getattr(self, name) for name in
-                   ("formulation", "kernel", "step_rule", "box", "start", "finish",
-                    "max_steps") if getattr(self, name) is not None}
-        if "formulation" in changes:
-            changes["formulation_parameters"] = {}
-        if "step_rule" in changes:
-            changes["step_parameters"] = {}
-        for name in ("preconditioner", "stopping"):
-            if getattr(self, name) is not None:
-                changes[name] = getattr(self, name)
+                   ("formulation", "kernel", "step_rule", "preconditioner", "stopping",
+                    "start", "finish") if getattr(self, name) is not None}
+        if self.max_steps is not None:
+            changes["budget"] = recipe.budget._replace(max_steps=self.max_steps)
         return recipe.replace(**changes) if changes else recipe
 
     def changed_fields(self) -> dict:

@@ -21,7 +21,7 @@ import numpy as np
 
 from .options import SOLVER_NAME, SvgdOptions
 from .result import SvgdResult, SvgdStatus
-from .stein.drivers import nonfinite_rows, run
+from .stein.drivers import OnStep, Progress, RecordParticles, nonfinite_rows, run
 from .stein.finish import apply_all, with_alpha
 from .stein.initial import initial_particles
 from .stein.methods import for_problem
@@ -67,13 +67,13 @@ def _sample(problem, initial_guess, options, program_guess, inequality_names,
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
-    parts = recipe.parts(options.alpha, resample=before_step or options.before_step)
+    parts = recipe.parts(options.alpha)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
-                           initial_guess, options.num_particles, rng, options.initial_std,
-                           program_guess)
+                           initial_guess, options.num_particles, rng, 1.0, program_guess)
     with _run_mode(problem, X0, options.alpha):
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
-                                            inequality_names, start)
+                                            inequality_names, start,
+                                            before_step or options.before_step)
     costs, violation = _verdict(problem, particles)
     all_feasible = bool(np.all(violation <= options.tolerance))
     check = None
@@ -260,39 +260,41 @@ def _run_mode(problem, X0, alpha: float):
 
 def _budget(recipe, options, started: float):
     """The recipe's budget, with what is left of ``max_wall_time`` since ``started``."""
-    budget = recipe.budget()
+    budget = recipe.budget
     if options.max_wall_time is None:
         return budget
     left = options.max_wall_time - (time.perf_counter() - started)
     return budget._replace(max_wall_time=max(left, 0.0))
 
 
-def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names, started):
+def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names, started,
+                before_step=None):
     """Start parts, the SVGD run, finish parts; the particles, the run, their reports."""
     X0, start_reports = apply_all(with_alpha(recipe.start, options.alpha), problem, X0,
                                   options.tolerance, rng)
     _check_interior(problem, X0, parts.formulation, inequality_names)
-    phase_tolerance = (options.tolerance if recipe.phase_tolerance is None
-                       else max(recipe.phase_tolerance, options.tolerance))
     bar = None
-    progress = None
+    observers = [RecordParticles()] if options.record_particles else []
     if options.verbose:
         from tqdm.auto import tqdm
-        bar = tqdm(total=recipe.max_steps, desc=f"SVGD {recipe.name}", unit="step")
+        bar = tqdm(total=recipe.budget.max_steps, desc=f"SVGD {recipe.name}", unit="step")
 
         def progress(info):
             bar.n = info["steps"]
             bar.set_postfix(feasible=f"{info['feasible']:.3f}", step=f"{info['step_size']:.2g}")
+        observers.append(Progress(progress, options.tolerance))
+    visualize = getattr(problem, "visualize", None)
+    if visualize is not None:
+        observers.append(OnStep(visualize))
     smooth_cones = getattr(problem, "smooth_cones", None)
     try:
         if smooth_cones is not None:
             # Only while SVGD moves the particles: the finish parts restore and move them on
             # the exact cones.
             smooth_cones(1e-3)
-        out = run(problem, X0, parts, alpha=options.alpha, tolerance=phase_tolerance,
-                  budget=_budget(recipe, options, started),
-                  record_particles=options.record_particles, progress=progress, rng=rng,
-                  on_step=getattr(problem, "visualize", None))
+        out = run(problem, X0, parts, alpha=options.alpha, tolerance=options.tolerance,
+                  budget=_budget(recipe, options, started), rng=rng, observers=observers,
+                  before_step=before_step)
     finally:
         if smooth_cones is not None:
             smooth_cones(0.0)

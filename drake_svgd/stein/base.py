@@ -14,8 +14,8 @@ import numpy as np
 from .kernels import KernelEvaluation
 from .problem import BatchedProblem, Evaluation
 
-__all__ = ["SteinState", "StepInfo", "Geometry", "Direction", "Preconditioner",
-           "StoppingTest", "Finisher", "StochasticProblem"]
+__all__ = ["SteinState", "StepInfo", "Geometry", "Direction", "Preconditioner", "StepRule",
+           "StoppingTest", "Observer", "Finisher", "StochasticProblem"]
 
 
 class SteinState(NamedTuple):
@@ -78,7 +78,11 @@ class Direction(Protocol):
 
 class Preconditioner(Protocol):
     """phi -> P phi, and the squared norm of the step in the metric the step rule uses;
-    ``init``/``observe`` carry what it learns from the particles' steps (or None)."""
+    ``init``/``observe`` carry what it learns from the particles' steps (None for a metric
+    that learns nothing); ``coupled`` when it couples the coordinates (a coordinate held at
+    a bound then changes the others' steps)."""
+
+    coupled: bool
 
     def check(self, num_vars: int) -> None: ...
 
@@ -86,18 +90,48 @@ class Preconditioner(Protocol):
 
     def observe(self, state: Any, s: np.ndarray, y: np.ndarray, moved: np.ndarray) -> Any: ...
 
-    def __call__(self, phi: np.ndarray, geometry: Geometry, context) -> Tuple[np.ndarray,
-                                                                               np.ndarray]: ...
+    def __call__(self, phi: np.ndarray, geometry: Geometry, context) -> np.ndarray: ...
+
+    def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray: ...
+
+
+class StepRule(Protocol):
+    """How far the particles move along phi (``stein.step_size``)."""
+
+    def init(self, X: np.ndarray) -> Any: ...
+
+    def capped_trial(self, state: Any, X: np.ndarray, phi: np.ndarray,
+                     max_displacement: Optional[float] = None) -> Optional[np.ndarray]: ...
+
+    def step(self, state: Any, X: np.ndarray, phi: np.ndarray, objective, base: np.ndarray,
+             slope: np.ndarray, phi_norm_sq: np.ndarray, project,
+             max_displacement: Optional[float] = None): ...
 
 
 class StoppingTest(Protocol):
-    """When an inner loop has converged: ``update`` says whether a step was quiet."""
+    """When an inner loop has converged (``update`` says whether a step was quiet), and
+    when the run has (``phase_tolerance``, ``stop_at_limit``; see ``stein.stopping``)."""
+
+    phase_tolerance: Optional[float]
+    stop_at_limit: bool
 
     def init(self) -> Any: ...
 
     def update(self, state: Any, info: StepInfo, X: np.ndarray) -> Tuple[Any, bool]: ...
 
     def converged_when_rejected(self, info: StepInfo) -> bool: ...
+
+
+class Observer(Protocol):
+    """Sees a run without changing it: ``start`` (True asks for a history entry at step 0),
+    ``step`` after every step (``fresh``: the state's evaluation is at its particles),
+    ``outer`` with each outer iteration's history entry (it may add to it)."""
+
+    def start(self, state: SteinState) -> bool: ...
+
+    def step(self, state: SteinState, info: StepInfo, fresh: bool) -> None: ...
+
+    def outer(self, state: SteinState, entry: dict) -> None: ...
 
 
 class Finisher(Protocol):

@@ -2,41 +2,50 @@
 
 A :class:`Parts` names what a method is made of (``stein.methods`` builds them by name):
 the direction (Q or p, ``stein.directions``), the formulation L_theta, the kernel, the step
-rule, the preconditioner, the inner-loop stopping test and the box handling. One step:
+rule, the preconditioner, the inner-loop stopping test, the box (``stein.box``) and the
+parts that move the particles once as the penalty schedule reaches its limit. One step
+(paper Alg. 1 line 6, Alg. 2 line 5):
 
-1. the geometry at the particles (gradients through the box map, grad L_theta, the kernel);
-2. phi from the direction, then the preconditioner, solved without the coordinates held on
-   a projected bound (projected Newton) or pushed through one by the step rule's first
-   trial (those go to the bound at that trial); a particle on a bound does not push
-   through it;
-   a learning preconditioner (secant curvature) observes each accepted step;
-3. the step rule moves the particles along phi, testing trial points on
-   sum_i U_i (U_i = alpha f + L_theta - log|det m'|, the paper's line-search objective);
-4. the accepted particles' evaluation with gradients for the next step: the accepted
-   trial's own when the problem's gradients come free with its values, else a new one.
+1. the geometry at the particles: U_i = alpha f + L_theta - log|det m'| (the paper's
+   line-search objective), its gradient through the box map, the kernel;
+2. phi from the direction, then the metric, solved without the coordinates the box holds
+   (on a bound the direction pushes through, or pushed through one by the step rule's first
+   trial: those go to the bound at that trial);
+3. the step rule moves the particles along phi, testing trial points on sum_i U_i;
+4. the accepted particles' evaluation with gradients for the next step (the accepted
+   trial's own when the problem's gradients come free with its values), and what the
+   metric learns from the step.
 
 A non-finite value or gradient is a fault of that particle only: a trial point where the
-objective is not finite is rejected for that particle (it stays, the others move), and a
-particle whose accepted point has a non-finite gradient goes back to where it was. Both are
-counted in the step's info. The inner loop ends when the stopping test has seen
-``inner_patience`` quiet steps (after ``inner_min_steps``), when a step is rejected, or at
-``inner_max_steps``; then theta is updated (per particle in Q, pooled in p). When that update
-brings the schedule to its cap (the last stage), the ``at_cap`` parts move the particles
-first (e.g. a restoration onto the set: the stiff last stage then starts where its
-multipliers are small and the Gauss-Newton metric is close to the Hessian). The run ends
-when, at the end of a converged inner loop, every particle is feasible, or at a budget.
+objective is not finite is rejected for that particle, and a particle whose accepted point
+has a non-finite gradient goes back to where it was; both are counted. The inner loop ends
+when the stopping test has seen ``inner_patience`` quiet steps (after ``inner_min_steps``),
+when a step is rejected, or at ``inner_max_steps``; then theta is updated (per particle in
+Q, pooled in p), and when that update brings the schedule to its limit the ``at_cap`` parts
+move the particles first. The run ends when the stopping part says so (``phase_tolerance``,
+``stop_at_limit``) or at a budget. Observers (:class:`RecordParticles`, :class:`Progress`,
+:class:`OnStep`) see the run; they never change it.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, List, NamedTuple, Optional
+from typing import Any, Callable, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from .base import Geometry, SteinState, StepInfo
-from .box import Projection, make_box_handler
+from .base import (
+    Direction,
+    Geometry,
+    Observer,
+    Preconditioner,
+    SteinState,
+    StepInfo,
+    StepRule,
+    StoppingTest,
+)
+from .box import Clip, InequalityBox, make_box
 from .directions import DIRECTIONS
 from .kernels import Kernel, KernelEvaluation
 from .preconditioners import CurvatureContext, Identity
@@ -44,26 +53,21 @@ from .problem import BatchedProblem, Evaluation, max_violation
 from .stopping import DisplacementTest
 
 __all__ = ["METHODS", "Parts", "Budget", "DriverOutput", "init", "build_step", "run",
-           "InequalityBox", "nonfinite_rows"]
+           "InequalityBox", "nonfinite_rows", "RecordParticles", "Progress", "OnStep"]
 
 METHODS = tuple(DIRECTIONS)
 
 
 class Parts(NamedTuple):
-    """What a method is made of (objects; ``stein.methods`` builds them by name)."""
+    """What a method is made of (``stein.methods`` builds them by name)."""
 
-    direction: Any
+    direction: Direction
     formulation: Any
     kernel: Kernel
-    step_rule: Any
-    preconditioner: Any = Identity()
-    stopping: Any = DisplacementTest()
-    box: str = "project"
-    include_log_det: bool = True
-    pooling: str = "min"
-    stop_when_saturated: bool = False
-    trust_radius: float = 0.2
-    resample: Optional[Callable[[int], None]] = None   # a stochastic objective's redraw
+    step_rule: StepRule
+    preconditioner: Preconditioner = Identity()
+    stopping: StoppingTest = DisplacementTest()
+    box: Any = Clip()
     at_cap: tuple = ()               # parts moving the particles as the schedule saturates
 
 
@@ -73,7 +77,7 @@ class Budget(NamedTuple):
     inner_max_steps: int = 200
     inner_min_steps: int = 10
     inner_patience: int = 3
-    max_wall_time: Optional[float] = None    # seconds from the run's start; None: no limit
+    max_wall_time: Optional[float] = None     # seconds from the start of ``run``
 
 
 @dataclass
@@ -94,51 +98,6 @@ class DriverOutput:
     num_nonfinite: int = 0           # particle-steps held back by a non-finite value
     num_redrawn: int = 0             # initial particles moved off a non-finite point
     at_cap_reports: List[dict] = dataclasses.field(default_factory=list)
-
-
-class InequalityBox:
-    """Wrap a problem so its finite box sides become inequality rows and the box is free.
-
-    Used by the p method with ``box="inequalities"``: the formulation then treats bounds like
-    any other inequality.
-    """
-
-    def __init__(self, problem: BatchedProblem):
-        self.inner = problem
-        d = problem.num_vars
-        self.num_vars = d
-        self.num_equalities = problem.num_equalities
-        self.gradients_are_free = bool(getattr(problem, "gradients_are_free", False))
-        lo, up = np.asarray(problem.lower, float), np.asarray(problem.upper, float)
-        self._lo_idx = np.flatnonzero(np.isfinite(lo))
-        self._up_idx = np.flatnonzero(np.isfinite(up))
-        self._lo, self._up = lo[self._lo_idx], up[self._up_idx]
-        self.num_inequalities = (problem.num_inequalities + self._lo_idx.size
-                                 + self._up_idx.size)
-        self.lower = np.full(d, -np.inf)
-        self.upper = np.full(d, np.inf)
-        rows = np.zeros((self._lo_idx.size + self._up_idx.size, d))
-        rows[np.arange(self._lo_idx.size), self._lo_idx] = -1.0
-        rows[self._lo_idx.size + np.arange(self._up_idx.size), self._up_idx] = 1.0
-        self._box_jacobian = rows
-
-    def evaluate(self, X: np.ndarray, gradients: bool = True) -> Evaluation:
-        E = self.inner.evaluate(X, gradients)
-        g_box = np.concatenate([self._lo - X[:, self._lo_idx], X[:, self._up_idx] - self._up],
-                               axis=1)
-        g = np.concatenate([E.inequalities, g_box], axis=1)
-        Jg = None
-        if gradients:
-            Jg = np.concatenate([E.inequality_jacobian, np.broadcast_to(
-                self._box_jacobian, (X.shape[0],) + self._box_jacobian.shape)], axis=1)
-        return Evaluation(E.cost, E.equalities, g, E.cost_gradient, E.equality_jacobian, Jg)
-
-    def strip(self, E: Evaluation) -> Evaluation:
-        """The inner problem's rows of an evaluation of this one."""
-        m = self.inner.num_inequalities
-        return Evaluation(E.cost, E.equalities, E.inequalities[:, :m], E.cost_gradient,
-                          E.equality_jacobian,
-                          None if E.inequality_jacobian is None else E.inequality_jacobian[:, :m])
 
 
 def nonfinite_rows(E: Evaluation) -> np.ndarray:
@@ -165,13 +124,73 @@ def describe_nonfinite(E: Evaluation, rows: np.ndarray) -> str:
     return f"non-finite values at particles {np.flatnonzero(rows)[:5].tolist()}"
 
 
-class _ParticleSpace:
-    """Evaluates the problem at particles x through the box handler y = m(x)."""
+# ------------------------------------------------------------------------------ observers
+@dataclass
+class RecordParticles:
+    """Keep a copy of the particles in every history entry (and an entry at step 0)."""
 
-    def __init__(self, problem: BatchedProblem, box):
+    def start(self, state: SteinState) -> bool:
+        return True
+
+    def step(self, state: SteinState, info: StepInfo, fresh: bool) -> None:
+        pass
+
+    def outer(self, state: SteinState, entry: dict) -> None:
+        entry["particles"] = np.array(state.points, copy=True)
+
+
+@dataclass
+class Progress:
+    """``callback({"steps", "step_size", "feasible"})`` every ``every`` steps (a bar)."""
+
+    callback: Callable[[dict], None]
+    tolerance: float = 1e-6
+    every: int = 10
+
+    def start(self, state: SteinState) -> bool:
+        return False
+
+    def step(self, state: SteinState, info: StepInfo, fresh: bool) -> None:
+        if fresh and state.num_steps % self.every == 0:
+            violation = max_violation(state.evaluation, state.points, -np.inf, np.inf)
+            self.callback({"steps": state.num_steps, "step_size": info.step_size,
+                           "feasible": float(np.mean(violation <= self.tolerance))})
+
+    def outer(self, state: SteinState, entry: dict) -> None:
+        pass
+
+
+@dataclass
+class OnStep:
+    """``callback(points, evaluation)`` after every step whose evaluation is fresh."""
+
+    callback: Callable[[np.ndarray, Evaluation], None]
+
+    def start(self, state: SteinState) -> bool:
+        return False
+
+    def step(self, state: SteinState, info: StepInfo, fresh: bool) -> None:
+        if fresh:
+            self.callback(state.points, state.evaluation)
+
+    def outer(self, state: SteinState, entry: dict) -> None:
+        pass
+
+
+# ------------------------------------------------------------------------- the run's space
+class _ParticleSpace:
+    """Evaluates the problem at particles x through the box handler y = m(x); with a
+    stochastic objective (``before_step``) it redraws the objective before each step."""
+
+    def __init__(self, problem: BatchedProblem, box, before_step=None):
         self.problem = problem
         self.box = box
+        self.before_step = before_step
         self.num_evaluations = 0
+
+    @property
+    def redraws(self) -> bool:
+        return self.before_step is not None
 
     def evaluate(self, X: np.ndarray, gradients: bool):
         Y = self.box.to_problem(X)
@@ -189,19 +208,15 @@ def _take_params(params, indices):
 class _Run:
     """The pieces a run shares between ``init``, the step and the outer loop."""
 
-    def __init__(self, problem: BatchedProblem, parts: Parts, alpha: float, n: int):
-        if parts.box == "inequalities":
-            problem = InequalityBox(problem)
-            self.box = Projection(problem.lower, problem.upper)
-        else:
-            self.box = make_box_handler(parts.box, problem.lower, problem.upper,
-                                        parts.include_log_det)
-        self.problem = problem
+    def __init__(self, problem: BatchedProblem, parts: Parts, alpha: float, n: int,
+                 before_step=None):
+        self.user_problem = problem
+        self.problem, self.box = make_box(parts.box).bind(problem)
         self.parts = parts
         self.alpha = alpha
-        self.space = _ParticleSpace(problem, self.box)
+        self.space = _ParticleSpace(self.problem, self.box, before_step)
         self.num_sets = n if parts.direction.per_particle_parameters else 1
-        parts.preconditioner.check(problem.num_vars)
+        parts.preconditioner.check(self.problem.num_vars)
 
     def violation(self, E: Evaluation, Y: np.ndarray) -> np.ndarray:
         return max_violation(E, Y, self.problem.lower, self.problem.upper)
@@ -215,7 +230,7 @@ class _Run:
 
 
 def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
-         params=None, rng: Optional[np.random.Generator] = None):
+         params=None, rng: Optional[np.random.Generator] = None, before_step=None):
     """The first state, and the run's shared pieces.
 
     Initial particles where the problem is not finite are moved: first by a small jitter,
@@ -223,36 +238,11 @@ def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
     particle is finite the problem is not finite anywhere it was drawn and that is an error.
     """
     n = X0.shape[0]
-    run_ = _Run(problem, parts, alpha, n)
+    run_ = _Run(problem, parts, alpha, n, before_step)
     box = run_.box
     X = box.project(box.to_particles(np.asarray(X0, float)))
     Y, E = run_.space.evaluate(X, gradients=True)
-    bad = nonfinite_rows(E)
-    num_redrawn = int(bad.sum())
-    if bad.any():
-        rng = rng if rng is not None else np.random.default_rng(0)
-        if bad.all():
-            raise FloatingPointError(
-                f"{describe_nonfinite(E, bad)}: the problem is not finite at any of the {n} "
-                "initial particles; check the bindings' domains or pass `initial_guess` "
-                "particles where they are finite")
-        for attempt in range(6):
-            scale = (1e-6 * 10.0 ** attempt) * (1.0 + np.abs(X[bad]))
-            source = X[bad] if attempt < 3 else X[rng.choice(np.flatnonzero(~bad), bad.sum())]
-            X_try = X.copy()
-            X_try[bad] = box.project(source + scale * rng.standard_normal(source.shape))
-            Y_try, E_try = run_.space.evaluate(X_try, gradients=True)
-            fixed = bad & ~nonfinite_rows(E_try)
-            X[fixed] = X_try[fixed]
-            E = E.where(fixed, E_try)
-            Y = box.to_problem(X)
-            bad &= ~fixed
-            if not bad.any():
-                break
-        if bad.any():
-            raise FloatingPointError(f"{describe_nonfinite(E, bad)}, and moving those initial "
-                                     "particles (jitter, then onto finite neighbours) did not "
-                                     "help")
+    X, Y, E, num_redrawn = _redraw_nonfinite(run_, X, Y, E, rng)
     if params is None:
         params = parts.formulation.init(run_.num_sets, run_.problem.num_equalities,
                                         run_.problem.num_inequalities)
@@ -264,18 +254,37 @@ def init(problem: BatchedProblem, X0: np.ndarray, parts: Parts, alpha: float,
             f"{bad.tolist()} (a barrier evaluated outside its domain?)")
     state = SteinState(particles=X, points=Y, evaluation=E, params=params,
                        step_state=parts.step_rule.init(X), stop_state=parts.stopping.init(),
-                       num_steps=0, curvature=_preconditioner_init(parts.preconditioner, X))
+                       num_steps=0, curvature=parts.preconditioner.init(*X.shape))
     return state, run_, num_redrawn
 
 
-def _saturation(formulation) -> Callable:
-    """``formulation.saturated``; a formulation without a schedule is always at its limit."""
-    return getattr(formulation, "saturated", None) or (lambda _params: True)
-
-
-def _preconditioner_init(preconditioner, X: np.ndarray):
-    init_ = getattr(preconditioner, "init", None)
-    return init_(*X.shape) if callable(init_) else None
+def _redraw_nonfinite(run_: _Run, X, Y, E, rng):
+    bad = nonfinite_rows(E)
+    num_redrawn = int(bad.sum())
+    if not bad.any():
+        return X, Y, E, 0
+    n, box = X.shape[0], run_.box
+    rng = rng if rng is not None else np.random.default_rng(0)
+    if bad.all():
+        raise FloatingPointError(
+            f"{describe_nonfinite(E, bad)}: the problem is not finite at any of the {n} "
+            "initial particles; check the bindings' domains or pass `initial_guess` "
+            "particles where they are finite")
+    for attempt in range(6):
+        scale = (1e-6 * 10.0 ** attempt) * (1.0 + np.abs(X[bad]))
+        source = X[bad] if attempt < 3 else X[rng.choice(np.flatnonzero(~bad), bad.sum())]
+        X_try = X.copy()
+        X_try[bad] = box.project(source + scale * rng.standard_normal(source.shape))
+        _, E_try = run_.space.evaluate(X_try, gradients=True)
+        fixed = bad & ~nonfinite_rows(E_try)
+        X[fixed] = X_try[fixed]
+        E = E.where(fixed, E_try)
+        Y = box.to_problem(X)
+        bad &= ~fixed
+        if not bad.any():
+            return X, Y, E, num_redrawn
+    raise FloatingPointError(f"{describe_nonfinite(E, bad)}, and moving those initial "
+                             "particles (jitter, then onto finite neighbours) did not help")
 
 
 def _kernel_evaluation(kernel, X: np.ndarray):
@@ -291,92 +300,76 @@ def _kernel_evaluation(kernel, X: np.ndarray):
     return k_eval
 
 
+#: Each particle moves at most this many kernel length scales in a per-particle trial.
+TRUST_RADIUS = 0.2
+
+
+# ----------------------------------------------------------------------------- the step
+def _geometry(run_: _Run, state: SteinState, E: Evaluation):
+    """U, grad U and the kernel at the particles (step 1); particles whose potential is not
+    finite (a barrier at its edge) are held."""
+    parts, box, X = run_.parts, run_.box, state.particles
+    log_det, grad_log_det = box.log_det(X)
+    U, dL_dh, dL_dg = run_.potential(E, log_det, state.params)
+    dy_dx = box.derivative(X)
+    df = E.cost_gradient * dy_dx
+    Jh, Jg = box.through(E.equality_jacobian, dy_dx), box.through(E.inequality_jacobian,
+                                                                   dy_dx)
+    with np.errstate(invalid="ignore"):
+        grad_L = np.einsum("nm,nmd->nd", dL_dh, Jh) + np.einsum("nm,nmd->nd", dL_dg, Jg)
+        grad_U = run_.alpha * df + grad_L - grad_log_det
+    held = ~(np.isfinite(U) & np.isfinite(grad_U).all(axis=1))
+    if held.any():
+        grad_L[held], grad_U[held], df[held] = 0.0, 0.0, 0.0
+    geometry = Geometry(run_.alpha * df, grad_L, grad_U, dy_dx, Jh, Jg,
+                        _kernel_evaluation(parts.kernel, X))
+    return U, df, grad_U, held, geometry
+
+
+def _direction(run_: _Run, state: SteinState, E: Evaluation, geometry: Geometry):
+    """phi = P(direction) without the coordinates the box holds (step 2): those on a bound
+    the direction pushes through, and those the first trial would push through a bound
+    (they go to it at that trial: clipped instead, the step would keep the others' motion
+    the cut move was to balance, and a particle near a bound would hold everyone's step)."""
+    parts, box, X = run_.parts, run_.box, state.particles
+    raw = parts.direction(geometry)
+    active = box.held(X, raw)
+    if active is not None:
+        raw = np.where(active, 0.0, raw)
+    context = CurvatureContext(run_.alpha, parts.formulation, state.params, E,
+                               parts.direction.smooths_curvature, state.curvature, active)
+    phi = parts.preconditioner(raw, geometry, context)
+    reach = TRUST_RADIUS * np.sqrt(geometry.kernel.bandwidth)
+    eps = (parts.step_rule.capped_trial(state.step_state, X, phi, reach)
+           if parts.preconditioner.coupled else None)
+    cut = None if eps is None else box.to_bounds(X, phi, eps[:, None])
+    if cut is not None:
+        crossing, to_bound = cut
+        fixed = crossing if active is None else active | crossing
+        # phi . raw (what the line search and the stopping test read) keeps the moves to
+        # the bounds: a particle on its way to one is not converged.
+        phi = parts.preconditioner(np.where(fixed, 0.0, raw), geometry,
+                                   context._replace(active=fixed))
+        phi = np.where(crossing, to_bound, phi)
+    return raw, box.projected(X, phi)
+
+
 def build_step(run_: _Run):
-    """``step(state) -> (state, info)``: one Stein step with the run's parts."""
+    """``step(state) -> (state, info, quiet)``: one Stein step with the run's parts."""
     parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
-    observe = getattr(parts.preconditioner, "observe", None)
-    # With a metric that couples the coordinates (not the identity) and a step rule that
-    # bounds each particle's move, see ``step``.
-    first_trial = (getattr(parts.step_rule, "first_trial", None)
-                   if not isinstance(parts.preconditioner, Identity)
-                   and getattr(parts.step_rule, "caps_particles", False) else None)
-    saturated = _saturation(parts.formulation)
 
     def step(state: SteinState):
         X, E, params = state.particles, state.evaluation, state.params
-        if parts.resample is not None:
+        if space.redraws:
             # A stochastic objective changes here, once per step; the particles are
             # evaluated on the new objective only.
-            parts.resample(state.num_steps)
+            space.before_step(state.num_steps)
             _, E = space.evaluate(X, gradients=True)
         start_violation = run_.violation(E, state.points)
-        log_det, grad_log_det = box.log_det(X)
-        U, dL_dh, dL_dg = run_.potential(E, log_det, params)
-        dy_dx = box.derivative(X)
-        df = E.cost_gradient * dy_dx
-        if type(box) is Projection:
-            # dy/dx is one: the product would be a copy of each (n, m, d) Jacobian with the
-            # same values.
-            Jh, Jg = E.equality_jacobian, E.inequality_jacobian
-        else:
-            Jh = E.equality_jacobian * dy_dx[:, None, :]
-            Jg = E.inequality_jacobian * dy_dx[:, None, :]
-        with np.errstate(invalid="ignore"):
-            grad_L = np.einsum("nm,nmd->nd", dL_dh, Jh) + np.einsum("nm,nmd->nd", dL_dg, Jg)
-            grad_U = alpha * df + grad_L - grad_log_det
-        # A particle whose potential is not finite here (a barrier at its edge) holds still.
-        held = ~(np.isfinite(U) & np.isfinite(grad_U).all(axis=1))
-        if held.any():
-            grad_L[held], grad_U[held], df[held] = 0.0, 0.0, 0.0
-        geometry = Geometry(alpha * df, grad_L, grad_U, dy_dx, Jh, Jg,
-                            _kernel_evaluation(parts.kernel, X))
-        raw = parts.direction(geometry)
-        active = None
-        if type(box) is Projection:
-            # Coordinates on a bound that the direction pushes through (a fixed variable,
-            # lower = upper, always): the metric is solved on the others only (projected
-            # Newton), so the direction stays one of descent.
-            active = ((X <= box.lower) & (raw < 0)) | ((X >= box.upper) & (raw > 0))
-            raw = np.where(active, 0.0, raw)
-        context = CurvatureContext(alpha, parts.formulation, params, E,
-                                   parts.direction.smooths_curvature, state.curvature,
-                                   active)
-        phi = parts.preconditioner(raw, geometry, context)
-        if type(box) is Projection and first_trial is not None:
-            # A coordinate the first trial would push through a bound goes to the bound at
-            # that trial, and the metric is re-solved on the others: clipped instead, the
-            # step would keep the others' motion that the cut move was to balance (a
-            # particle near a bound leaves a constraint, and the shared step shrinks to
-            # what that one particle allows). The step rule's per-particle cap, not the
-            # clip's lost decrease, then bounds the step on a flat cost.
-            eps = first_trial(state.step_state, X, phi, parts.trust_radius
-                              * np.sqrt(geometry.kernel.bandwidth))[:, None]
-            with np.errstate(invalid="ignore", over="ignore"):
-                trial = X + eps * phi
-            below = (phi < 0) & (trial < box.lower)
-            above = (phi > 0) & (trial > box.upper)
-            crossing = below | above
-            if crossing.any():
-                fixed = crossing if active is None else active | crossing
-                context = context._replace(active=fixed)
-                # phi . raw (the squared decrement the line search and the stopping test
-                # read) keeps the moves to the bounds: a particle still on its way to one is
-                # not converged, and its curvature allowance covers its own move.
-                phi = parts.preconditioner(np.where(fixed, 0.0, raw), geometry, context)
-                with np.errstate(invalid="ignore", over="ignore"):
-                    to_bound = (np.where(below, box.lower, box.upper) - X) / eps
-                phi = np.where(crossing, to_bound, phi)
-        if type(box) is Projection:
-            # Projected direction (after P, which could turn it back through the bound): a
-            # particle on a bound does not push through it, so the slope and |phi|^2 the
-            # line search sees match the step it can take.
-            phi = np.where(((X <= box.lower) & (phi < 0)) | ((X >= box.upper) & (phi > 0)),
-                           0.0, phi)
+        U, df, grad_U, held, geometry = _geometry(run_, state, E)
+        raw, phi = _direction(run_, state, E, geometry)
         phi[held] = 0.0
-        phi_norm_sq = parts.preconditioner.norm_sq(phi, raw)
-        stationarity = float(np.mean(np.sum(phi * raw, axis=1)))
-        slope = np.sum(grad_U * phi, axis=1)
 
         def objective(X_trial, indices=None):
             # The trial's evaluation is the payload: with free gradients it is the next
@@ -386,169 +379,225 @@ def build_step(run_: _Run):
             U_t, _, _ = run_.potential(E_t, box.log_det(X_trial)[0], p)
             return np.where(np.isfinite(U_t), U_t, np.inf), E_t
 
-        max_disp = parts.trust_radius * np.sqrt(geometry.kernel.bandwidth)
         X_new, E_trial, step_state, rule_info = parts.step_rule.step(
-            state.step_state, X, phi, objective, np.where(held, np.inf, U), slope,
-            phi_norm_sq, box.project, max_displacement=max_disp)
+            state.step_state, X, phi, objective, np.where(held, np.inf, U),
+            np.sum(grad_U * phi, axis=1), parts.preconditioner.norm_sq(phi, raw), box.project,
+            max_displacement=TRUST_RADIUS * np.sqrt(geometry.kernel.bandwidth))
         moved = np.any(X_new != X, axis=1)
-        num_nonfinite = int(held.sum())
-        Y_new = state.points
-        curvature = state.curvature
-        if rule_info.accepted:
-            if parts.resample is None:
-                if E_trial is not None and E_trial.has_gradients:
-                    Y_new, E_new = box.to_problem(X_new), E.where(moved, E_trial)
-                else:
-                    Y_new, E_new = space.evaluate(X_new, gradients=True)
-                bad = nonfinite_rows(E_new) & moved
-                if bad.any():     # e.g. a NaN gradient at exact contact: go back
-                    X_new = X_new.copy()
-                    X_new[bad] = X[bad]
-                    E_new = E_new.where(bad, E)
-                    Y_new = box.to_problem(X_new)
-                    moved &= ~bad
-                    num_nonfinite += int(bad.sum())
-                if curvature is not None and callable(observe):
-                    with np.errstate(invalid="ignore", over="ignore"):
-                        y = alpha * (E_new.cost_gradient * box.derivative(X_new) - df)
-                    step = X_new - X
-                    # A step near rounding level says nothing about curvature (y would be
-                    # the gradient's rounding noise over |s|).
-                    informative = moved & ~held & (np.linalg.norm(step, axis=1) > 1e-8 * (
-                        1.0 + np.linalg.norm(X, axis=1)))
-                    curvature = observe(curvature, step, y, informative)
-                E = E_new
-            else:
-                # The next step draws a new objective first; evaluating on the old one here
-                # would be thrown away.
-                Y_new = box.to_problem(X_new)
-        else:
+        num_nonfinite, Y_new, curvature = int(held.sum()), state.points, state.curvature
+        if not rule_info.accepted:
             X_new = X
-        displacement = float(np.sqrt(np.mean(np.sum((X_new - X) ** 2, axis=1))))
+        elif space.redraws:
+            # The next step draws a new objective first: an evaluation on this one would
+            # be thrown away.
+            Y_new = box.to_problem(X_new)
+        else:
+            X_new, Y_new, E, moved, faults = _accepted(run_, X, E, X_new, E_trial, moved,
+                                                       free_gradients)
+            num_nonfinite += faults
+            curvature = _observed(run_, state, X_new, E, df, moved, held)
         info = StepInfo(rule_info.step_size, rule_info.num_trials, rule_info.accepted,
-                        displacement, stationarity, int(moved.sum()), num_nonfinite,
-                        float(np.max(start_violation, initial=0.0)), saturated(params))
+                        float(np.sqrt(np.mean(np.sum((X_new - X) ** 2, axis=1)))),
+                        float(np.mean(np.sum(phi * raw, axis=1))), int(moved.sum()),
+                        num_nonfinite, float(np.max(start_violation, initial=0.0)),
+                        parts.formulation.saturated(params))
         stop_state, quiet = parts.stopping.update(state.stop_state, info, X_new)
-        new_state = SteinState(X_new, Y_new, E, params, step_state, stop_state,
-                               state.num_steps + 1, curvature)
-        return new_state, info, quiet
+        return (SteinState(X_new, Y_new, E, params, step_state, stop_state,
+                           state.num_steps + 1, curvature), info, quiet)
 
     return step
 
 
+def _accepted(run_: _Run, X, E, X_new, E_trial, moved, free_gradients: bool):
+    """The accepted particles' evaluation with gradients (step 4): the trial's own when
+    gradients come with values; a particle whose new point is not finite (a NaN gradient at
+    exact contact) goes back."""
+    if free_gradients and E_trial is not None and E_trial.has_gradients:
+        Y_new, E_new = run_.box.to_problem(X_new), E.where(moved, E_trial)
+    else:
+        Y_new, E_new = run_.space.evaluate(X_new, gradients=True)
+    bad = nonfinite_rows(E_new) & moved
+    if bad.any():
+        X_new = X_new.copy()
+        X_new[bad] = X[bad]
+        E_new = E_new.where(bad, E)
+        Y_new = run_.box.to_problem(X_new)
+        moved = moved & ~bad
+    return X_new, Y_new, E_new, moved, int(bad.sum())
+
+
+def _observed(run_: _Run, state: SteinState, X_new, E_new, df, moved, held):
+    """The metric's memory after an accepted step: each particle's move and the change of
+    alpha grad f. A step near rounding level says nothing about curvature (the change would
+    be the gradient's rounding noise over |s|)."""
+    X = state.particles
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = run_.alpha * (E_new.cost_gradient * run_.box.derivative(X_new) - df)
+    step = X_new - X
+    informative = moved & ~held & (np.linalg.norm(step, axis=1) > 1e-8 * (
+        1.0 + np.linalg.norm(X, axis=1)))
+    return run_.parts.preconditioner.observe(state.curvature, step, y, informative)
+
+
+# ------------------------------------------------------------------------------- the run
 def run(problem: BatchedProblem, X0: np.ndarray, parts: Parts, *, alpha: float = 1.0,
-        tolerance: float = 1e-6, budget: Budget = Budget(), record_particles: bool = False,
-        progress: Optional[Callable[[dict], None]] = None, params=None,
+        tolerance: float = 1e-6, budget: Budget = Budget(), params=None,
         rng: Optional[np.random.Generator] = None,
-        on_step: Optional[Callable[[np.ndarray, Evaluation], None]] = None) -> DriverOutput:
+        observers: Sequence[Observer] = (), before_step=None) -> DriverOutput:
     """Run the method made of ``parts`` from initial particles ``X0`` (problem space).
 
     ``params`` continues from given formulation parameters instead of ``formulation.init``;
-    ``on_step(points, evaluation)`` is called after every step whose evaluation is fresh.
+    ``before_step(k)`` redraws a stochastic objective before step k.
     """
     start = time.perf_counter()
-    state, run_, num_redrawn = init(problem, X0, parts, alpha, params, rng)
-    step = build_step(run_)
-    fresh = True                     # the state's evaluation is at its particles
-    history: List[dict] = []
-    first_feasible = None
-    last = StepInfo(float("nan"), 0, False, float("nan"), float("nan"), 0, 0, float("nan"))
-    num_rejected = num_nonfinite = 0
-    at_cap_reports: List[dict] = []
-    saturated = _saturation(parts.formulation)
-
-    def all_feasible(s: SteinState) -> bool:
-        return bool(np.all(run_.violation(s.evaluation, s.points) <= tolerance))
-
-    def out_of_time() -> bool:
-        return (budget.max_wall_time is not None
-                and time.perf_counter() - start >= budget.max_wall_time)
-
-    if all_feasible(state):
-        first_feasible = 0
-    if record_particles:
-        history.append(_history_entry(0, 0, state, run_, last, start, True, tolerance,
-                                      record_particles, first_feasible))
-    outer = 0
-    stop_reason = "converged"
+    state, run_, num_redrawn = init(problem, X0, parts, alpha, params, rng, before_step)
+    loop = _OuterLoop(run_, budget, _phase_tolerance(parts.stopping, tolerance), observers,
+                      start)
+    state = loop.begin(state)
     while True:
+        state = loop.inner(state, loop.step_fn)
+        if loop.finished(state):
+            break
+        state = loop.update(state, rng)
+    E = run_.box.user_evaluation(state.evaluation)
+    violation = max_violation(E, state.points, run_.user_problem.lower,
+                              run_.user_problem.upper)
+    return DriverOutput(particles=state.points, evaluation=E, violation=violation,
+                        params=state.params, history=loop.history, num_steps=state.num_steps,
+                        num_outer_iterations=loop.outer, inner_converged=loop.converged,
+                        num_evaluations=run_.space.num_evaluations,
+                        wall_time=time.perf_counter() - start, stop_reason=loop.stop_reason,
+                        num_rejected_steps=loop.num_rejected,
+                        num_nonfinite=loop.num_nonfinite, num_redrawn=num_redrawn,
+                        at_cap_reports=loop.at_cap_reports)
+
+
+def _phase_tolerance(stopping, tolerance: float) -> float:
+    return tolerance if stopping.phase_tolerance is None else max(stopping.phase_tolerance,
+                                                                  tolerance)
+
+
+class _OuterLoop:
+    """The outer iterations of :func:`run` (paper Algs. 1, 2: lines 4-8) and what they
+    report: the inner loop to convergence, the verdict, the formulation's update."""
+
+    def __init__(self, run_: _Run, budget: Budget, tolerance: float,
+                 observers: Sequence[Observer], start: float):
+        self.run_, self.budget, self.tolerance = run_, budget, tolerance
+        self.observers, self.start = tuple(observers), start
+        self.history: List[dict] = []
+        self.first_feasible: Optional[int] = None
+        self.outer = self.num_rejected = self.num_nonfinite = 0
+        self.converged, self.stop_reason = False, "converged"
+        self.at_cap_reports: List[dict] = []
+        self.step_fn = build_step(run_)
+        self.last = StepInfo(float("nan"), 0, False, float("nan"), float("nan"), 0, 0,
+                             float("nan"))
+
+    def feasible(self, state: SteinState) -> bool:
+        return bool(np.all(self.run_.violation(state.evaluation, state.points)
+                           <= self.tolerance))
+
+    def out_of_time(self) -> bool:
+        limit = self.budget.max_wall_time
+        return limit is not None and time.perf_counter() - self.start >= limit
+
+    def begin(self, state: SteinState) -> SteinState:
+        if self.feasible(state):
+            self.first_feasible = 0
+        if any([o.start(state) for o in self.observers]):
+            self._entry(state, 0, True)
+        return state
+
+    def inner(self, state: SteinState, step) -> SteinState:
+        """One inner loop: steps until the stopping test is quiet long enough, a step is
+        rejected, or a budget."""
+        budget, space = self.budget, self.run_.space
         inner_steps = quiet_steps = 0
-        inner_converged = False
+        self.converged = False
         while inner_steps < budget.inner_max_steps and state.num_steps < budget.max_steps:
-            state, last, quiet = step(state)
+            state, self.last, quiet = step(state)
             inner_steps += 1
-            fresh = parts.resample is None or not last.accepted
-            num_nonfinite += last.num_nonfinite
-            if on_step is not None and fresh:
-                on_step(state.points, state.evaluation)
-            if first_feasible is None:
-                if fresh and all_feasible(state):
-                    first_feasible = state.num_steps
-                elif last.max_violation <= tolerance:    # the particles the step started at
-                    first_feasible = state.num_steps - 1
-            if progress is not None and fresh and state.num_steps % 10 == 0:
-                progress({"steps": state.num_steps, "step_size": last.step_size,
-                          "feasible": float(np.mean(run_.violation(state.evaluation,
-                                                                   state.points)
-                                                    <= tolerance))})
+            fresh = not space.redraws or not self.last.accepted
+            self.num_nonfinite += self.last.num_nonfinite
+            for o in self.observers:
+                o.step(state, self.last, fresh)
+            if self.first_feasible is None:
+                if fresh and self.feasible(state):
+                    self.first_feasible = state.num_steps
+                elif self.last.max_violation <= self.tolerance:   # the step's start
+                    self.first_feasible = state.num_steps - 1
             quiet_steps = quiet_steps + 1 if quiet else 0
             if inner_steps >= budget.inner_min_steps and quiet_steps >= budget.inner_patience:
-                inner_converged = True
+                self.converged = True
                 break
-            if not last.accepted:
+            if not self.last.accepted:
                 # No step size passes the test: end this inner loop.
-                num_rejected += 1
-                inner_converged = parts.stopping.converged_when_rejected(last)
+                self.num_rejected += 1
+                self.converged = self.run_.parts.stopping.converged_when_rejected(self.last)
                 break
-            if out_of_time():
+            if self.out_of_time():
                 break
-        outer += 1
-        if not fresh:
-            Y, E = run_.space.evaluate(state.particles, gradients=True)
+        self.outer += 1
+        if space.redraws and self.last.accepted:
+            Y, E = space.evaluate(state.particles, gradients=True)
             state = state._replace(points=Y, evaluation=E)
-            fresh = True
-            if first_feasible is None and all_feasible(state):
-                first_feasible = state.num_steps
+            if self.first_feasible is None and self.feasible(state):
+                self.first_feasible = state.num_steps
+        self.inner_steps = inner_steps
+        return state
+
+    def finished(self, state: SteinState) -> bool:
+        """The verdict after an inner loop (and the history entry it makes)."""
+        run_, budget = self.run_, self.budget
         violation = run_.violation(state.evaluation, state.points)
-        history.append(_history_entry(outer, inner_steps, state, run_, last, start,
-                                      inner_converged, tolerance, record_particles,
-                                      first_feasible, violation))
-        if inner_converged and np.all(violation <= tolerance):
-            stop_reason = "converged"
-            break
-        if state.num_steps >= budget.max_steps:
-            stop_reason = "max_steps"
-            break
-        if out_of_time():
-            stop_reason = "max_wall_time"
-            break
-        if outer >= budget.max_outer_iterations:
-            stop_reason = "max_outer_iterations"
-            break
-        if (parts.stop_when_saturated and inner_converged
-                and getattr(parts.formulation, "saturated", lambda _: False)(state.params)):
-            # The schedule is at its limit and the inner loop has converged on it: more
-            # outer iterations would repeat the same inner problem.
-            stop_reason = "saturated"
-            break
+        self._entry(state, self.inner_steps, self.converged, violation)
+        saturated = run_.parts.formulation.saturated(state.params)
+        for reason, ends in (
+                ("converged", self.converged and np.all(violation <= self.tolerance)),
+                ("max_steps", state.num_steps >= budget.max_steps),
+                ("max_wall_time", self.out_of_time()),
+                ("max_outer_iterations", self.outer >= budget.max_outer_iterations),
+                ("saturated", run_.parts.stopping.stop_at_limit and self.converged
+                 and saturated)):
+            if ends:
+                self.stop_reason = reason
+                return True
+        return False
+
+    def update(self, state: SteinState, rng) -> SteinState:
+        """theta <- update(theta, particles); the ``at_cap`` parts as the schedule reaches its
+        limit (a fresh step and stopping state: theirs were measured at other points)."""
+        parts = self.run_.parts
+        was_saturated = parts.formulation.saturated(state.params)
         E = state.evaluation
-        was_saturated = saturated(state.params)
-        state = state._replace(params=parts.formulation.update(
-            state.params, E.equalities, E.inequalities, parts.pooling))
-        if parts.at_cap and not was_saturated and saturated(state.params):
-            state, reports = _apply_at_cap(run_, state, tolerance, rng)
-            at_cap_reports.extend(reports)
-    E, problem_ = state.evaluation, run_.problem
-    if isinstance(problem_, InequalityBox):
-        E, problem_ = problem_.strip(E), problem_.inner
-    violation = max_violation(E, state.points, problem_.lower, problem_.upper)
-    return DriverOutput(particles=state.points, evaluation=E, violation=violation,
-                        params=state.params, history=history, num_steps=state.num_steps,
-                        num_outer_iterations=outer, inner_converged=inner_converged,
-                        num_evaluations=run_.space.num_evaluations,
-                        wall_time=time.perf_counter() - start, stop_reason=stop_reason,
-                        num_rejected_steps=num_rejected, num_nonfinite=num_nonfinite,
-                        num_redrawn=num_redrawn, at_cap_reports=at_cap_reports)
+        state = state._replace(params=parts.formulation.update(state.params, E.equalities,
+                                                               E.inequalities))
+        if parts.at_cap and not was_saturated and parts.formulation.saturated(state.params):
+            state, reports = _apply_at_cap(self.run_, state, self.tolerance, rng)
+            self.at_cap_reports.extend(reports)
+        return state
+
+    def _entry(self, state: SteinState, inner_steps: int, inner_converged: bool,
+               violation: Optional[np.ndarray] = None) -> None:
+        if violation is None:
+            violation = self.run_.violation(state.evaluation, state.points)
+        entry = {
+            "outer_iteration": self.outer,
+            "gradient_steps": state.num_steps,
+            "inner_steps": inner_steps,
+            "inner_converged": bool(inner_converged),
+            "feasible_fraction": float(np.mean(violation <= self.tolerance)),
+            "max_violation": float(np.max(violation, initial=0.0)),
+            "mean_cost": float(np.mean(state.evaluation.cost)),
+            "step_size": float(self.last.step_size),
+            "wall_time": time.perf_counter() - self.start,
+            "parameters": self.run_.parts.formulation.summary(state.params),
+            "first_feasible_step": self.first_feasible,
+        }
+        for o in self.observers:
+            o.outer(state, entry)
+        self.history.append(entry)
 
 
 def _apply_at_cap(run_: _Run, state: SteinState, tolerance: float, rng):
@@ -570,29 +619,6 @@ def _apply_at_cap(run_: _Run, state: SteinState, tolerance: float, rng):
         X[bad] = state.particles[bad]
         E = E.where(bad, state.evaluation)
         Y = box.to_problem(X)
-    # The step size and the inner test's history were measured at other points.
     return state._replace(particles=X, points=Y, evaluation=E,
                           step_state=parts.step_rule.init(X),
                           stop_state=parts.stopping.init()), reports
-
-
-def _history_entry(outer, inner_steps, state, run_, info, start, inner_converged, tolerance,
-                   record_particles, first_feasible=None, violation=None):
-    if violation is None:
-        violation = run_.violation(state.evaluation, state.points)
-    entry = {
-        "outer_iteration": outer,
-        "gradient_steps": state.num_steps,
-        "inner_steps": inner_steps,
-        "inner_converged": bool(inner_converged),
-        "feasible_fraction": float(np.mean(violation <= tolerance)),
-        "max_violation": float(np.max(violation, initial=0.0)),
-        "mean_cost": float(np.mean(state.evaluation.cost)),
-        "step_size": float(info.step_size),
-        "wall_time": time.perf_counter() - start,
-        "parameters": run_.parts.formulation.summary(state.params),
-        "first_feasible_step": first_feasible,
-    }
-    if record_particles:
-        entry["particles"] = np.array(state.points, copy=True)
-    return entry

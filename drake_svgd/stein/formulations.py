@@ -8,9 +8,13 @@ Each formulation is a small pure object with
 * ``evaluate(params, h, g) -> (L, dL_dh, dL_dg)``: the penalty per particle (n,) and its
   derivatives with respect to the residuals (n, m_h), (n, m_g), elementwise, so the driver
   applies the chain rule with the Jacobians once;
-* ``update(params, h, g, pooling) -> params``: the outer-loop update; with one shared set the
-  per-particle candidate values are pooled over particles (``"min"``: the candidate of the
-  particle least in violation, as the paper; ``"max"``, ``"mean"``);
+* ``update(params, h, g) -> params``: the outer-loop update; with one shared set the
+  per-particle candidate values are pooled over particles by the formulation's ``pooling``
+  (``"min"``: the candidate of the particle least in violation, as the paper; ``"max"``,
+  ``"mean"``);
+* ``saturated(params) -> bool``: the schedule is at its limit;
+* ``at_alpha(alpha)``: the formulation with its :class:`PerAlpha` values resolved (a penalty
+  given as a multiple of alpha keeps its ratio to alpha f whatever alpha is);
 * ``summary(params) -> dict``: a few numbers for the history.
 
 Residual convention: ``h == 0`` and ``g <= 0`` are satisfied (see ``stein.problem``).
@@ -22,6 +26,7 @@ on that row. ``tests/test_formulations.py`` pins this.
 """
 from __future__ import annotations
 
+import copy
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -30,6 +35,7 @@ from .registry import build_named
 
 __all__ = [
     "Formulation",
+    "PerAlpha",
     "AugmentedLagrangian",
     "QuadraticPenalty",
     "LogBarrier",
@@ -44,18 +50,38 @@ POOLINGS = ("min", "max", "mean")
 
 class Formulation(Protocol):
     name: str
+    pooling: str
 
     def init(self, num_sets: int, m_h: int, m_g: int): ...
 
     def evaluate(self, params, h: np.ndarray, g: np.ndarray): ...
 
-    def update(self, params, h: np.ndarray, g: np.ndarray, pooling: str = "min"): ...
+    def update(self, params, h: np.ndarray, g: np.ndarray): ...
 
     def summary(self, params) -> dict: ...
 
     def saturated(self, params) -> bool:
         """True when the schedule has reached its limit (further updates change little)."""
         ...
+
+    def at_alpha(self, alpha: float) -> "Formulation": ...
+
+
+class PerAlpha(float):
+    """A penalty given as a multiple of alpha: ``PerAlpha(100.0)`` is 100 alpha in a run at
+    alpha (the violation left at a penalty c scales with alpha / c)."""
+
+    def __repr__(self) -> str:
+        return f"PerAlpha({float(self)!r})"
+
+
+def _resolved(value, alpha: float) -> float:
+    return float(value) * alpha if isinstance(value, PerAlpha) else value
+
+
+#: The fields a formulation's schedule is made of (kept when a recipe switches the
+#: formulation by name: ``RECIPES["hybrid"].replace(formulation="quadratic_penalty")``).
+SCHEDULE_FIELDS = ("initial_penalty", "penalty_growth", "max_penalty", "pooling")
 
 
 def _pool(candidates: np.ndarray, violation: np.ndarray, num_sets: int, pooling: str):
@@ -89,15 +115,50 @@ def _check_positive(**kwargs):
             raise ValueError(f"`{name}` must be positive and finite, got {value}")
 
 
-class _PenaltySchedule:
+class _Pooled:
+    """The pooling of a shared parameter set, and the resolution of :class:`PerAlpha`."""
+
+    def _set_pooling(self, pooling: str) -> None:
+        if pooling not in POOLINGS:
+            raise ValueError(f"`pooling` must be one of {POOLINGS}, got {pooling!r}")
+        self.pooling = pooling
+
+    def at_alpha(self, alpha: float):
+        """A copy with every :class:`PerAlpha` value times ``alpha`` (itself if none)."""
+        values = {k: v for k, v in vars(self).items() if isinstance(v, PerAlpha)}
+        if not values:
+            return self
+        out = copy.copy(self)
+        for k, v in values.items():
+            setattr(out, k, _resolved(v, alpha))
+        return out
+
+    def schedule(self) -> dict:
+        """The schedule's fields (:data:`SCHEDULE_FIELDS`) this formulation has."""
+        return {k: getattr(self, k) for k in SCHEDULE_FIELDS if hasattr(self, k)}
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())
+        return f"{type(self).__name__}({fields})"
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and vars(self) == vars(other)
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__,) + tuple(sorted(map(repr, vars(self).items()))))
+
+
+class _PenaltySchedule(_Pooled):
     """The growing penalty shared by the augmented Lagrangian and the quadratic penalty."""
 
-    def __init__(self, initial_penalty: float, penalty_growth: float, max_penalty: float):
+    def __init__(self, initial_penalty: float, penalty_growth: float, max_penalty: float,
+                 pooling: str = "min"):
         _check_positive(initial_penalty=initial_penalty, penalty_growth=penalty_growth,
                         max_penalty=max_penalty)
         self.initial_penalty = initial_penalty
         self.penalty_growth = penalty_growth
         self.max_penalty = max_penalty
+        self._set_pooling(pooling)
 
     def _initial(self, num_sets: int) -> np.ndarray:
         return np.full((num_sets, 1), self.initial_penalty)
@@ -126,8 +187,8 @@ class AugmentedLagrangian(_PenaltySchedule):
     name = "augmented_lagrangian"
 
     def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
-                 max_penalty: float = 1e6):
-        super().__init__(initial_penalty, penalty_growth, max_penalty)
+                 max_penalty: float = 1e6, pooling: str = "min"):
+        super().__init__(initial_penalty, penalty_growth, max_penalty, pooling)
 
     def init(self, num_sets: int, m_h: int, m_g: int) -> AugmentedLagrangianParams:
         return AugmentedLagrangianParams(
@@ -141,11 +202,11 @@ class AugmentedLagrangian(_PenaltySchedule):
              + np.sum(params.gamma * g, axis=1) + params.d[:, 0] * np.sum(ga * ga, axis=1))
         return L, params.lam + 2.0 * params.c * h, params.gamma + 2.0 * params.d * ga
 
-    def update(self, params: AugmentedLagrangianParams, h: np.ndarray, g: np.ndarray,
-               pooling: str = "min") -> AugmentedLagrangianParams:
+    def update(self, params: AugmentedLagrangianParams, h: np.ndarray,
+               g: np.ndarray) -> AugmentedLagrangianParams:
         P = params.c.shape[0]
-        lam = _pool(params.lam + 2.0 * params.c * h, np.abs(h), P, pooling)
-        gamma = np.maximum(_pool(params.gamma + 2.0 * params.d * g, g, P, pooling), 0.0)
+        lam = _pool(params.lam + 2.0 * params.c * h, np.abs(h), P, self.pooling)
+        gamma = np.maximum(_pool(params.gamma + 2.0 * params.d * g, g, P, self.pooling), 0.0)
         return AugmentedLagrangianParams(lam=lam, gamma=gamma, c=self._grown(params.c),
                                          d=self._grown(params.d))
 
@@ -166,8 +227,8 @@ class QuadraticPenalty(_PenaltySchedule):
     name = "quadratic_penalty"
 
     def __init__(self, initial_penalty: float = 1.0, penalty_growth: float = 4.0,
-                 max_penalty: float = 1e8):
-        super().__init__(initial_penalty, penalty_growth, max_penalty)
+                 max_penalty: float = 1e8, pooling: str = "min"):
+        super().__init__(initial_penalty, penalty_growth, max_penalty, pooling)
 
     def init(self, num_sets: int, m_h: int, m_g: int) -> PenaltyParams:
         return PenaltyParams(c=self._initial(num_sets), d=self._initial(num_sets))
@@ -177,7 +238,7 @@ class QuadraticPenalty(_PenaltySchedule):
         L = params.c[:, 0] * np.sum(h * h, axis=1) + params.d[:, 0] * np.sum(gp * gp, axis=1)
         return L, 2.0 * params.c * h, 2.0 * params.d * gp
 
-    def update(self, params: PenaltyParams, h, g, pooling: str = "min") -> PenaltyParams:
+    def update(self, params: PenaltyParams, h, g) -> PenaltyParams:
         return PenaltyParams(c=self._grown(params.c), d=self._grown(params.d))
 
     def summary(self, params: PenaltyParams) -> dict:
@@ -190,7 +251,7 @@ class BarrierParams(NamedTuple):
     c: np.ndarray      # (P, 1) quadratic penalty on equalities
 
 
-class LogBarrier:
+class LogBarrier(_Pooled):
     """L = -mu sum log(-g) + c sum h^2 (paper Eq. 11); mu *= barrier_decay, c *= penalty_growth.
 
     A barrier has no value outside the interior: ``evaluate`` returns ``inf`` there (a line
@@ -204,7 +265,8 @@ class LogBarrier:
 
     def __init__(self, initial_barrier: float = 1.0, barrier_decay: float = 0.3,
                  min_barrier: float = 1e-6, initial_penalty: float = 1.0,
-                 penalty_growth: float = 4.0, max_penalty: float = 1e8):
+                 penalty_growth: float = 4.0, max_penalty: float = 1e8,
+                 pooling: str = "min"):
         _check_positive(initial_barrier=initial_barrier, barrier_decay=barrier_decay,
                         min_barrier=min_barrier, initial_penalty=initial_penalty,
                         penalty_growth=penalty_growth, max_penalty=max_penalty)
@@ -214,6 +276,7 @@ class LogBarrier:
         self.initial_penalty = initial_penalty
         self.penalty_growth = penalty_growth
         self.max_penalty = max_penalty
+        self._set_pooling(pooling)
 
     def init(self, num_sets: int, m_h: int, m_g: int) -> BarrierParams:
         return BarrierParams(mu=np.full((num_sets, 1), self.initial_barrier),
@@ -232,7 +295,7 @@ class LogBarrier:
         L = params.mu[:, 0] * np.sum(value, axis=1) + params.c[:, 0] * np.sum(h * h, axis=1)
         return L, 2.0 * params.c * h, params.mu * slope
 
-    def update(self, params: BarrierParams, h, g, pooling: str = "min") -> BarrierParams:
+    def update(self, params: BarrierParams, h, g) -> BarrierParams:
         return params._replace(
             mu=np.maximum(params.mu * self.barrier_decay, self.min_barrier),
             c=_grow(params.c, self.penalty_growth, self.max_penalty))
@@ -260,9 +323,9 @@ class RelaxedLogBarrier(LogBarrier):
                  min_barrier: float = 1e-6, initial_delta: float = 0.1,
                  delta_decay: float = 0.5, min_delta: float = 1e-8,
                  initial_penalty: float = 1.0, penalty_growth: float = 4.0,
-                 max_penalty: float = 1e8):
+                 max_penalty: float = 1e8, pooling: str = "min"):
         super().__init__(initial_barrier, barrier_decay, min_barrier, initial_penalty,
-                         penalty_growth, max_penalty)
+                         penalty_growth, max_penalty, pooling)
         _check_positive(initial_delta=initial_delta, delta_decay=delta_decay,
                         min_delta=min_delta)
         self.initial_delta = initial_delta
@@ -282,8 +345,8 @@ class RelaxedLogBarrier(LogBarrier):
         slope = np.where(far, -1.0 / safe, t / delta)
         return value, slope
 
-    def update(self, params: BarrierParams, h, g, pooling: str = "min") -> BarrierParams:
-        return super().update(params, h, g, pooling)._replace(
+    def update(self, params: BarrierParams, h, g) -> BarrierParams:
+        return super().update(params, h, g)._replace(
             delta=np.maximum(params.delta * self.delta_decay, self.min_delta))
 
     def summary(self, params: BarrierParams) -> dict:
@@ -299,6 +362,7 @@ FORMULATIONS = {
 
 
 def make_formulation(name_or_object, **parameters) -> Formulation:
-    """A formulation from its name (see ``FORMULATIONS``) or a ready object."""
+    """A formulation from its name (see ``FORMULATIONS``) and its parameters, or a ready
+    object."""
     return build_named(FORMULATIONS, name_or_object, parameters, "formulation",
-                       "formulation_parameters")
+                       "parameters of the formulation")

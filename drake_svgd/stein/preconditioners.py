@@ -58,6 +58,7 @@ class _Stateless:
 
 class Identity(_Stateless):
     name = "identity"
+    coupled = False          # the coordinates' steps stay independent
 
     def check(self, num_vars: int) -> None:
         return None
@@ -71,6 +72,7 @@ class Identity(_Stateless):
 
 class ConstantMetric(_Stateless):
     name = "constant"
+    coupled = True
 
     def __init__(self, matrix):
         self.matrix = np.asarray(matrix, dtype=float)
@@ -163,6 +165,7 @@ class GaussNewton:
     """
 
     name = "gauss_newton"
+    coupled = True           # a coordinate held at a bound changes the others' steps
 
     def __init__(self, cost_hessian):
         if isinstance(cost_hessian, SecantCurvature):

@@ -107,11 +107,6 @@ class BacktrackingLineSearch:
             raise ValueError(f"`particle_cap` must be None or positive, got {particle_cap!r}")
         self.particle_cap = particle_cap
 
-    @property
-    def caps_particles(self) -> bool:
-        """Whether a trial bounds each particle's move (see ``particle_cap``)."""
-        return self.particle_cap is not None
-
     def init(self, X: np.ndarray) -> LineSearchState:
         return LineSearchState(self.initial_step / self.growth)
 
@@ -122,6 +117,15 @@ class BacktrackingLineSearch:
         eps = np.full(phi.shape[0], min(state.step_size * self.growth, self.max_step))
         limit = self._limit(X, phi)
         return eps if limit is None else np.minimum(eps, limit)
+
+    def capped_trial(self, state: LineSearchState, X: np.ndarray, phi: np.ndarray,
+                     max_displacement: Optional[float] = None) -> Optional[np.ndarray]:
+        """(n,) the size of each particle's first trial when the rule bounds each
+        particle's move (``particle_cap``), else None: where every particle's move is bounded,
+        a coordinate that trial pushes through a bound can be sent to the bound instead."""
+        if self.particle_cap is None:
+            return None
+        return self.first_trial(state, X, phi, max_displacement)
 
     def _limit(self, X: np.ndarray, phi: np.ndarray) -> Optional[np.ndarray]:
         if self.particle_cap is None:
@@ -197,7 +201,6 @@ class PerParticleLineSearch(BacktrackingLineSearch):
 
     name = "per_particle_line_search"
     needs_subset_objective = True
-    caps_particles = True          # its trust radius (``max_displacement``)
 
     def init(self, X: np.ndarray) -> PerParticleState:
         return PerParticleState(np.full(X.shape[0], self.initial_step / self.growth))
@@ -211,6 +214,11 @@ class PerParticleLineSearch(BacktrackingLineSearch):
         # repulsion's stiffness, so a particle on a flat (e.g. linear) cost would otherwise
         # grow its step without bound.
         return np.minimum(eps, _sizes_within(phi, max_displacement))
+
+    def capped_trial(self, state: PerParticleState, X: np.ndarray, phi: np.ndarray,
+                     max_displacement: Optional[float] = None) -> np.ndarray:
+        """Every particle's move is bounded (its trust radius): :meth:`first_trial`."""
+        return self.first_trial(state, X, phi, max_displacement)
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
@@ -264,6 +272,9 @@ class FixedStep:
 
     def init(self, X: np.ndarray) -> FixedState:
         return FixedState(self.step_size)
+
+    def capped_trial(self, state, X, phi, max_displacement=None) -> None:
+        return None
 
     def step(self, state, X, phi, objective, base, slope, phi_norm_sq, project,
              max_displacement=None):
@@ -338,6 +349,9 @@ class Adam:
             raise ValueError("`scale` must be a vector of positive per-coordinate factors; "
                              f"received {scale!r}")
 
+    def capped_trial(self, state, X, phi, max_displacement=None) -> None:
+        return None
+
     def rate(self, t: int) -> float:
         """The rate of step ``t`` (1-based)."""
         s = min(max((t - self.anneal_start) / self.anneal_steps, 0.0), 1.0)
@@ -387,4 +401,5 @@ STEP_RULES = {"line_search": BacktrackingLineSearch,
 
 def make_step_rule(name_or_object, **parameters):
     """A step rule from its name (see ``STEP_RULES``) or a ready object."""
-    return build_named(STEP_RULES, name_or_object, parameters, "step_rule", "step_parameters")
+    return build_named(STEP_RULES, name_or_object, parameters, "step_rule",
+                       "parameters of the step rule")

@@ -12,6 +12,12 @@ The driver counts quiet steps; ``inner_patience`` quiet steps in a row (after
   U) is below ``tolerance``. It tests the direction, not the step, so a small step from a
   grown penalty does not fake convergence, and a step that no size passes still counts as
   converged when the direction passes (the decrease left is below the objective's rounding).
+
+Each test also says when the run (the outer loop) is done: at the end of a converged inner
+loop where every particle is within ``phase_tolerance`` of the set (None: the run's own
+tolerance; a looser one leaves the last stretch to the finish parts), or, with
+``stop_at_limit``, once the formulation's schedule is at its limit (more outer iterations
+would repeat the same inner problem).
 """
 from __future__ import annotations
 
@@ -36,6 +42,8 @@ def spread(X: np.ndarray) -> float:
 class DisplacementTest:
     tolerance: float = 1e-4
     collapsed_step_ratio: float = 1e-2
+    phase_tolerance: Optional[float] = None
+    stop_at_limit: bool = False
     name = "displacement"
 
     def init(self) -> float:
@@ -65,6 +73,8 @@ class StationarityTest:
     tolerance: float = 1e-3
     stall_steps: Optional[int] = None
     early_tolerance: Optional[float] = None
+    phase_tolerance: Optional[float] = None
+    stop_at_limit: bool = False
     name = "stationarity"
 
     def __post_init__(self):
@@ -109,8 +119,9 @@ class RelativeStationarityTest:
     """
 
     ratio: float = 1e-4
+    phase_tolerance: Optional[float] = None
+    stop_at_limit: bool = False
     name = "relative_stationarity"
-
 
     def __post_init__(self):
         if not (0 < self.ratio < 1):
