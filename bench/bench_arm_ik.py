@@ -111,10 +111,7 @@ def main(argv=None) -> int:
         fraction, recipe = DESIGNS[design]["Q"]
         row, Q = run_cell(arm, design, "Q", "augmented_lagrangian", args.n, fraction,
                           recipe, args.alpha, args.max_steps, seed=args.seed)
-        kernel = recipe.kernel
-        if isinstance(kernel, str):
-            from drake_svgd.stein.kernels import RBFKernel
-            kernel = RBFKernel(bandwidth_factor=recipe.bandwidth_factor)
+        kernel = recipe.parts(args.alpha).kernel
         G = np.random.default_rng(0).standard_normal(Q.shape)
         step = lambda kernel=kernel, Q=Q, G=G: stein_direction(kernel(Q), G)  # noqa: E731
         t_kernel = _median_time(step) * row.gradient_steps

@@ -174,7 +174,7 @@ def solver_split(name: str, n: int, seed: int = 0) -> Dict[str, object]:
             spent[0] += time.perf_counter() - start
 
     adapter.evaluate = timed
-    out = run(adapter, X0, parts, alpha=program.alpha, budget=recipe.budget(), rng=rng)
+    out = run(adapter, X0, parts, alpha=program.alpha, budget=recipe.budget, rng=rng)
     wall = out.wall_time
     return {"program": name, "n": n, "steps": out.num_steps, "evaluations": out.num_evaluations,
             "phase_s": wall, "step_ms": 1e3 * wall / max(out.num_steps, 1),

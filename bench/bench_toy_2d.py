@@ -76,7 +76,7 @@ def step_split(method: str, formulation: str, n: int, warm_steps: int, steps: in
                            direction=_Timed(parts.direction, totals, "direction"))
     rng = np.random.default_rng(0)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
-                           None, n, rng, options.initial_std, None)
+                           None, n, rng, 1.0, None)
     with threadpool_limits(limits=1, user_api="blas"):
         state, run_, _ = init(problem, X0, parts, 1.0)
         step = build_step(run_)

@@ -325,13 +325,21 @@ def test_executor_evaluation_arguments():
     ({"tolerance": float("nan")}, "`tolerance` must be a positive finite number, got nan"),
     ({"max_steps": 0}, "`max_steps` must be a positive int, got 0"),
     ({"kernel": "gauss"}, "`kernel` must be one of"),
-    ({"box": "clip"}, "`box` must be one of"),
     ({"finish": "restore"}, "`finish` must be a tuple of parts"),
     ({"verbose": 1}, "`verbose` must be True or False, got 1"),
-], ids=["method", "alpha", "tolerance", "max_steps", "kernel", "box", "finish", "verbose"])
+], ids=["method", "alpha", "tolerance", "max_steps", "kernel", "finish", "verbose"])
 def test_option_values(changes, match):
     with pytest.raises(ValueError, match=match):
         SvgdOptions(**changes)
+
+
+def test_a_recipe_box_that_is_no_box_part():
+    from drake_svgd.stein.methods import RECIPES
+    with pytest.raises(ValueError, match=r"unknown `box` 'clip'; expected one of \('project'"):
+        RECIPES["p"].replace(box="clip").parts(1.0)
+    with pytest.raises(ValueError, match=r"`box` must be one of .* or a box part with "
+                                         r"bind\(problem\), got int"):
+        RECIPES["p"].replace(box=3).parts(1.0)
 
 
 def test_unknown_solver_option():

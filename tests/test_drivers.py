@@ -3,7 +3,14 @@ import numpy as np
 import pytest
 
 from drake_svgd.stein.directions import DIRECTIONS
-from drake_svgd.stein.drivers import METHODS, Budget, InequalityBox, Parts, run
+from drake_svgd.stein.drivers import (
+    METHODS,
+    Budget,
+    InequalityBox,
+    Parts,
+    RecordParticles,
+    run,
+)
 from drake_svgd.stein.formulations import (
     AugmentedLagrangian,
     LogBarrier,
@@ -47,7 +54,7 @@ def _unit_disk(X):
 
 def _run(problem, X0, formulation=None, kernel=None, step_rule=None, method="Q", alpha=1.0,
          tolerance=1e-6, inner_tolerance=1e-4, stationarity_tolerance=None, cost_hessian=None,
-         box="project", pooling="min", record_particles=False, preconditioner=None, **budget):
+         box="project", record_particles=False, preconditioner=None, **budget):
     """``run`` with the parts built here: AL, RBF and the shared line search unless given;
     the displacement test, or the stationarity test when ``stationarity_tolerance`` is
     set; the Gauss-Newton metric of ``cost_hessian`` (or ``preconditioner``) when given;
@@ -60,9 +67,9 @@ def _run(problem, X0, formulation=None, kernel=None, step_rule=None, method="Q",
                   kernel=kernel or RBFKernel(), step_rule=step_rule or BacktrackingLineSearch(),
                   preconditioner=preconditioner or (Identity() if cost_hessian is None
                                                     else GaussNewton(cost_hessian)),
-                  stopping=stopping, box=box, pooling=pooling)
+                  stopping=stopping, box=box)
     return run(problem, X0, parts, alpha=alpha, tolerance=tolerance, budget=Budget(**budget),
-               record_particles=record_particles)
+               observers=(RecordParticles(),) if record_particles else ())
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -217,7 +224,7 @@ def test_p_method_min_pooling_keeps_the_inequality_multiplier_at_zero():
     assert np.any(g_end <= 0.0) and np.any(g_end > 0.0)  # mixed: the pooling decides
     # "max" pooling on the same run takes the most violated particle's candidate: gamma > 0.
     out = _run(problem, X0, method="p", max_steps=100, max_outer_iterations=5,
-               inner_max_steps=20, pooling="max")
+               inner_max_steps=20, formulation=AugmentedLagrangian(pooling="max"))
     assert out.params.gamma[0, 0] > 0.0
 
 
@@ -563,7 +570,7 @@ def test_at_cap_parts_move_the_particles_once_as_the_penalty_reaches_its_cap():
     X0 = np.random.default_rng(0).normal(size=(20, 2))
     X0 /= np.linalg.norm(X0, axis=1, keepdims=True)
     out = run(problem, X0, parts, alpha=1.0, tolerance=1e-6,
-              budget=Budget(max_outer_iterations=3), record_particles=True)
+              budget=Budget(max_outer_iterations=3), observers=(RecordParticles(),))
     assert len(calls) == 1
     before, after = calls[0]
     radius = np.linalg.norm(before, axis=1)

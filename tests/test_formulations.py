@@ -10,6 +10,7 @@ from drake_svgd.stein.formulations import (
     POOLINGS,
     AugmentedLagrangian,
     LogBarrier,
+    PerAlpha,
     QuadraticPenalty,
     RelaxedLogBarrier,
     make_formulation,
@@ -192,7 +193,7 @@ def test_min_pooling_picks_the_least_violating_particle():
     params = al.init(1, 1, 1)
     h = np.array([[0.5], [-0.1], [2.0]])
     g = np.array([[1.0], [3.0], [0.4]])
-    new = al.update(params, h, g, "min")
+    new = al.update(params, h, g)
     np.testing.assert_allclose(new.lam, [[-0.2]], rtol=1e-14)
     np.testing.assert_allclose(new.gamma, [[0.8]], rtol=1e-14)
     assert new.lam.shape == (1, 1) and new.c.shape == (1, 1)
@@ -202,13 +203,12 @@ def test_max_and_mean_pooling():
     # Same residuals as above. max: largest |h| is particle 2 -> lam = 4; largest g is
     # particle 1 -> gamma = 6. mean: lam = 2 (0.5 - 0.1 + 2) / 3 = 1.6,
     # gamma = max(2 (1 + 3 + 0.4) / 3, 0) = 8.8 / 3.
-    al = AugmentedLagrangian()
-    params = al.init(1, 1, 1)
+    params = AugmentedLagrangian().init(1, 1, 1)
     h = np.array([[0.5], [-0.1], [2.0]])
     g = np.array([[1.0], [3.0], [0.4]])
-    new = al.update(params, h, g, "max")
+    new = AugmentedLagrangian(pooling="max").update(params, h, g)
     np.testing.assert_allclose([new.lam[0, 0], new.gamma[0, 0]], [4.0, 6.0], rtol=1e-14)
-    new = al.update(params, h, g, "mean")
+    new = AugmentedLagrangian(pooling="mean").update(params, h, g)
     np.testing.assert_allclose([new.lam[0, 0], new.gamma[0, 0]], [1.6, 8.8 / 3], rtol=1e-14)
 
 
@@ -216,7 +216,7 @@ def test_pooling_is_per_row():
     # Two inequality rows: row 0 least violated by particle 0, row 1 by particle 1.
     al = AugmentedLagrangian()
     g = np.array([[0.1, 2.0], [1.0, 0.3]])
-    new = al.update(al.init(1, 0, 2), np.zeros((2, 0)), g, "min")
+    new = al.update(al.init(1, 0, 2), np.zeros((2, 0)), g)
     np.testing.assert_allclose(new.gamma, [[0.2, 0.6]], rtol=1e-14)
 
 
@@ -231,7 +231,7 @@ def test_min_pooling_with_one_feasible_particle_makes_the_al_a_quadratic_penalty
     h = np.zeros((4, 0))
     pa, pq = al.init(1, 0, 1), qp.init(1, 0, 1)
     for _ in range(6):
-        pa, pq = al.update(pa, h, g, "min"), qp.update(pq, h, g, "min")
+        pa, pq = al.update(pa, h, g), qp.update(pq, h, g)
         assert np.array_equal(pa.gamma, [[0.0]])
         La, _, dLa = al.evaluate(pa, h, g)
         Lq, _, dLq = qp.evaluate(pq, h, g)
@@ -239,15 +239,28 @@ def test_min_pooling_with_one_feasible_particle_makes_the_al_a_quadratic_penalty
         np.testing.assert_allclose(dLa, dLq, rtol=1e-14)
     assert al.summary(pa)["max_gamma"] == 0.0
     # With "max" pooling the multiplier is not 0 and the AL differs from the penalty.
-    pm = al.update(al.init(1, 0, 1), h, g, "max")
+    pm = AugmentedLagrangian(pooling="max").update(al.init(1, 0, 1), h, g)
     assert pm.gamma[0, 0] == pytest.approx(10.0)
 
 
 def test_unknown_pooling_raises():
-    al = AugmentedLagrangian()
-    with pytest.raises(ValueError, match="`pooling` must be one of"):
-        al.update(al.init(1, 1, 1), np.ones((2, 1)), np.ones((2, 1)), "median")
+    for cls in (AugmentedLagrangian, QuadraticPenalty, LogBarrier, RelaxedLogBarrier):
+        with pytest.raises(ValueError, match="`pooling` must be one of"):
+            cls(pooling="median")
     assert POOLINGS == ("min", "max", "mean")
+
+
+def test_per_alpha_values_resolve_at_the_run_alpha():
+    al = AugmentedLagrangian(initial_penalty=PerAlpha(2.0), max_penalty=PerAlpha(100.0))
+    at = al.at_alpha(3.0)
+    assert (at.initial_penalty, at.penalty_growth, at.max_penalty) == (6.0, 4.0, 300.0)
+    assert not isinstance(at.max_penalty, PerAlpha) and at is not al
+    # The original keeps its units; a formulation without PerAlpha values is itself.
+    assert al.max_penalty == PerAlpha(100.0) and repr(al.max_penalty) == "PerAlpha(100.0)"
+    plain = QuadraticPenalty()
+    assert plain.at_alpha(3.0) is plain
+    assert al.schedule() == {"initial_penalty": PerAlpha(2.0), "penalty_growth": 4.0,
+                             "max_penalty": PerAlpha(100.0), "pooling": "min"}
 
 
 def test_make_formulation_by_name_and_errors():
@@ -256,13 +269,13 @@ def test_make_formulation_by_name_and_errors():
     assert rlb.initial_delta == 0.2
     with pytest.raises(ValueError, match="unknown `formulation` 'al'"):
         make_formulation("al")
-    with pytest.raises(ValueError, match="bad `formulation_parameters` for 'log_barrier'"):
+    with pytest.raises(ValueError, match="bad parameters for `formulation` 'log_barrier'"):
         make_formulation("log_barrier", initial_delta=0.1)
     with pytest.raises(ValueError, match="`initial_penalty` must be positive and finite"):
         make_formulation("quadratic_penalty", initial_penalty=-1.0)
     with pytest.raises(ValueError, match="`barrier_decay` must be positive and finite"):
         make_formulation("log_barrier", barrier_decay=float("nan"))
-    with pytest.raises(ValueError, match="`formulation_parameters` given with a formulation"):
+    with pytest.raises(ValueError, match="parameters given with a `formulation` object"):
         make_formulation(QuadraticPenalty(), initial_penalty=2.0)
     obj = QuadraticPenalty()
     assert make_formulation(obj) is obj

@@ -8,7 +8,9 @@ from reference_programs import inequality_program
 
 from drake_svgd.options import METHODS, SvgdOptions
 from drake_svgd.solver import SvgdSolver
+from drake_svgd.stein.box import Sin
 from drake_svgd.stein.finish import Reseed, Restore
+from drake_svgd.stein.formulations import AugmentedLagrangian, PerAlpha, QuadraticPenalty
 from drake_svgd.stein.methods import RECIPES, Recipe
 from drake_svgd.stein.stopping import StationarityTest
 
@@ -16,7 +18,8 @@ from drake_svgd.stein.stopping import StationarityTest
 def test_defaults_come_from_the_recipe():
     o = SvgdOptions()
     assert o.method == "hybrid" and o.method in METHODS
-    assert o.formulation is None and o.recipe.formulation == "augmented_lagrangian"
+    assert o.formulation is None
+    assert isinstance(o.recipe.formulation, AugmentedLagrangian)
     assert o.tolerance == 1e-6
     # The default keeps bounds hard by projection (a cost falling outside the box cannot
     # pull particles out); the capped p method treats them as rows; p maps them with tanh.
@@ -24,39 +27,60 @@ def test_defaults_come_from_the_recipe():
     assert SvgdOptions(method="capped_p").recipe.box == "inequalities"
     assert SvgdOptions(method="p").recipe.box == "tanh"
     assert SvgdOptions(method="Q").recipe.box == "project"
-    assert SvgdOptions(method="p", box="sin").recipe.box == "sin"
+    assert SvgdOptions(method=RECIPES["p"].replace(box=Sin())).recipe.box == Sin()
 
 
 def test_methods_are_data():
     assert set(METHODS) <= set(RECIPES)
     for m in RECIPES:
         assert SvgdOptions(method=m).recipe is RECIPES[m]
-    custom = RECIPES["hybrid"].replace(name="mine", penalty_cap=10.0)
-    assert SvgdOptions(method=custom).recipe.penalty_cap == 10.0
+    cap = AugmentedLagrangian(max_penalty=PerAlpha(10.0))
+    custom = RECIPES["hybrid"].replace(name="mine", formulation=cap)
+    assert SvgdOptions(method=custom).recipe.formulation.max_penalty == PerAlpha(10.0)
 
+
+def test_settings_of_the_options_and_the_recipe_number_at_most_30():
+    # One way to say each thing: a part is its configured object (no parallel parameter
+    # mappings), and the options and the recipe together stay small.
+    names = [f.name for f in dataclasses.fields(SvgdOptions)] + [
+        f.name for f in dataclasses.fields(Recipe)]
+    assert len(names) <= 30, names
+    assert not any(n.endswith("_parameters") for n in names)
 
 
 def test_the_default_penalty_runs_in_two_stages_relative_to_alpha():
-    # penalty_start, penalty_growth and penalty_cap of the hybrid: alpha, then at once its cap
-    # 100 alpha (one outer update saturates the schedule); a formulation parameter the user
-    # gives wins over the recipe's.
+    # The hybrid's schedule is in units of alpha: alpha, then at once its cap 100 alpha
+    # (one outer update saturates the schedule); a formulation the user configures wins.
     formulation = RECIPES["hybrid"].parts(2.0).formulation
     assert (formulation.initial_penalty, formulation.penalty_growth,
             formulation.max_penalty) == (2.0, 100.0, 200.0)
     params = formulation.init(1, 1, 0)
     assert not formulation.saturated(params)
     assert formulation.saturated(formulation.update(params, np.zeros((1, 1)), np.zeros((1, 0))))
-    mine = RECIPES["hybrid"].replace(formulation_parameters={"penalty_growth": 4.0})
+    mine = RECIPES["hybrid"].replace(formulation=AugmentedLagrangian(
+        initial_penalty=PerAlpha(1.0), penalty_growth=4.0, max_penalty=PerAlpha(100.0)))
     assert mine.parts(2.0).formulation.penalty_growth == 4.0
+
+
+def test_a_formulation_named_anew_keeps_the_schedule():
+    # The hybrid with the quadratic penalty: the same two stages, in units of alpha.
+    qp = RECIPES["hybrid"].replace(formulation="quadratic_penalty").parts(3.0).formulation
+    assert isinstance(qp, QuadraticPenalty)
+    assert (qp.initial_penalty, qp.penalty_growth, qp.max_penalty) == (3.0, 100.0, 300.0)
+    via_options = SvgdOptions(formulation="quadratic_penalty").recipe.parts(3.0).formulation
+    assert via_options == qp
 
 
 def test_fields_given_replace_the_recipes():
     o = SvgdOptions(method="hybrid", formulation="quadratic_penalty", max_steps=7,
                     finish=(Restore(), Reseed()), stopping=StationarityTest(1e-2))
     r = o.recipe
-    assert (r.formulation, r.max_steps, r.stopping.tolerance) == ("quadratic_penalty", 7, 1e-2)
+    assert isinstance(r.formulation, QuadraticPenalty)
+    assert (r.budget.max_steps, r.stopping.tolerance) == (7, 1e-2)
     assert [p.name for p in r.finish] == ["restore", "reseed"]
-    assert r.penalty_cap == RECIPES["hybrid"].penalty_cap        # untouched fields stay
+    # Untouched fields stay.
+    assert r.budget._replace(max_steps=0) == RECIPES["hybrid"].budget._replace(max_steps=0)
+    assert r.start == RECIPES["hybrid"].start
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -67,14 +91,11 @@ def test_fields_given_replace_the_recipes():
     ("alpha", np.inf, r"`alpha` must be a positive finite number, got inf"),
     ("alpha", np.nan, r"`alpha` must be a positive finite number, got nan"),
     ("tolerance", 0.0, r"`tolerance` must be a positive finite number, got 0.0"),
-    ("initial_std", "1", r"`initial_std` must be a positive finite number, got '1'"),
     ("max_steps", 0, r"`max_steps` must be a positive int, got 0"),
     ("seed", 1.0, r"`seed` must be a non-negative int or None, got 1.0"),
     ("seed", -1, r"`seed` must be a non-negative int or None, got -1"),
     ("method", "Q_method", r"`method` must be one of \('hybrid', 'Q', 'p'"),
     ("kernel", "RBF", r"`kernel` must be one of \('rbf', 'independent'\) or a kernel object"),
-    ("box", "Tanh", r"`box` must be one of \('project', 'reflect', 'tanh', 'sigmoid', 'sin', "
-                    r"'inequalities'\) or None, got 'Tanh'"),
     ("finish", Restore(), r"`finish` must be a tuple of parts"),
     ("verbose", "yes", r"`verbose` must be True or False, got 'yes'"),
     ("max_wall_time", 0, r"`max_wall_time` must be a positive finite number of seconds or "
@@ -93,8 +114,10 @@ def test_bad_values_raise_naming_the_option(field, value, match):
     ("restore_infeasible", r"finish=\(Restore\(\),\)"),
     ("cost_hessian", r"preconditioner=GaussNewton\(cost_hessian\)"),
     ("stationarity_tolerance", r"stopping=StationarityTest"),
-    ("hybrid_max_penalty", r"method=RECIPES\['hybrid'\]\.replace\(penalty_cap"),
-    ("max_outer_iterations", r"method=RECIPES\[name\]\.replace\(max_outer_iterations="),
+    ("hybrid_max_penalty", r"formulation=AugmentedLagrangian\(max_penalty=PerAlpha"),
+    ("max_outer_iterations", r"method=RECIPES\[name\]\.replace\(budget=Budget\("),
+    ("box", r"method=RECIPES\[name\]\.replace\(box=\.\.\.\)"),
+    ("initial_std", r"initial_guess=<an \(n, d\) array of initial particles>"),
     ("executor", r"SvgdSolver\(executor=\.\.\., program_factory=\.\.\.\)"),
 ])
 def test_removed_fields_name_their_replacement(field, replacement):
@@ -126,12 +149,6 @@ def test_max_wall_time_through_solver_options():
     assert SvgdOptions.from_solver_options(opts) == SvgdOptions(max_wall_time=0.5)
 
 
-def test_q_with_projection_is_fine():
-    assert SvgdOptions(method="Q", box="project").recipe.box == "project"
-    with pytest.raises(ValueError, match=r"the Q method handles the box by projection"):
-        SvgdOptions(method="Q", box="tanh")
-
-
 def test_frozen_and_replace():
     o = SvgdOptions(num_particles=10)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -140,15 +157,6 @@ def test_frozen_and_replace():
     assert (o.num_particles, o2.num_particles) == (10, 11)
     with pytest.raises(ValueError, match=r"`num_particles` must be a positive int"):
         o.replace(num_particles=0)   # replace validates too
-
-
-def test_recipe_parameter_mappings_are_frozen_copies():
-    params = {"initial_penalty": 10.0}
-    r = Recipe("mine", formulation_parameters=params)
-    params["initial_penalty"] = 99.0           # the caller's dict is not aliased
-    assert r.formulation_parameters["initial_penalty"] == 10.0
-    with pytest.raises(TypeError):
-        r.formulation_parameters["initial_penalty"] = 1.0
 
 
 # --- SolverOptions ----------------------------------------------------------------------
@@ -203,7 +211,7 @@ def test_from_solver_options_validates_values():
 def test_solver_options_path_gives_the_same_result_as_svgd_options():
     ref = inequality_program()
     values = dict(num_particles=20, alpha=5.0, seed=3, method="Q", max_steps=80,
-                  initial_std=0.5, formulation="quadratic_penalty")
+                  tolerance=1e-5, formulation="quadratic_penalty")
     opts = SolverOptions()
     for key, value in values.items():
         opts.SetOption(SvgdSolver.id(), key, value)

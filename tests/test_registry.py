@@ -28,7 +28,7 @@ REGISTRY = {"halving": Halving, "doubling": Doubling}
 
 
 def _build(name_or_object, **parameters):
-    return build_named(REGISTRY, name_or_object, parameters, "rule", "rule_parameters")
+    return build_named(REGISTRY, name_or_object, parameters, "rule")
 
 
 def test_by_name_builds_the_registered_class_with_the_parameters():
@@ -57,18 +57,18 @@ def test_names_are_case_sensitive():
 
 
 def test_parameters_with_an_object_raise():
-    with pytest.raises(ValueError, match=r"`rule_parameters` given with a rule object; "
+    with pytest.raises(ValueError, match=r"parameters given with a `rule` object; "
                                          r"configure the object instead"):
         _build(Halving(), factor=0.25)
 
 
 def test_empty_parameters_with_an_object_are_fine():
     part = Halving()
-    assert build_named(REGISTRY, part, {}, "rule", "rule_parameters") is part
+    assert build_named(REGISTRY, part, {}, "rule") is part
 
 
 def test_bad_parameter_names_the_option_and_the_part():
-    with pytest.raises(ValueError, match=r"bad `rule_parameters` for 'halving': .*"
+    with pytest.raises(ValueError, match=r"bad parameters for `rule` 'halving': .*"
                                          r"unexpected keyword argument 'cap'"):
         _build("halving", cap=3.0)
 
@@ -77,7 +77,7 @@ def test_value_errors_of_the_constructor_pass_through_unchanged():
     # Only a TypeError (wrong keywords) is reworded; a constructor's own check keeps its text.
     with pytest.raises(ValueError, match="initial_penalty") as info:
         make_formulation("quadratic_penalty", initial_penalty=-1.0)
-    assert "bad `formulation_parameters`" not in str(info.value)
+    assert "bad parameters" not in str(info.value)
 
 
 def test_the_formulation_registry_goes_through_build_named():
@@ -88,9 +88,9 @@ def test_the_formulation_registry_goes_through_build_named():
     with pytest.raises(ValueError, match=r"unknown `formulation` 'al'; expected one of "
                        + r"\(" + ", ".join(repr(n) for n in FORMULATIONS) + r"\)"):
         make_formulation("al")
-    with pytest.raises(ValueError, match="bad `formulation_parameters` for 'log_barrier'"):
+    with pytest.raises(ValueError, match="bad parameters for `formulation` 'log_barrier'"):
         make_formulation("log_barrier", growth=2.0)
-    with pytest.raises(ValueError, match="`formulation_parameters` given with a formulation"):
+    with pytest.raises(ValueError, match="parameters given with a `formulation` object"):
         make_formulation(ready, initial_penalty=3.0)
 
 
@@ -99,5 +99,5 @@ def test_the_step_rule_registry_goes_through_build_named():
     assert isinstance(make_step_rule(name), STEP_RULES[name])
     with pytest.raises(ValueError, match="unknown `step_rule` 'sgd'; expected one of"):
         make_step_rule("sgd")
-    with pytest.raises(ValueError, match=f"bad `step_parameters` for '{name}'"):
+    with pytest.raises(ValueError, match=f"bad parameters for `step_rule` '{name}'"):
         make_step_rule(name, no_such_parameter=1.0)

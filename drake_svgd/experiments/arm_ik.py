@@ -28,7 +28,7 @@ Two designs are compared (the ablation table adds one change at a time):
   The Q method uses a row-normalised RBF kernel (x0.3 bandwidth: without it the particles
   freeze far above the reference's mean alpha f), stops two outer iterations after
   the penalty cap and restores the rare particle left in a local conflict of the
-  constraints by Gauss-Newton; the p method uses :class:`RowNormalizedRBF` with a local
+  constraints by Gauss-Newton; the p method uses the row-normalised kernel with a local
   bandwidth (its own constraint pull is otherwise divided by n), the hybrid a local
   bandwidth.
 
@@ -57,10 +57,12 @@ from ..diagnostics import (
 )
 from ..options import SvgdOptions
 from ..problems.arm_ik import ArmIkProblem, make_arm_ik_problem
+from ..stein.drivers import Budget
+from ..stein.kernels import RBFKernel
 from ..stein.methods import RECIPES, Recipe, get_recipe
 from .figures import save_figure
 
-__all__ = ["PAPER_STEPS", "DESIGNS", "ABLATION", "JacobianMetric", "IkRow", "SnoptReport",
+__all__ = ["PAPER_STEPS", "DESIGNS", "ABLATION", "IkRow", "SnoptReport",
            "ArmIkReport", "SpreadRow", "initial_particles", "run_cell", "run_snopt", "run_arm_ik",
            "reference_samples",
            "pairwise_pose_distances", "spread_row", "format_table", "format_ablation",
@@ -77,28 +79,10 @@ PAPER_STEPS: Dict[Tuple[str, str, int], Optional[int]] = {
     ("p", "augmented_lagrangian", 50): None, ("p", "augmented_lagrangian", 10): 100_000,
 }
 
-def RowNormalizedRBF(bandwidth_factor: float = 1.0):
-    """The RBF kernel with each particle's Stein direction divided by its kernel mass
-    (``RBFKernel(normalization="row")``: see its docstring for why the p method needs it)."""
-    from ..stein.kernels import RBFKernel
-    return RBFKernel(bandwidth_factor=bandwidth_factor, normalization="row")
-
-
-@dataclass(frozen=True)
-class JacobianMetric:
-    """The constant preconditioner :func:`jacobian_preconditioner`, computed by
-    :func:`run_cell` at the run's own initial particles (a recipe is built before them)."""
-
-    regularization: float = 1e-2
-
-    def matrix(self, problem: ArmIkProblem, Q: np.ndarray) -> np.ndarray:
-        return jacobian_preconditioner(problem, Q, self.regularization)
-
-
 #: The schedule of our designs: penalties from 10, x4 per outer iteration, capped at 1e8,
 #: inner loops of at most 20 steps (the schedule, not the inner test, drives feasibility).
-_SCHEDULE = {"inner_max_steps": 20,
-             "formulation_parameters": RECIPES["manifold"].formulation_parameters}
+_SCHEDULE = {"budget": Budget(inner_max_steps=20),
+             "formulation": RECIPES["manifold"].formulation}
 _PER_PARTICLE = {"step_rule": "per_particle_line_search"}
 
 #: name -> {method: (initial box fraction, recipe)}. The box fraction is the part of every
@@ -142,16 +126,14 @@ ABLATION: Tuple[Tuple[str, str, str, float, Recipe], ...] = (
      "augmented_lagrangian", *DESIGNS["ours"]["Q"]),
     ("ours, no repulsion (independent kernel)", "Q", "augmented_lagrangian", 0.5,
      RECIPES["manifold"].replace(kernel="independent")),
-    ("ours + preconditioner (J^T J + r I)^-1", "Q", "augmented_lagrangian", 0.5,
-     RECIPES["manifold"].replace(preconditioner=JacobianMetric())),
     ("Q settings of row 3 as p method (RBF, box by tanh)", "p", "augmented_lagrangian", 0.5,
      _P_SCHEDULED),
     ("p + row-normalised kernel", "p", "augmented_lagrangian", 0.5,
-     _P_SCHEDULED.replace(kernel=RowNormalizedRBF())),
+     _P_SCHEDULED.replace(kernel=RBFKernel(normalization="row"))),
     ("p + row-normalised, local bandwidth x0.05 (= ours, p)", "p", "augmented_lagrangian",
      *DESIGNS["ours"]["p"]),
     ("hybrid: p (RBF, cap 100) + Gauss-Newton restoration", "hybrid",
-     "augmented_lagrangian", 0.5, RECIPES["manifold_hybrid"].replace(bandwidth_factor=1.0)),
+     "augmented_lagrangian", 0.5, RECIPES["manifold_hybrid"].replace(kernel=RBFKernel())),
     ("hybrid, local bandwidth x0.05 (= ours, hybrid)", "hybrid", "augmented_lagrangian",
      *DESIGNS["ours"]["hybrid"]),
 )
@@ -238,24 +220,6 @@ def initial_particles(problem: ArmIkProblem, num_particles: int, seed: int,
     return rng.uniform(mid - half, mid + half, size=(int(num_particles), problem.num_q))
 
 
-def jacobian_preconditioner(problem: ArmIkProblem, Q: np.ndarray,
-                            regularization: float = 1e-2) -> np.ndarray:
-    """A constant P = (mean_i J_i^T J_i + r I)^-1, normalised to unit mean eigenvalue.
-
-    J_i stacks the placement residuals' Jacobian and the cost's twist Jacobian (through the
-    cost gradient's outer product would be rank one, so the residual rows are used, plus
-    the identity's r for the self-motion). Constant, so the target is unchanged.
-    """
-    ht = problem.tilt_residual_batch(Q)[1]
-    hz = problem.height_residual_batch(Q)[1]
-    J = np.concatenate([ht, hz], axis=1)
-    H = np.einsum("nmi,nmj->ij", J, J) / Q.shape[0]
-    H = H / np.mean(np.diag(H)) + regularization * np.eye(Q.shape[1])
-    P = np.linalg.inv(H)
-    P = 0.5 * (P + P.T)
-    return P / np.mean(np.linalg.eigvalsh(P))
-
-
 def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
              num_particles: int, box_fraction: float, recipe: Union[str, Recipe],
              alpha: float, max_steps: int, seed: int = 0, verbose: bool = False,
@@ -263,8 +227,8 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
     """One SVGD run from its own initial draw; returns the row and the final particles.
 
     ``method`` ("Q", "p", "hybrid") labels the row; ``recipe`` (a ``RECIPES`` name or a
-    ``Recipe``) is what runs, with its formulation set to ``formulation`` (its formulation
-    parameters stay) and a :class:`JacobianMetric` computed at the initial particles. A
+    ``Recipe``) is what runs, with its formulation set to ``formulation`` (its schedule
+    stays). A
     recipe that ends with a restoration (``finish=(Restore(),)``, feasible particles are
     not moved) reports how many it moved in ``restored`` (the hybrid's own finish is not
     counted). ``reference_alpha_f``: alpha f of reference draws, for the row's KS distance.
@@ -276,8 +240,6 @@ def run_cell(problem: ArmIkProblem, label: str, method: str, formulation: str,
     recipe = get_recipe(recipe)
     if recipe.formulation != formulation:
         recipe = recipe.replace(formulation=formulation)
-    if isinstance(recipe.preconditioner, JacobianMetric):
-        recipe = recipe.replace(preconditioner=recipe.preconditioner.matrix(problem, X0))
     options = SvgdOptions(num_particles=num_particles, alpha=alpha, seed=seed, method=recipe,
                           max_steps=max_steps, tolerance=TOLERANCE, verbose=verbose)
     start = time.perf_counter()
@@ -712,7 +674,7 @@ def pairwise_pose_distances(problem: ArmIkProblem, Q: np.ndarray) -> np.ndarray:
     Q = np.asarray(Q, float)
     if Q.shape[0] < 2:
         return np.zeros(0)
-    R, p = problem._kin(Q)[:2]
+    R, p = problem.end_effector_poses(Q)
     return pairwise_se3_distances(R, p, problem.weights)
 
 

@@ -28,7 +28,7 @@ Choices the paper leaves open, and why:
   peaks with the model's top on the can's top and decays slowly down to the table top,
   where the bound cuts it off.
 * The step rule: the core's :class:`Adam` with ``normalisation="block"``
-  (:func:`make_step_rule`). The objective changes every step, so a line search would
+  (:func:`annealed_block_adam`). The objective changes every step, so a line search would
   compare different functions; Adam scales the noisy Stein direction. A constant rate
   keeps every particle jittering by about the rate, so the rate is annealed geometrically
   (the stochastic-approximation schedule) down to 1e-7. Adam's second moment is one number
@@ -75,15 +75,16 @@ from scipy.spatial import cKDTree
 from ..diagnostics import circular_uniformity, count_modes, kde_mode, kde_peaks, univariate_kde
 from ..geometry import so3_exp
 from ..options import SvgdOptions
+from ..stein.formulations import make_formulation
 from ..stein.methods import RECIPES
 from ..stein.se3_kernel import SE3Kernel
 from ..stein.step_size import Adam
 from .figures import print_outputs, save_figure
 
-__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS", "AnnealedAdam",
-           "make_step_rule",
+__all__ = ["PoseCase", "DEFAULT_CASES", "PAPER_CLAIMS",
+           "annealed_block_adam",
            "table_position_box", "near_position_box", "make_options",
-           "restoration_violations", "projection_report", "EXTRA_CASES", "TimedKernel",
+           "projection_report", "EXTRA_CASES", "TimedKernel",
            "TimedKDTree", "PoseRow", "PoseReport", "run_pose_estimation", "format_table",
            "plot_pose_estimation", "add_arguments", "run_cli"]
 
@@ -135,14 +136,6 @@ PAPER_CLAIMS = {
                            "and still converge near the true position",
 }
 TILT_TOLERANCE = 1e-6
-
-
-# --------------------------------------------------------------------------- step rule
-def AnnealedAdam(**parameters) -> Adam:
-    """The core's Adam with its rate schedule (it grew out of this experiment), with a
-    smaller eps (1e-12) so the first step is exactly rate * sign even for tiny directions."""
-    parameters.setdefault("eps", 1e-12)
-    return Adam(**parameters)
 
 
 # --------------------------------------------------------------------------- timing
@@ -329,29 +322,14 @@ def _row(case: PoseCase, problem, result, wall: float, kernel: TimedKernel,
         capture_steps=int(capture_steps) if case.capture else 0, positions=case.positions)
 
 
-def restoration_violations(problem, X: np.ndarray) -> np.ndarray:
-    """Per-particle violation of the constrained program, by Drake's own evaluation
-    (``prog.EvalBinding`` per particle and constraint, independent of the batched adapter)."""
-    prog = problem.prog
-    out = np.zeros(X.shape[0])
-    for binding in prog.GetAllConstraints():
-        lb = binding.evaluator().lower_bound()
-        ub = binding.evaluator().upper_bound()
-        for i, x in enumerate(X):
-            value = np.atleast_1d(prog.EvalBinding(binding, x))
-            excess = np.maximum(np.maximum(lb - value, value - ub), 0.0)
-            out[i] = max(out[i], float(excess.max(initial=0.0)))
-    return out
-
-
 #: Adam's preconditioner (positions in m, rotations in rad): the Stein direction's position
 #: part is ~10x its rotation part at alpha = 1e3, and a tilt of up to pi must be removed
 #: within the run while positions move by centimetres.
 ADAM_SCALE = (0.5, 0.5, 0.5, 3.0, 3.0, 3.0)
 
 
-def make_step_rule(max_steps: int, step_size: float = 1e-2,
-                   final_step_size: float = 1e-7) -> Adam:
+def annealed_block_adam(max_steps: int, step_size: float = 1e-2,
+                        final_step_size: float = 1e-7) -> Adam:
     """The experiment's step rule: rate held for 40 % of the budget, annealed to 90 %.
 
     Not per coordinate: per-coordinate Adam moves every coordinate by about the rate
@@ -403,7 +381,7 @@ def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, 
                  project: bool = True, verbose: bool = False) -> SvgdOptions:
     """SvgdOptions of the experiment: the ``"stochastic"`` preset (Q method, penalty from 1
     x4 every ``inner_max_steps`` steps) with ``formulation``, the SE(3) kernel, the annealed
-    block Adam of :func:`make_step_rule` and a fresh subset every step; with ``project`` and
+    block Adam of :func:`annealed_block_adam` and a fresh subset every step; with ``project`` and
     a constrained ``problem`` the run ends with ``problem.projection()`` (the preset's own
     finish is empty), so the result describes the projected particles. The tolerance is
     the experiment's 1e-6 (``TILT_TOLERANCE``): feasible, and upright, mean within it.
@@ -417,14 +395,15 @@ def make_options(problem, subset_rng: np.random.Generator, *, formulation: str, 
     """
     preset = RECIPES["stochastic"]
     cap = MAX_PENALTY[formulation] if max_penalty is None else max_penalty
+    schedule = {**preset.formulation.schedule(), "max_penalty": cap}
     recipe = preset.replace(
-        formulation=formulation, inner_max_steps=int(inner_max_steps),
-        formulation_parameters={**preset.formulation_parameters, "max_penalty": cap})
+        formulation=make_formulation(formulation, **schedule),
+        budget=preset.budget._replace(inner_max_steps=int(inner_max_steps)))
     finish = (problem.projection(),) if project and problem.constrained else None
     return SvgdOptions(
         alpha=alpha, seed=seed, method=recipe, finish=finish, tolerance=TILT_TOLERANCE,
         kernel=kernel if kernel is not None else SE3Kernel(translation_weight=translation_weight),
-        step_rule=step_rule if step_rule is not None else make_step_rule(max_steps),
+        step_rule=step_rule if step_rule is not None else annealed_block_adam(max_steps),
         max_steps=int(max_steps),
         before_step=_before_step(problem, subset_rng, capture_steps), verbose=verbose)
 
@@ -451,8 +430,8 @@ def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: f
                         log=print) -> PoseReport:
     """Render the scene once, then run every case from the same seeds and score it.
 
-    The rate of :class:`AnnealedAdam` falls from ``step_size`` to ``final_step_size``
-    between 40 % and 90 % of ``max_steps`` (:func:`make_step_rule`). Cases with
+    The rate of the core's annealed Adam falls from ``step_size`` to ``final_step_size``
+    between 40 % and 90 % of ``max_steps`` (:func:`annealed_block_adam`). Cases with
     ``capture=True`` use the capture cost for the first ``capture_steps`` steps (default
     ``max_steps // 5``), then the paper's. With ``restore`` every constrained run ends with
     the closed-form projection as its finish part (:func:`make_options`). The model is a
@@ -517,7 +496,7 @@ def run_pose_estimation(num_particles: int = 300, max_steps: int = 500, alpha: f
         kernel = TimedKernel(SE3Kernel(translation_weight=translation_weight))
         options = make_options(problem, subset_rng, formulation=case.formulation,
                                max_steps=max_steps, alpha=alpha, inner_max_steps=inner_max_steps,
-                               step_rule=make_step_rule(max_steps, step_size, final_step_size),
+                               step_rule=annealed_block_adam(max_steps, step_size, final_step_size),
                                kernel=kernel, seed=seed,
                                capture_steps=capture_steps if case.capture else 0,
                                project=restore, verbose=verbose)

@@ -60,6 +60,7 @@ from .. import multistart
 from ..diagnostics import first_feasible_step
 from ..options import SvgdOptions
 from ..problems.trajectory import TrajectoryProblem, make_trajectory_problem
+from ..stein.formulations import make_formulation
 from ..stein.methods import RECIPES, get_recipe
 from ..stein.preconditioners import GaussNewton
 from ..stein.stopping import DisplacementTest
@@ -257,9 +258,10 @@ def _svgd_options(method, formulation, kernel, alpha, max_steps, preconditioner,
             preconditioner=GaussNewton(problem.acceleration_hessian()),
             stopping=None if stationarity else DisplacementTest(), max_steps=max_steps,
             record_particles=record)
-    recipe = get_recipe(method).replace(
-        formulation=formulation,
-        formulation_parameters={"initial_penalty": initial_penalty, "penalty_growth": 4.0})
+    base = get_recipe(method)
+    inherited = {} if isinstance(base.formulation, str) else base.formulation.schedule()
+    schedule = {**inherited, "initial_penalty": initial_penalty, "penalty_growth": 4.0}
+    recipe = base.replace(formulation=make_formulation(formulation, **schedule))
     return SvgdOptions(alpha=alpha, method=recipe, kernel=kernel,
                        preconditioner=preconditioner, max_steps=max_steps,
                        record_particles=record)

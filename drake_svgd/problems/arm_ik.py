@@ -420,6 +420,12 @@ class ArmIkProblem:
         rng = np.random.default_rng(seed)
         return rng.uniform(self.q_lower, self.q_upper, size=(int(n), self.num_q))
 
+    def end_effector_poses(self, Q: np.ndarray):
+        """(R_WE (n, 3, 3), p_WE (n, 3)): the end effector's pose at each joint vector."""
+        Q = _check_particles(Q, self.num_q, "Q")
+        R, p = self._kin(Q)[:2]
+        return R, p
+
     def pose_errors(self, Q: np.ndarray) -> np.ndarray:
         """(n, 2): rotation angle [rad] and position distance [m] of X_WE from X_WT.
 

@@ -364,5 +364,4 @@ FORMULATIONS = {
 def make_formulation(name_or_object, **parameters) -> Formulation:
     """A formulation from its name (see ``FORMULATIONS``) and its parameters, or a ready
     object."""
-    return build_named(FORMULATIONS, name_or_object, parameters, "formulation",
-                       "parameters of the formulation")
+    return build_named(FORMULATIONS, name_or_object, parameters, "formulation")

@@ -7,15 +7,15 @@ __all__ = ["build_named"]
 
 
 def build_named(registry: Mapping[str, type], name_or_object: Any, parameters: Mapping,
-                option: str, parameters_option: str):
+                option: str):
     """``registry[name](**parameters)``, or the object itself when it is not a name.
 
-    Errors name the option (``option``/``parameters_option``) and list the known names.
+    Errors name the option and list the known names.
     """
     if not isinstance(name_or_object, str):
         if parameters:
-            raise ValueError(f"`{parameters_option}` given with a {option} object; "
-                             "configure the object instead")
+            raise ValueError(f"parameters given with a `{option}` object; configure the "
+                             "object instead")
         return name_or_object
     try:
         cls = registry[name_or_object]
@@ -25,4 +25,4 @@ def build_named(registry: Mapping[str, type], name_or_object: Any, parameters: M
     try:
         return cls(**parameters)
     except TypeError as err:
-        raise ValueError(f"bad `{parameters_option}` for {name_or_object!r}: {err}") from None
+        raise ValueError(f"bad parameters for `{option}` {name_or_object!r}: {err}") from None

@@ -401,5 +401,4 @@ STEP_RULES = {"line_search": BacktrackingLineSearch,
 
 def make_step_rule(name_or_object, **parameters):
     """A step rule from its name (see ``STEP_RULES``) or a ready object."""
-    return build_named(STEP_RULES, name_or_object, parameters, "step_rule",
-                       "parameters of the step rule")
+    return build_named(STEP_RULES, name_or_object, parameters, "step_rule")

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -76,8 +78,9 @@ X0 = problem.initial_particles(NUM_PARTICLES, np.random.default_rng(3), kind="br
 options = make_options(problem, subset_rng, formulation="quadratic_penalty",
                        max_steps=MAX_STEPS, capture_steps=MAX_STEPS // 5)
 recipe = options.recipe
-print({"alpha": options.alpha, "method": recipe.name, "formulation": recipe.formulation,
-       "inner_max_steps": recipe.inner_max_steps, "finish": [p.name for p in recipe.finish]},
+print({"alpha": options.alpha, "method": recipe.name, "formulation": recipe.formulation.name,
+       "inner_max_steps": recipe.budget.inner_max_steps,
+       "finish": [p.name for p in recipe.finish]},
       type(options.kernel).__name__, type(options.step_rule).__name__)
 result = SvgdSolver().Solve(problem.prog, X0, options)
 print(result.summary())
