@@ -9,14 +9,11 @@ from drake_svgd.experiments.arm_ik import (
     ABLATION,
     DESIGNS,
     PAPER_STEPS,
-    JacobianMetric,
-    RowNormalizedRBF,
     format_ablation,
     format_snopt,
     format_spread,
     format_table,
     initial_particles,
-    jacobian_preconditioner,
     run_arm_ik,
     run_cell,
 )
@@ -42,12 +39,13 @@ def test_initial_particles_fill_the_central_fraction_of_each_joint_range(arm):
 
 
 def test_row_normalised_kernel_rescales_each_stein_direction_by_n_over_its_kernel_mass():
+    # The kernel the arm's p method and the default use (``RBFKernel(normalization="row")``).
     from drake_svgd.stein.kernels import RBFKernel, stein_direction
     # Two particles 1 apart: median squared distance 1, h = 1 / log(3), so
     # k_12 = exp(-1 / h) = 1/3, each row's mass is 4/3 and n / mass = 2 / (4/3) = 1.5.
     X = np.array([[0.0, 0.0], [1.0, 0.0]])
     G = np.array([[0.3, -1.0], [2.0, 0.5]])
-    e = RowNormalizedRBF()(X)
+    e = RBFKernel(normalization="row")(X)
     np.testing.assert_allclose(np.asarray(e.matrix).sum(axis=1), [2.0, 2.0])
     np.testing.assert_allclose(stein_direction(e, G),
                                1.5 * stein_direction(RBFKernel()(X), G), rtol=1e-12)
@@ -56,16 +54,6 @@ def test_row_normalised_kernel_rescales_each_stein_direction_by_n_over_its_kerne
     G0 = np.linalg.solve(np.asarray(plain.matrix), -plain.repulsion)  # K G0 + repulsion = 0
     assert np.abs(stein_direction(plain, G0)).max() < 1e-12
     assert np.abs(stein_direction(e, G0)).max() < 1e-12
-
-
-def test_jacobian_preconditioner_is_spd_with_unit_mean_eigenvalue(arm):
-    P = jacobian_preconditioner(arm, initial_particles(arm, 20, seed=1, box_fraction=0.5))
-    eig = np.linalg.eigvalsh(P)
-    np.testing.assert_allclose(P, P.T)
-    assert eig.min() > 0 and eig.mean() == pytest.approx(1.0)
-    # Three residual rows on 7 joints leave a 4-D null space, where P is largest: the
-    # manifold's directions get the large steps, its normal the small ones.
-    assert eig.max() / eig.min() > 10
 
 
 @pytest.mark.slow
@@ -143,28 +131,17 @@ def test_restoration_after_a_short_run_makes_every_particle_feasible(arm):
     assert row.restored == 0 and row.feasible_fraction < 1.0
 
 
-def test_design_tables_hold_recipes_and_the_jacobian_metric_is_built_at_the_start(arm):
+def test_design_tables_hold_recipes_and_keep_their_schedule_under_another_formulation(arm):
     """Every design and ablation row is a Recipe (no pseudo-options); the Q design keeps its
-    formulation parameters when run with the quadratic penalty; a JacobianMetric becomes
-    the constant P of jacobian_preconditioner at the run's own initial particles."""
+    schedule when run with the quadratic penalty."""
     recipes = [r for d in DESIGNS.values() for _, r in d.values()] + [a[-1] for a in ABLATION]
     assert all(isinstance(r, Recipe) for r in recipes)
     assert [a[-1] for a in ABLATION].count(RECIPES["manifold"]) == 1
     row, _ = run_cell(arm, "qp", "Q", "quadratic_penalty", 3, 0.5, "manifold", 10.0, 1,
                       seed=2)
     assert row.formulation == "quadratic_penalty" and row.gradient_steps == 1
-    # One step of the metric row: P = inv(mean J^T J + r I) at the initial particles, so the
-    # run equals one with that matrix given directly (same seed, same draw).
-    metric = RECIPES["manifold"].replace(preconditioner=JacobianMetric(), finish=())
-    P = jacobian_preconditioner(arm, initial_particles(arm, 3, seed=2, box_fraction=0.5))
-    _, Q_metric = run_cell(arm, "P", "Q", "augmented_lagrangian", 3, 0.5, metric, 10.0, 2,
-                           seed=2)
-    _, Q_matrix = run_cell(arm, "P", "Q", "augmented_lagrangian", 3, 0.5,
-                           metric.replace(preconditioner=P), 10.0, 2, seed=2)
-    np.testing.assert_array_equal(Q_metric, Q_matrix)
-    _, Q_plain = run_cell(arm, "P", "Q", "augmented_lagrangian", 3, 0.5,
-                          metric.replace(preconditioner=None), 10.0, 2, seed=2)
-    assert np.abs(Q_plain - Q_matrix).max() > 1e-8
+    qp = RECIPES["manifold"].replace(formulation="quadratic_penalty").formulation
+    assert (qp.name, qp.initial_penalty, qp.max_penalty) == ("quadratic_penalty", 10.0, 1e8)
 
 
 def test_pairwise_pose_distances_of_a_pure_joint_7_rotation(arm):

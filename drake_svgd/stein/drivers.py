@@ -356,7 +356,7 @@ def _direction(run_: _Run, state: SteinState, E: Evaluation, geometry: Geometry)
 
 def build_step(run_: _Run):
     """``step(state) -> (state, info, quiet)``: one Stein step with the run's parts."""
-    parts, box, space, alpha = run_.parts, run_.box, run_.space, run_.alpha
+    parts, box, space = run_.parts, run_.box, run_.space
     free_gradients = bool(getattr(run_.problem, "gradients_are_free", False))
 
     def step(state: SteinState):

@@ -858,23 +858,13 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
     num_accepted_burn_in = np.zeros(n, dtype=int)
     num_reverse_rejected = 0
     start_of_sampling = state.X.copy()
-    if jumps is not None:
-        from .modes import jump, log_mode_density
-
-        def density(rows):
-            return log_mode_density(target, jumps, state.X[rows],
-                                    state.point.jacobian[rows] if target.num_equalities
-                                    else None, None, projection_tolerance, max_newton)
-
-        log_q = np.full(n, -np.inf)
-        log_q[active] = density(np.flatnonzero(active))[0]
-        jump_weights, jump_modes = [], []
-        jump_tried = jump_taken = 0
-        jump_accepted = np.zeros(n, dtype=int)
+    tally = None if jumps is None else _JumpTally(target, jumps, state, active,
+                                                  projection_tolerance, max_newton)
     for t in range(num_moves):
         if t == burn_in:
             start_of_sampling = state.X.copy()
-        split = t < burn_in and adaptation == "jump_distance"
+        adapting = t < burn_in
+        split = adapting and adaptation == "jump_distance"
         if split:
             signs = np.where(rng.uniform(size=n) < 0.5, -1.0, 1.0)
             shared = float(np.median(state.step[active])) if active.any() else 1.0
@@ -884,59 +874,87 @@ def run_chains(target: ConstrainedTarget, state: ChainState, alpha: float, num_m
                                       projection_tolerance, max_newton, active=active,
                                       reflect=reflect)
         moved = info.accepted[active]
-        if t < burn_in:
-            burn_rate.append(moved.mean() if moved.size else np.nan)
-            if split:
-                shared = adapt_to_jump_distance(shared, signs[active],
-                                                info.probability[active],
-                                                info.proposal_distance[active],
-                                                t + adaptation_offset)
-                step = np.where(active, shared, state.step)
-            else:
-                probability = (np.full(n, np.mean(info.probability[active]))
-                               if adaptation == "shared" and active.any()
-                               else info.probability)
-                step = np.where(active, adapt_step_size(state.step, probability,
-                                                        target_acceptance,
-                                                        t + adaptation_offset), state.step)
+        (burn_rate if adapting else rate).append(moved.mean() if moved.size else np.nan)
+        if adapting:
+            iteration = t + adaptation_offset
+            step = (np.where(active, adapt_to_jump_distance(
+                shared, signs[active], info.probability[active],
+                info.proposal_distance[active], iteration), state.step) if split
+                else _adapted_by_acceptance(state.step, info.probability, active, adaptation,
+                                            target_acceptance, iteration))
             state = state._replace(step=step)
             num_accepted_burn_in += info.accepted
         else:
-            rate.append(moved.mean() if moved.size else np.nan)
             num_accepted += info.accepted
         distances.append(info.distance[info.accepted])
         num_reverse_rejected += int(info.reverse_rejected.sum())
-        if jumps is not None:
-            changed = np.flatnonzero(info.accepted & active)
-            if changed.size:
-                log_q[changed] = density(changed)[0]
-            state, log_q, record = jump(target, state, jumps, log_q, alpha, rng, active,
-                                        projection_tolerance, max_newton)
-            jump_tried += int(active.sum())
-            jump_taken += int(record.accepted[active].sum())
-            jump_accepted += record.accepted
-            if t >= burn_in:
-                jump_weights.append(record.log_weights[active])
-                jump_modes.append(record.modes[active])
+        if tally is not None:
+            state = tally.jump(state, info.accepted, alpha, rng, record=not adapting)
         if record_every and (t + 1) % record_every == 0:
             samples.append(state.X.copy())
     accepted_distances = np.concatenate(distances) if distances else np.zeros(0)
-    record = None
-    if jumps is not None:
-        final_modes = np.full(n, -1)
-        if active.any():
-            final_modes[active] = density(np.flatnonzero(active))[1]
-        record = JumpRecord(jump_taken / jump_tried if jump_tried else float("nan"),
-                            np.concatenate(jump_weights) if jump_weights else np.zeros(0),
-                            np.concatenate(jump_modes) if jump_modes else np.zeros(0, int),
-                            final_modes, jump_accepted)
     return ChainRun(state, np.array(samples),
                     float(np.mean(burn_rate)) if burn_rate else float("nan"),
                     float(np.mean(rate)) if rate else float("nan"), num_accepted,
                     float(accepted_distances.mean()) if accepted_distances.size else 0.0,
                     num_reverse_rejected,
                     start_of_sampling if burn_in < num_moves else state.X.copy(),
-                    num_accepted_burn_in, record)
+                    num_accepted_burn_in, None if tally is None else tally.record(state))
+
+
+def _adapted_by_acceptance(step, probability, active, adaptation, target_acceptance,
+                           iteration):
+    """The steps after one burn-in move adapted on the acceptance: the particles' mean
+    (``"shared"``) or each one's own (``"per_particle"``)."""
+    if adaptation == "shared" and active.any():
+        probability = np.full(step.shape[0], np.mean(probability[active]))
+    return np.where(active, adapt_step_size(step, probability, target_acceptance, iteration),
+                    step)
+
+
+class _JumpTally:
+    """The mode jumps of a :func:`run_chains` call: log Q at the chains (kept current after
+    their local moves), the jumps, and what the check needs of them."""
+
+    def __init__(self, target, mixture, state, active, projection_tolerance, max_newton):
+        self.target, self.mixture, self.active = target, mixture, active
+        self.options = (projection_tolerance, max_newton)
+        n = state.X.shape[0]
+        self.log_q = np.full(n, -np.inf)
+        self.log_q[active] = self._density(state, np.flatnonzero(active))[0]
+        self.weights, self.modes = [], []
+        self.tried = self.taken = 0
+        self.accepted = np.zeros(n, dtype=int)
+
+    def _density(self, state, rows):
+        from .modes import log_mode_density
+        return log_mode_density(self.target, self.mixture, state.X[rows],
+                                state.point.jacobian[rows] if self.target.num_equalities
+                                else None, None, *self.options)
+
+    def jump(self, state, moved, alpha, rng, record: bool):
+        from .modes import jump
+        changed = np.flatnonzero(moved & self.active)
+        if changed.size:
+            self.log_q[changed] = self._density(state, changed)[0]
+        state, self.log_q, info = jump(self.target, state, self.mixture, self.log_q, alpha,
+                                       rng, self.active, *self.options)
+        self.tried += int(self.active.sum())
+        self.taken += int(info.accepted[self.active].sum())
+        self.accepted += info.accepted
+        if record:
+            self.weights.append(info.log_weights[self.active])
+            self.modes.append(info.modes[self.active])
+        return state
+
+    def record(self, state) -> JumpRecord:
+        final_modes = np.full(state.X.shape[0], -1)
+        if self.active.any():
+            final_modes[self.active] = self._density(state, np.flatnonzero(self.active))[1]
+        return JumpRecord(self.taken / self.tried if self.tried else float("nan"),
+                          np.concatenate(self.weights) if self.weights else np.zeros(0),
+                          np.concatenate(self.modes) if self.modes else np.zeros(0, int),
+                          final_modes, self.accepted)
 
 
 # ---------------------------------------------------------------------------- finish part

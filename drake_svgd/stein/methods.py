@@ -19,12 +19,7 @@ from .directions import DIRECTIONS
 from .drivers import Budget, Parts
 from .exact import MetropolisMoves
 from .finish import FeasibleStart, Reseed, Restore, with_alpha
-from .formulations import (
-    SCHEDULE_FIELDS,
-    AugmentedLagrangian,
-    PerAlpha,
-    make_formulation,
-)
+from .formulations import AugmentedLagrangian, PerAlpha, make_formulation
 from .kernels import IndependentKernel, RBFKernel
 from .preconditioners import ConstantMetric, GaussNewton, Identity, SecantCurvature
 from .step_size import BacktrackingLineSearch, make_step_rule
