@@ -541,6 +541,92 @@ def _parse_obstacles(obstacles: ObstaclesLike) -> Tuple[np.ndarray, np.ndarray]:
     return centres, radii
 
 
+def _checked_sizes(num_waypoints, margin, dt):
+    """(T, margin, cost scale) from the builder's scalar arguments, checked."""
+    if isinstance(num_waypoints, bool) or not isinstance(num_waypoints, (int, np.integer)):
+        raise TypeError(f"num_waypoints must be an int; got {num_waypoints!r}")
+    if num_waypoints < 1:
+        raise ValueError(f"num_waypoints must be >= 1; got {num_waypoints}")
+    try:
+        margin = float(margin)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"margin must be a float; got {margin!r}") from e
+    if not np.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin must be finite and >= 0; got {margin}")
+    if dt is not None:
+        dt = float(dt)
+        if not np.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt must be a positive finite float or None; got {dt}")
+    return int(num_waypoints), margin, (1.0 if dt is None else dt**-4)
+
+
+def _check_endpoints_clear(start_p, goal_p, centres, radii, margin) -> None:
+    for name, p in (("start", start_p), ("goal", goal_p)):
+        clear = np.linalg.norm(centres - p[None, :], axis=1) - radii
+        bad = np.nonzero(clear <= margin)[0]
+        if bad.size:
+            raise ValueError(
+                f"{name} {p.tolist()} is within margin={margin} of obstacle(s) {bad.tolist()} "
+                f"(clearance {clear[bad].tolist()}); it must clear every obstacle by more "
+                "than the margin"
+            )
+
+
+def _workspace_box(workspace, default_obstacles_used: bool, start_p, goal_p, centres,
+                   radii) -> np.ndarray:
+    """The waypoints' box (see :func:`make_trajectory_problem`), checked to hold the ends."""
+    K = radii.shape[0]
+    if workspace is None:
+        if default_obstacles_used:
+            ws = np.array(DEFAULT_WORKSPACE, dtype=float)
+        else:
+            pad = max(1.0, 0.25 * float(np.linalg.norm(goal_p - start_p)))
+            pts_lo = [start_p, goal_p] + ([np.min(centres - radii[:, None], axis=0)] if K else [])
+            pts_hi = [start_p, goal_p] + ([np.max(centres + radii[:, None], axis=0)] if K else [])
+            ws = np.array([np.min(pts_lo, axis=0) - pad, np.max(pts_hi, axis=0) + pad])
+    else:
+        try:
+            ws = np.asarray(workspace, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"workspace must be [[x_lo, y_lo], [x_hi, y_hi]]; got {workspace!r}"
+            ) from e
+        if ws.shape != (2, 2) or not np.all(np.isfinite(ws)):
+            raise ValueError(f"workspace must be a finite (2, 2) array; got {workspace!r}")
+        if np.any(ws[0] >= ws[1]):
+            raise ValueError(f"workspace lower corner must be < upper corner; got {ws.tolist()}")
+    for name, p in (("start", start_p), ("goal", goal_p)):
+        if np.any(p < ws[0]) or np.any(p > ws[1]):
+            raise ValueError(f"{name} {p.tolist()} lies outside workspace {ws.tolist()}")
+    return ws
+
+
+def _add_clearance(prog, z, T, start_p, goal_p, centres, radii, margin, vectorized: bool):
+    """The segment-circle clearance binding (margin <= clearance), batched or per point."""
+    m = (T + 1) * radii.shape[0]
+    lb = np.full(m, margin)
+    ub = np.full(m, np.inf)
+
+    def per_point(zz: np.ndarray) -> np.ndarray:
+        return segment_circle_clearance(zz, start_p, goal_p, centres, radii)
+
+    def batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        return segment_circle_clearance_batch(Z, start_p, goal_p, centres, radii)
+
+    description = "segment_circle_clearance"
+    if not vectorized:
+        return prog.AddConstraint(per_point, lb, ub, z, description)
+    try:
+        from drake_svgd.evaluators import AddVectorizedConstraint
+    except ImportError as e:
+        raise ImportError(
+            "vectorized=True needs drake_svgd.evaluators.AddVectorizedConstraint, "
+            "which is not available; pass vectorized=False to use prog.AddConstraint"
+        ) from e
+    return AddVectorizedConstraint(prog, batch, lb, ub, z, func=per_point,
+                                   description=description)
+
+
 def make_trajectory_problem(
     num_waypoints: int = 20,
     obstacles: Optional[ObstaclesLike] = None,
@@ -573,63 +659,16 @@ def make_trajectory_problem(
     -------
     TrajectoryProblem
     """
-    if isinstance(num_waypoints, bool) or not isinstance(num_waypoints, (int, np.integer)):
-        raise TypeError(f"num_waypoints must be an int; got {num_waypoints!r}")
-    if num_waypoints < 1:
-        raise ValueError(f"num_waypoints must be >= 1; got {num_waypoints}")
-    T = int(num_waypoints)
+    T, margin, cost_scale = _checked_sizes(num_waypoints, margin, dt)
     start_p = _point(start, "start")
     goal_p = _point(goal, "goal")
-    try:
-        margin = float(margin)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"margin must be a float; got {margin!r}") from e
-    if not np.isfinite(margin) or margin < 0:
-        raise ValueError(f"margin must be finite and >= 0; got {margin}")
-    if dt is not None:
-        dt = float(dt)
-        if not np.isfinite(dt) or dt <= 0:
-            raise ValueError(f"dt must be a positive finite float or None; got {dt}")
-    cost_scale = 1.0 if dt is None else dt**-4
-
     if obstacles is None:
         centres, radii = default_obstacles()
     else:
         centres, radii = _parse_obstacles(obstacles)
     K = radii.shape[0]
-
-    for name, p in (("start", start_p), ("goal", goal_p)):
-        clear = np.linalg.norm(centres - p[None, :], axis=1) - radii
-        bad = np.nonzero(clear <= margin)[0]
-        if bad.size:
-            raise ValueError(
-                f"{name} {p.tolist()} is within margin={margin} of obstacle(s) {bad.tolist()} "
-                f"(clearance {clear[bad].tolist()}); it must clear every obstacle by more "
-                "than the margin"
-            )
-
-    if workspace is None:
-        if obstacles is None:
-            ws = np.array(DEFAULT_WORKSPACE, dtype=float)
-        else:
-            pad = max(1.0, 0.25 * float(np.linalg.norm(goal_p - start_p)))
-            pts_lo = [start_p, goal_p] + ([np.min(centres - radii[:, None], axis=0)] if K else [])
-            pts_hi = [start_p, goal_p] + ([np.max(centres + radii[:, None], axis=0)] if K else [])
-            ws = np.array([np.min(pts_lo, axis=0) - pad, np.max(pts_hi, axis=0) + pad])
-    else:
-        try:
-            ws = np.asarray(workspace, dtype=float)
-        except (TypeError, ValueError) as e:
-            raise ValueError(
-                f"workspace must be [[x_lo, y_lo], [x_hi, y_hi]]; got {workspace!r}"
-            ) from e
-        if ws.shape != (2, 2) or not np.all(np.isfinite(ws)):
-            raise ValueError(f"workspace must be a finite (2, 2) array; got {workspace!r}")
-        if np.any(ws[0] >= ws[1]):
-            raise ValueError(f"workspace lower corner must be < upper corner; got {ws.tolist()}")
-    for name, p in (("start", start_p), ("goal", goal_p)):
-        if np.any(p < ws[0]) or np.any(p > ws[1]):
-            raise ValueError(f"{name} {p.tolist()} lies outside workspace {ws.tolist()}")
+    _check_endpoints_clear(start_p, goal_p, centres, radii, margin)
+    ws = _workspace_box(workspace, obstacles is None, start_p, goal_p, centres, radii)
 
     prog = MathematicalProgram()
     # A flat vector (not NewContinuousVariables(T, 2), which Drake stores column-major), so
@@ -642,37 +681,10 @@ def make_trajectory_problem(
     cost_binding = prog.AddQuadraticCost(Q, b, c, z, is_convex=True)
     cost_binding.evaluator().set_description("acceleration")
 
-    lo = np.tile(ws[0], T)
-    hi = np.tile(ws[1], T)
-    box = prog.AddBoundingBoxConstraint(lo, hi, z)
+    box = prog.AddBoundingBoxConstraint(np.tile(ws[0], T), np.tile(ws[1], T), z)
     box.evaluator().set_description("workspace")
-
-    clearance_binding = None
-    if K > 0:
-        m = (T + 1) * K
-        lb = np.full(m, margin)
-        ub = np.full(m, np.inf)
-
-        def per_point(zz: np.ndarray) -> np.ndarray:
-            return segment_circle_clearance(zz, start_p, goal_p, centres, radii)
-
-        def batch(Z: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-            return segment_circle_clearance_batch(Z, start_p, goal_p, centres, radii)
-
-        description = "segment_circle_clearance"
-        if vectorized:
-            try:
-                from drake_svgd.evaluators import AddVectorizedConstraint
-            except ImportError as e:
-                raise ImportError(
-                    "vectorized=True needs drake_svgd.evaluators.AddVectorizedConstraint, "
-                    "which is not available; pass vectorized=False to use prog.AddConstraint"
-                ) from e
-            clearance_binding = AddVectorizedConstraint(
-                prog, batch, lb, ub, z, func=per_point, description=description
-            )
-        else:
-            clearance_binding = prog.AddConstraint(per_point, lb, ub, z, description)
+    clearance_binding = (_add_clearance(prog, z, T, start_p, goal_p, centres, radii, margin,
+                                        vectorized) if K > 0 else None)
 
     return TrajectoryProblem(
         prog=prog,
