@@ -272,6 +272,58 @@ def _svgd_options(method, formulation, kernel, alpha, max_steps, preconditioner,
 # --------------------------------------------------------------------------------------------
 
 
+def _svgd_row(problem, start, label, X_init, options):
+    """One SVGD run of the comparison and its row."""
+    from ..solver import SvgdSolver
+    t0 = time.perf_counter()
+    result = SvgdSolver().Solve(problem.prog, X_init, options)
+    wall = time.perf_counter() - t0
+    row = _row(problem, start, label, X_init, result.particles, result.costs, result.feasible,
+               result.violations, result.status.value, result.num_gradient_steps,
+               first_feasible_step(result.history), result.num_outer_iterations, wall)
+    return row, result
+
+
+def _solver_row(problem, start, name, solver, X_s):
+    """SNOPT or IPOPT from each start; its row, the solutions and the time per solve."""
+    t0 = time.perf_counter()
+    solved = multistart.solve_from_starts(problem.prog, X_s, solver)
+    X_out, success = solved.solutions, solved.success
+    costs = problem.acceleration_cost(X_out)
+    per_solve = solved.wall_time / max(1, X_s.shape[0])
+    wall = time.perf_counter() - t0
+    violations = np.maximum(-problem.min_clearance(X_out), 0.0)
+    row = _row(problem, start, name, X_s, X_out, costs, success, violations,
+               f"{int(success.sum())}/{len(success)} solved", None, None, None, wall)
+    return row, X_out, per_solve
+
+
+def _ablation_rows(problem, num_particles, seed, alpha, max_steps, say) -> List[dict]:
+    """The Q cells with and without the Gauss-Newton metric and the stationarity test."""
+    from ..solver import SvgdSolver
+    rows = []
+    X_init = initial_particles(problem, num_particles, seed, "perturbed")
+    for form in ("augmented_lagrangian", "quadratic_penalty"):
+        for label, kw in ABLATION_VARIANTS:
+            # Same schedule, box and budget; only the metric and the inner test vary.
+            options = _svgd_options("Q", form, "rbf", alpha, max_steps, None,
+                                    problem=problem, stationarity=kw["stationarity"])
+            if not kw["gauss_newton"]:
+                options = options.replace(preconditioner=scaled_preconditioner(problem))
+            result = SvgdSolver().Solve(problem.prog, X_init, options)
+            rows.append({
+                "formulation": form, "variant": label,
+                "status": result.status.value, "gradient_steps": result.num_gradient_steps,
+                "steps_to_feasible": first_feasible_step(result.history),
+                "feasible_fraction": float(result.feasible.mean()),
+                "max_violation": float(result.violations.max()),
+                "cost_median": float(np.median(result.costs)),
+                "wall_time": result.wall_time})
+            say(f"  ablation Q/{form} {label}: {result.status.value}, "
+                f"{result.num_gradient_steps} steps, {result.wall_time:.1f} s")
+    return rows
+
+
 def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: float = 1000.0,
                    max_steps: int = 5000, num_trials: int = 50,
                    trial_particles: Optional[int] = None,
@@ -295,7 +347,6 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
     preconditioner : use ``scaled_preconditioner`` in every SVGD run (the ablation runs the
         Q/augmented-Lagrangian cell both ways regardless).
     """
-    from ..solver import SvgdSolver
     problem = make_trajectory_problem(num_waypoints)
     P = scaled_preconditioner(problem) if preconditioner else None
     rows: List[TrajectoryRow] = []
@@ -312,13 +363,7 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
         for label, method, formulation, kernel in methods:
             options = _svgd_options(method, formulation, kernel, alpha, max_steps, P,
                                     record=make_figures, problem=problem)
-            t0 = time.perf_counter()
-            result = SvgdSolver().Solve(problem.prog, X_init, options)
-            wall = time.perf_counter() - t0
-            row = _row(problem, start, label, X_init, result.particles, result.costs,
-                       result.feasible, result.violations, result.status.value,
-                       result.num_gradient_steps, first_feasible_step(result.history),
-                       result.num_outer_iterations, wall)
+            row, result = _svgd_row(problem, start, label, X_init, options)
             rows.append(row)
             finals[f"{start}/{label}"] = result.particles
             if make_figures:
@@ -326,51 +371,23 @@ def run_trajectory(num_particles: int = 20, num_waypoints: int = 20, alpha: floa
                                                   if "particles" in h]
             say(f"  {start:9s} {label:32s} {row.status:22s} steps {row.gradient_steps:5d} "
                 f"feasible {row.feasible_fraction:.2f} classes {row.homotopy_classes:2d} "
-                f"cost median {row.cost_median:.3f} {wall:.1f} s")
+                f"cost median {row.cost_median:.3f} {row.wall_time:.1f} s")
         for name, solver, count in (("SNOPT", "snopt", num_snopt),
                                     ("IPOPT", "ipopt", num_ipopt)):
             if not multistart.available(solver) or count == 0:
                 continue
-            X_s = X_init if count is None else X_init[:count]
-            t0 = time.perf_counter()
-            solved = multistart.solve_from_starts(problem.prog, X_s, solver)
-            X_out, success = solved.solutions, solved.success
-            costs = problem.acceleration_cost(X_out)
-            per_solve = solved.wall_time / max(1, X_s.shape[0])
-            wall = time.perf_counter() - t0
-            violations = np.maximum(-problem.min_clearance(X_out), 0.0)
-            row = _row(problem, start, name, X_s, X_out, costs, success, violations,
-                       f"{int(success.sum())}/{len(success)} solved", None, None, None, wall)
+            row, X_out, per_solve = _solver_row(problem, start, name, solver,
+                                                X_init if count is None else X_init[:count])
             rows.append(row)
             finals[f"{start}/{name}"] = X_out
-            say(f"  {start:9s} {name:32s} solved {int(success.sum())}/{len(success)} "
+            say(f"  {start:9s} {name:32s} {row.status} "
                 f"classes {row.homotopy_classes:2d} cost median {row.cost_median:.3f} "
                 f"{per_solve:.2f} s per solve")
 
     trials = run_steps_study(num_trials, trial_particles or num_particles, num_waypoints,
                              alpha, trial_max_steps or max_steps, log=log) if num_trials else []
-
-    ablation_rows: List[dict] = []
-    if ablation:
-        X_init = initial_particles(problem, num_particles, seed, "perturbed")
-        for form in ("augmented_lagrangian", "quadratic_penalty"):
-            for label, kw in ABLATION_VARIANTS:
-                # Same schedule, box and budget; only the metric and the inner test vary.
-                options = _svgd_options("Q", form, "rbf", alpha, max_steps, None,
-                                        problem=problem, stationarity=kw["stationarity"])
-                if not kw["gauss_newton"]:
-                    options = options.replace(preconditioner=scaled_preconditioner(problem))
-                result = SvgdSolver().Solve(problem.prog, X_init, options)
-                ablation_rows.append({
-                    "formulation": form, "variant": label,
-                    "status": result.status.value, "gradient_steps": result.num_gradient_steps,
-                    "steps_to_feasible": first_feasible_step(result.history),
-                    "feasible_fraction": float(result.feasible.mean()),
-                    "max_violation": float(result.violations.max()),
-                    "cost_median": float(np.median(result.costs)),
-                    "wall_time": result.wall_time})
-                say(f"  ablation Q/{form} {label}: {result.status.value}, "
-                    f"{result.num_gradient_steps} steps, {result.wall_time:.1f} s")
+    ablation_rows = (_ablation_rows(problem, num_particles, seed, alpha, max_steps, say)
+                     if ablation else [])
 
     report = TrajectoryReport(num_particles, num_waypoints, alpha, max_steps, num_trials,
                               rows, trials, ablation_rows, snapshots, finals)
