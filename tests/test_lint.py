@@ -47,3 +47,31 @@ def test_ruff_lints_the_package_and_not_the_notebooks(tmp_path):
     listed = subprocess.run([ruff, "check", "--no-cache", "--show-files", "."], cwd=ROOT,
                             capture_output=True, text=True, timeout=60).stdout
     assert "drake_svgd/stein/kernels.py" in listed and ".ipynb" not in listed
+
+
+def test_the_driver_stays_a_short_loop_over_its_parts():
+    # The step reads like the paper's algorithm and the run like its outer loop: no part is
+    # probed for what it is (the parts' protocols say what they do), no flag steers them.
+    import ast
+    source = (ROOT / "drake_svgd" / "stein" / "drivers.py").read_text()
+    tree = ast.parse(source)
+    lengths = {node.name: node.end_lineno - node.lineno + 1 for node in ast.walk(tree)
+               if isinstance(node, ast.FunctionDef)}
+    assert lengths["build_step"] <= 80 and lengths["run"] <= 60, lengths
+    getattrs = [ast.unparse(n) for n in ast.walk(tree) if isinstance(n, ast.Call)
+                and getattr(n.func, "id", None) == "getattr"]
+    assert len(getattrs) <= 2, getattrs
+    # ``type(part) is ...``: a driver asking what a part is.
+    type_tests = [ast.unparse(n) for n in ast.walk(tree) if isinstance(n, ast.Compare)
+                  and isinstance(n.left, ast.Call) and getattr(n.left.func, "id", None) == "type"]
+    assert not type_tests, type_tests
+
+
+def test_at_most_two_functions_of_the_package_are_complex():
+    # ruff's McCabe complexity above 15: at most two functions in drake_svgd/.
+    ruff = _ruff()
+    out = subprocess.run([ruff, "check", "--no-cache", "--select", "C901", "--config",
+                          "lint.mccabe.max-complexity = 15", "--output-format", "concise",
+                          "drake_svgd"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    flagged = [line for line in out.stdout.splitlines() if "C901" in line]
+    assert len(flagged) <= 2, "\n".join(flagged)
