@@ -504,8 +504,8 @@ def test_save_and_load_give_the_result_back_by_variable_name(kept_run, tmp_path)
     assert loaded.check is None and result.check is None and loaded.message == result.message
     # Options and recipe: plain fields as they were, objects by description.
     assert loaded.options.seed == 1 and loaded.options.num_particles == 12
-    assert (loaded.recipe.name, loaded.recipe.penalty_cap, loaded.recipe.max_steps) == \
-        (result.recipe.name, result.recipe.penalty_cap, result.recipe.max_steps)
+    assert (loaded.recipe.name, loaded.recipe.budget) == \
+        (result.recipe.name, result.recipe.budget)
     assert loaded.recipe.finish[0] == NotKept(repr(result.recipe.finish[0]))
     with pytest.raises(TypeError, match="<lambda>.* was not kept with the result"):
         loaded.options.before_step(0)
