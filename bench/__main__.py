@@ -1,9 +1,11 @@
-"""The benchmark suite: ``python -m bench [--full] [--only NAME ...]`` from the repository root.
+"""The benchmark suite: ``python -m bench [--full] [--only NAME ...] [--report]`` from the root.
 
 Runs every benchmark (quick sizes by default, ``--full`` for the large ones), each printing
 its own table and writing its JSON under ``bench/results/``; then prints one markdown table
 of the headline ratios (every ratio measured within one run, against a baseline timed in
 the same run) and writes ``bench/results/suite.json``. Plots: ``bench/results/scaling.png``.
+``--report`` runs nothing and rewrites the generated tables of ``docs/measurements.md`` from
+those JSON files (``bench/report.py``).
 
 Quick: Stein step at n = 2000 (vs naive numpy and the fused limit), the scaling grid up to
 n = 2000, the adapter vs per-particle ``prog.EvalBinding``, scale-out over 2 workers
@@ -229,7 +231,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="large sizes and experiment benches")
     ap.add_argument("--only", nargs="+", default=None, help="run only these benchmarks")
+    ap.add_argument("--report", action="store_true",
+                    help="run nothing; rewrite docs/measurements.md's generated tables from "
+                         "bench/results/*.json")
     args = ap.parse_args(argv)
+    if args.report:
+        from report import write
+        print(f"wrote {write()}")
+        return 0
     os.makedirs(RESULTS, exist_ok=True)
     plan = _plan(args.full)
     if args.only:
