@@ -41,16 +41,10 @@ FORMULATION_ORDER = ("augmented_lagrangian", "log_barrier", "relaxed_log_barrier
 DEFAULT_CELLS: Tuple[Tuple[str, str], ...] = tuple(
     (m, f) for m in ("Q", "p") for f in FORMULATION_ORDER) + (
     ("hybrid", "augmented_lagrangian"), ("hybrid", "quadratic_penalty"))
-#: Inner-loop test per method, where it differs from the recipe's. The paper runs each inner
-#: loop "until converged" without saying the test. Q's per-particle penalties keep its
-#: particles stepping by amounts the displacement test never calls quiet, so every inner loop
-#: ran to its 200-step cap and each cell to the 2000-step budget; the stationarity of the
-#: Stein direction (its mean phi . r) falls below 1e-3 after 20-200 steps per inner loop and
-#: leaves the EMD as good (0.215-0.223 against 0.223-0.227 at 2000 particles). The p method
-#: keeps the displacement test: its shared penalty shrinks the one step with every outer
-#: iteration and no test we tried fires (stationarity 1e-2 or 1e-1 only stopped early with a
-#: worse EMD). The hybrid keeps it too: stationarity 1e-3 or 1e-4 stopped it sooner at 1.37x
-#: or 0.98x the noise floor, against 0.90x.
+#: Inner-loop test per method, where it differs from the recipe's (the paper says only "until
+#: converged"): Q's per-particle penalties keep particles moving by amounts a displacement
+#: test never calls quiet, so Q stops on the Stein direction's stationarity; p keeps the
+#: displacement test, the default its own recipe's test (docs/measurements.md has both runs).
 CELL_STOPPING: Dict[str, object] = {"Q": StationarityTest(1e-3)}
 
 

@@ -20,7 +20,7 @@ A trial point where a particle's objective is not finite is that particle's faul
 shared rule keeps it where it is and tests the others; the per-particle rule shrinks its
 step.
 
-Acceptance rule of the backtracking line search (measured choice, see README): the
+Acceptance rule of the backtracking line search (docs/design.md gives the measurements): the
 objective Phi leaves out the repulsive term, so phi is often not a descent direction of Phi
 (``slope > 0`` once particles have spread), and an Armijo test then rejects every step
 until the step is vanishingly small. We accept a step when
