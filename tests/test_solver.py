@@ -409,19 +409,23 @@ def test_initial_guess_none_centres_unbounded_coordinates_on_the_program_guess()
     ref = gaussian_on_line_program()   # no box: the draw is Gaussian around the guess
     ref.prog.SetInitialGuess(ref.x, [5.0, -4.0])
     result = SvgdSolver().Solve(ref.prog, None, QUICK.replace(
-        num_particles=200, initial_std=0.1, max_steps=1, record_particles=True))
+        num_particles=400, max_steps=1, record_particles=True))
     X0 = result.history[0]["particles"]
-    # Mean of 200 draws of std 0.1: standard error 0.007.
-    np.testing.assert_allclose(X0.mean(axis=0), [5.0, -4.0], atol=0.03)
+    # Mean of 400 draws of std 1: standard error 0.05 (atol = 4 standard errors).
+    np.testing.assert_allclose(X0.mean(axis=0), [5.0, -4.0], atol=0.2)
 
 
-def test_initial_guess_vector_is_the_centre_of_the_draw(disk):
-    result = SvgdSolver().Solve(disk.prog, np.array([0.5, -0.25]), QUICK.replace(
-        num_particles=200, initial_std=0.1, max_steps=1, record_particles=True))
+def test_initial_guess_vector_is_the_centre_of_the_draw():
+    prog = MathematicalProgram()   # no box, no constraint: nothing moves the unit draw
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddQuadraticCost(x.dot(x))
+    result = SvgdSolver().Solve(prog, np.array([0.5, -0.25]), QUICK.replace(
+        num_particles=400, max_steps=1, record_particles=True))
     X0 = result.history[0]["particles"]
-    assert X0.shape == (200, 2)
-    np.testing.assert_allclose(X0.mean(axis=0), [0.5, -0.25], atol=0.03)
-    np.testing.assert_allclose(X0.std(axis=0), [0.1, 0.1], rtol=0.2)
+    assert X0.shape == (400, 2)
+    # Standard errors at n = 400: 0.05 for the mean, 0.035 for the std (4 of each).
+    np.testing.assert_allclose(X0.mean(axis=0), [0.5, -0.25], atol=0.2)
+    np.testing.assert_allclose(X0.std(axis=0), [1.0, 1.0], atol=0.14)
 
 
 @pytest.mark.parametrize("method", ["hybrid", "Q", "p"])
