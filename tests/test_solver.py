@@ -23,7 +23,7 @@ from drake_svgd.options import SvgdOptions
 from drake_svgd.result import SvgdStatus
 from drake_svgd.solver import SvgdSolver
 from drake_svgd.stein.finish import InteriorStart, Restore
-from drake_svgd.stein.formulations import AugmentedLagrangian
+from drake_svgd.stein.formulations import AugmentedLagrangian, make_formulation
 from drake_svgd.stein.methods import RECIPES
 
 FEASIBILITY_TOLERANCE = 1e-6  # never loosened: every particle must pass CheckSatisfied at this
@@ -269,11 +269,17 @@ def test_unknown_option_name_via_solver_options(disk):
     ("method", "q", r"`method` must be one of \('hybrid', 'Q', 'p'.*\) or a Recipe, "
                     r"got 'q'"),
     ("kernel", "gauss", r"`kernel` must be one of \('rbf', 'independent'\).*got 'gauss'"),
-    ("box", "clip", r"`box` must be one of .*'tanh'.* got 'clip'"),
 ])
 def test_bad_names_in_options(field, value, match):
     with pytest.raises(ValueError, match=match):
         SvgdOptions(**{field: value})
+
+
+def test_bad_box_name_in_a_recipe(disk):
+    recipe = RECIPES["hybrid"].replace(box="clip")
+    with pytest.raises(ValueError, match=r"unknown `box` 'clip'; expected one of "
+                                         r"\('project', 'reflect', 'tanh'"):
+        SvgdSolver().Solve(disk.prog, None, SMALL.replace(method=recipe))
 
 
 def test_bad_formulation_name(disk):
@@ -287,18 +293,27 @@ def test_bad_step_rule_name(disk):
         SvgdSolver().Solve(disk.prog, None, SMALL.replace(step_rule="newton"))
 
 
-def test_bad_recipe_formulation_parameter(disk):
-    recipe = RECIPES["hybrid"].replace(formulation_parameters={"foo": 1})
-    with pytest.raises(ValueError, match=r"bad `formulation_parameters` for "
+def test_bad_formulation_parameter():
+    with pytest.raises(ValueError, match=r"bad parameters for `formulation` "
                                          r"'augmented_lagrangian'.*'foo'"):
-        SvgdSolver().Solve(disk.prog, None, SMALL.replace(method=recipe))
+        make_formulation("augmented_lagrangian", foo=1)
 
 
-@pytest.mark.parametrize("box", ["tanh", "sigmoid", "sin", "inequalities"])
-def test_q_method_with_a_box_map(box):
-    with pytest.raises(ValueError, match=rf"the Q method handles the box by projection; "
-                                         rf"`box`='{box}' is for the p method"):
-        SvgdOptions(method="Q", box=box)
+@pytest.mark.parametrize("box", ["project", "reflect", "tanh", "sigmoid", "sin"])
+def test_q_direction_keeps_any_box_part(box):
+    # A cost pulling every particle out of the box [-1, 1]^2: whichever part keeps the
+    # bounds, no particle may end outside them.
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddQuadraticCost(((x[0] - 3) ** 2 + (x[1] + 3) ** 2))
+    prog.AddBoundingBoxConstraint(-1, 1, x)
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(
+        num_particles=20, seed=0, max_steps=100, method=RECIPES["Q"].replace(box=box)))
+    X = result.particles
+    assert np.all(np.isfinite(X))
+    assert np.all(X >= -1 - 1e-9) and np.all(X <= 1 + 1e-9), (X.min(0), X.max(0))
+    # and the pull shows: the particles gather at the corner (1, -1)
+    assert X[:, 0].mean() > 0.3 and X[:, 1].mean() < -0.3, X.mean(0)
 
 
 @pytest.mark.parametrize("guess, match", [
