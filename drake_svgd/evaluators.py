@@ -45,6 +45,7 @@ The registry keeps the evaluator (and ``batch_func``) alive for the life of the 
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Tuple
 
@@ -622,6 +623,84 @@ def evaluate_generic_group(kernels, Zs) -> list:
                           G[offset:stop].reshape(size, m, k))
             offset = stop
     return results
+
+
+def evaluate_generic_batch(kernels: Sequence["_GenericKernel"], Z: np.ndarray,
+                           gradients: bool) -> Optional[KernelOutput]:
+    """Every generic kernel at every particle, in one pass: ``Z`` (n, B, k) holds binding
+    b's variables at particle p in ``Z[p, b]``.
+
+    Returns ``(values (n, M), jacobian (n, M, k) or None)`` with ``M`` the kernels' outputs
+    side by side (kernel b's at ``M_b = sum of the outputs before it``), or None when an
+    evaluator returned something else than one AutoDiff (or float) vector per call (then
+    :func:`evaluate_generic_group` handles them one by one).
+
+    Why: a trajectory program has one such binding per knot, so each evaluation is n x B
+    ``Eval`` calls of a few variables each. The rows are taken from the particles by one
+    gather, their AutoDiff inputs made by one ``InitializeAutoDiff``, the calls made in one
+    ``map`` over the rows and every output extracted by one ``ExtractValue`` /
+    ``ExtractGradient``: pydrake's per-call costs of those are most of the time of a call
+    on a few variables. The values and derivatives are those of the calls one by one
+    (the same ``Eval`` on the same inputs). A call that raises is redone kernel by kernel,
+    so the error names the binding and the particle as :class:`_GenericKernel` does.
+    """
+    n, B, k = Z.shape
+    evals = [kernel._eval for kernel in kernels]
+    rows = np.ascontiguousarray(Z).reshape(n * B, k)
+    sizes = np.array([kernel.num_outputs for kernel in kernels])
+    total = int(sizes.sum())
+    try:
+        if gradients:
+            # InitializeAutoDiff(value, gradient) reads value in column-major order: entry
+            # j is rows[j % (n B), j // (n B)], so its gradient row is e_{j // (n B)}.
+            inputs = InitializeAutoDiff(rows, np.repeat(np.eye(k), n * B, axis=0))
+        else:
+            inputs = rows
+        outs = list(map(_call_one, itertools.cycle(evals), inputs))
+    except Exception:  # noqa: BLE001  redone one kernel at a time: the error names it
+        outs = _outputs_by_kernel(kernels, Z, gradients)
+    if any(np.shape(o) != (m,) for o, m in zip(outs, itertools.cycle(sizes))):
+        return None
+    Y = np.concatenate(outs) if outs else np.zeros(0)
+    if not gradients:
+        if Y.dtype == object:
+            return None
+        return np.asarray(Y, float).reshape(n, total), None
+    if Y.dtype != object:
+        return None
+    try:
+        values = np.asarray(ExtractValue(Y), float).reshape(n, total)
+        G = ExtractGradient(Y)
+    except (TypeError, RuntimeError, ValueError):   # floats among the AutoDiff outputs
+        return None
+    if G.shape[1] == 0:
+        G = np.zeros((Y.size, k))
+    elif G.shape[1] != k:
+        raise ValueError(f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
+                         f"expected {k} (one per bound variable)")
+    return values, G.reshape(n, total, k)
+
+
+def _call_one(E, z):
+    return E(z)
+
+
+def _outputs_by_kernel(kernels, Z: np.ndarray, gradients: bool) -> list:
+    """The outputs of :func:`evaluate_generic_batch`'s calls, made kernel by kernel with
+    each kernel's own handling (a kink's one-sided gradient, errors naming the binding and
+    the particle), in the batch's particle-major order."""
+    n, B, k = Z.shape
+    per_kernel = []
+    for b, kernel in enumerate(kernels):
+        Zb = np.ascontiguousarray(Z[:, b])
+        if gradients:
+            Ad = InitializeAutoDiff(Zb, np.repeat(np.eye(k), n, axis=0))
+            per_kernel.append([np.asarray(o) for o in kernel._autodiff_outputs(Zb, Ad)])
+        else:
+            E = kernel._eval
+            per_kernel.append([np.asarray(kernel._call(E, z, p))
+                               for p, z in enumerate(Zb)])
+    return [per_kernel[b][p] for p in range(n) for b in range(B)]
 
 
 # --------------------------------------------------------------------------------------

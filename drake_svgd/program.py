@@ -46,6 +46,7 @@ from pydrake.symbolic import Variable
 from drake_svgd.evaluators import (
     BindingKernel,
     _GenericKernel,
+    evaluate_generic_batch,
     evaluate_generic_group,
     make_kernel,
 )
@@ -107,6 +108,42 @@ def _as_slice(cols: np.ndarray):
     if cols.size and cols[-1] - cols[0] + 1 == cols.size and np.all(np.diff(cols) == 1):
         return slice(int(cols[0]), int(cols[-1]) + 1)
     return cols
+
+
+@dataclass
+class _Batch:
+    """Generic bindings on ``k`` variables each, evaluated in one pass
+    (:func:`~drake_svgd.evaluators.evaluate_generic_batch`) and written into the rows of
+    ``h`` and ``g`` and their Jacobians by one indexed copy each, instead of one block per
+    binding (a trajectory program has one binding per knot).
+
+    ``*_src`` index the batch's values (n, M) or its flattened Jacobian (n, M k); ``*_dst``
+    the rows of ``h`` / ``g`` or their flattened Jacobians (n, rows d). Costs are summed by
+    the caller in binding order (the sum is then the per-binding one, bit for bit).
+    """
+
+    keys: List[tuple]                 # (is_cost, index) of each binding, in batch order
+    kernels: list
+    columns: np.ndarray               # (B, k) program columns of each binding's variables
+    offsets: np.ndarray               # (B + 1,) each binding's first output column
+    gradients: bool
+    h_src: np.ndarray
+    h_dst: np.ndarray
+    h_off: np.ndarray
+    g_src: np.ndarray
+    g_dst: np.ndarray
+    g_sign: np.ndarray
+    g_off: np.ndarray
+    Jh_src: np.ndarray
+    Jh_dst: np.ndarray
+    Jg_src: np.ndarray
+    Jg_dst: np.ndarray
+    Jg_sign: np.ndarray
+
+    def outputs(self, values: np.ndarray, jacobian: Optional[np.ndarray]) -> dict:
+        """Each binding's raw output ``(values (n, m), jacobian (n, m, k) or None)``."""
+        return {key: (values[:, a:b], None if jacobian is None else jacobian[:, a:b])
+                for key, a, b in zip(self.keys, self.offsets[:-1], self.offsets[1:])}
 
 
 class ProgramAdapter:
@@ -282,6 +319,7 @@ class ProgramAdapter:
                            if e.kernel.kind == "generic"])
         self.gradients_are_free = any(e.kernel.gradients_with_values
                                       for e in self._costs + self._constraints)
+        self._batch_plans: Dict[tuple, List[_Batch]] = {}
 
     def check_proper_target(self) -> None:
         """Raise for variables unbounded in the box and in no cost or constraint (see Notes)."""
@@ -451,10 +489,106 @@ class ProgramAdapter:
     def _has_equalities(self, key) -> bool:
         return not key[0] and self._constraints[key[1]].eq_sel.size > 0
 
+    def _batches(self, gradients: bool, jacobians: str, equalities_only: bool
+                 ) -> List[_Batch]:
+        """The generic bindings evaluated in batches in this mode (built once per mode):
+        the bindings on as many variables, with and without Jacobians apart. Bindings
+        listing a variable twice keep the per-binding path."""
+        mode = (gradients, jacobians, equalities_only)
+        plans = self._batch_plans.get(mode)
+        if plans is not None:
+            return plans
+        groups: Dict[tuple, list] = {}
+        for key in self._opaque:
+            if equalities_only and not self._has_equalities(key):
+                continue
+            e = (self._costs if key[0] else self._constraints)[key[1]]
+            if not isinstance(e.kernel, _GenericKernel) or e.merge is not None:
+                continue
+            wanted = self._wants_jacobian(key, gradients, jacobians)
+            groups.setdefault((e.kernel.num_vars, wanted), []).append((key, e))
+        d = self.num_vars
+        every = gradients and jacobians == "all"
+        plans = []
+        for (k, wanted), members in groups.items():
+            sizes = [e.kernel.num_outputs for _, e in members]
+            offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+            parts = {name: [] for name in ("h_src", "h_dst", "h_off", "g_src", "g_dst",
+                                           "g_sign", "g_off", "Jh_src", "Jh_dst", "Jg_src",
+                                           "Jg_dst", "Jg_sign")}
+            local = np.arange(k)
+            for (key, e), first in zip(members, offsets[:-1]):
+                if key[0]:
+                    continue
+                outs = first + e.eq_sel
+                rows = e.h0 + np.arange(e.eq_sel.size)
+                parts["h_src"].append(outs)
+                parts["h_dst"].append(rows)
+                parts["h_off"].append(e.eq_off)
+                if wanted:
+                    parts["Jh_src"].append((outs[:, None] * k + local).ravel())
+                    parts["Jh_dst"].append((rows[:, None] * d + e.idx[None, :]).ravel())
+                if equalities_only:
+                    continue
+                outs = first + e.in_sel
+                rows = e.g0 + np.arange(e.in_sel.size)
+                parts["g_src"].append(outs)
+                parts["g_dst"].append(rows)
+                parts["g_sign"].append(e.in_sign)
+                parts["g_off"].append(e.in_off)
+                if wanted and every:
+                    parts["Jg_src"].append((outs[:, None] * k + local).ravel())
+                    parts["Jg_dst"].append((rows[:, None] * d + e.idx[None, :]).ravel())
+                    parts["Jg_sign"].append(np.repeat(e.in_sign, k))
+            arrays = {name: (np.concatenate(v) if v else np.zeros(0)).astype(
+                float if name.endswith(("off", "sign")) else int)
+                for name, v in parts.items()}
+            plans.append(_Batch(keys=[key for key, _ in members],
+                                kernels=[e.kernel for _, e in members],
+                                columns=np.array([e.idx for _, e in members]).reshape(-1, k),
+                                offsets=offsets, gradients=wanted, **arrays))
+        self._batch_plans[mode] = plans
+        return plans
+
+    def _run_batches(self, X: np.ndarray, gradients: bool, jacobians: str,
+                     equalities_only: bool, check: bool, h, g, Jh, Jg):
+        """Evaluate the batched generic bindings and write their constraint rows into
+        ``h``, ``g``, ``Jh``, ``Jg`` (``Jh``/``Jg`` may be None). Returns the keys written
+        and the raw outputs the caller still handles: every cost, and every binding of a
+        batch with a non-finite output (the caller's checks name it or mark it)."""
+        handled, raw = set(), {}
+        n = X.shape[0]
+        for batch in self._batches(gradients, jacobians, equalities_only):
+            out = evaluate_generic_batch(batch.kernels, X[:, batch.columns], batch.gradients)
+            if out is None:
+                kernels = batch.kernels
+                outs = evaluate_generic_group(kernels, [X[:, c] for c in batch.columns]) \
+                    if batch.gradients else [kern(X[:, c], False)
+                                             for kern, c in zip(kernels, batch.columns)]
+                raw.update(zip(batch.keys, outs))
+                continue
+            V, G = out
+            if check and not (np.isfinite(V).all() and (G is None or np.isfinite(G).all())):
+                raw.update(batch.outputs(V, G))
+                continue
+            raw.update({key: value for key, value in batch.outputs(V, G).items() if key[0]})
+            handled.update(key for key in batch.keys if not key[0])
+            if batch.h_dst.size:
+                h[:, batch.h_dst] = V[:, batch.h_src] + batch.h_off
+            if batch.g_dst.size:
+                g[:, batch.g_dst] = V[:, batch.g_src] * batch.g_sign + batch.g_off
+            if G is not None:
+                flat = G.reshape(n, -1)
+                if batch.Jh_dst.size:
+                    Jh.reshape(n, -1)[:, batch.Jh_dst] = flat[:, batch.Jh_src]
+                if batch.Jg_dst.size and Jg is not None:
+                    Jg.reshape(n, -1)[:, batch.Jg_dst] = flat[:, batch.Jg_src] * batch.Jg_sign
+        return handled, raw
+
     def _opaque_outputs(self, X: np.ndarray, gradients: bool, jacobians: str = "all",
-                        equalities_only: bool = False) -> dict:
-        """Raw outputs of the generic bindings, over the executor (when one is attached and
-        the particles are many enough to split), else here."""
+                        equalities_only: bool = False, skip=()) -> dict:
+        """Raw outputs of the generic bindings not in ``skip``, over the executor (when one
+        is attached and the particles are many enough to split), else here."""
         if not self._opaque:
             return {}
         out = (self.parallel.evaluate(X, gradients)
@@ -464,7 +598,7 @@ class ProgramAdapter:
             out = {}
             groups: Dict[tuple, list] = {}
             for key in self._opaque:
-                if equalities_only and not self._has_equalities(key):
+                if key in skip or (equalities_only and not self._has_equalities(key)):
                     continue
                 e = (self._costs if key[0] else self._constraints)[key[1]]
                 wanted = self._wants_jacobian(key, gradients, jacobians)
@@ -507,7 +641,13 @@ class ProgramAdapter:
         if every:
             dcost = np.zeros((n, d))
             Jg = np.zeros((1 if constant else n, mg, d))
-        remote = self._opaque_outputs(X, gradients, jacobians, equalities_only)
+        handled, remote = set(), {}
+        if self.parallel is None:
+            # Here (no executor): the batched generic bindings first, written in place.
+            handled, remote = self._run_batches(X, gradients, jacobians, equalities_only,
+                                                check, h, g, Jh, Jg)
+        remote.update(self._opaque_outputs(X, gradients, jacobians, equalities_only,
+                                           skip=remote.keys() | handled))
         for i, e in enumerate(() if equalities_only else self._costs):
             vals, J = self._eval_entry(e, X, every, check, remote.get((True, i)))
             cost += vals[:, 0]
@@ -515,7 +655,7 @@ class ProgramAdapter:
                 dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
         for i, e in enumerate(self._constraints):
             ne, ni = e.eq_sel.size, e.in_sel.size
-            if equalities_only and not ne:
+            if (equalities_only and not ne) or (False, i) in handled:
                 continue
             wanted = self._wants_jacobian((False, i), gradients, jacobians)
             vals, J = self._eval_entry(e, X, wanted, check, remote.get((False, i)))

@@ -17,10 +17,11 @@ import bench_drake_programs  # noqa: E402
 
 needs_snopt = pytest.mark.skipif(not multistart.available("snopt"), reason="SNOPT not built")
 
-#: Variables of each program (the pendulum: 20 steps + 42 states + 21 inputs; the acrobot:
-#: 2 x 10 control points + duration; the point: 2 x 8 + duration).
+#: Variables of each program (the pendulum: 20 steps + 42 states + 21 inputs; the cart-pole:
+#: 30 steps + 124 states + 31 inputs; the acrobot: 2 x 10 control points + duration; the
+#: point: 2 x 8 + duration).
 NUM_VARS = {"ik_shelf": 7, "ik_shelf_point": 7, "pendulum_swingup": 83,
-            "acrobot_obstacle": 21, "point_disc": 17, "norms_l1_linf": 3,
+            "cartpole_swingup": 185, "acrobot_obstacle": 21, "point_disc": 17, "norms_l1_linf": 3,
             "norm_l2_lorentz": 3, "hs71": 4, "circle_linear": 2, "plane_quadratic": 3}
 
 
@@ -56,8 +57,14 @@ def test_unknown_program_name_raises():
 _FIRST_STARTS = 6
 
 
+#: SNOPT takes 1-2 s per start on the cart-pole (its dynamics through MultibodyPlant's
+#: AutoDiff): slow.
+_SLOW_FOR_SNOPT = ("cartpole_swingup",)
+
+
 @needs_snopt
-@pytest.mark.parametrize("name", list(NUM_VARS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.slow)
+                                  if name in _SLOW_FOR_SNOPT else name for name in NUM_VARS])
 def test_snopt_finds_feasible_answers_and_check_satisfied_agrees(programs, name):
     p = programs[name]
     starts = p.draw_starts(_FIRST_STARTS, np.random.default_rng(0))

@@ -727,3 +727,57 @@ def test_smoothed_lorentz_cone_contains_the_exact_one_and_the_solve_ends_exact()
     result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=20, alpha=1.0, seed=0))
     x0, rest = result.particles[:, 0], np.linalg.norm(result.particles[:, 1:], axis=1)
     assert np.all(x0 - rest >= -1e-6) and result.is_success()
+
+
+def _rows_binding_by_binding(adapter, X, gradients):
+    """h and its Jacobian assembled from each binding's own per-particle evaluation."""
+    n = X.shape[0]
+    h = np.zeros((n, adapter.num_equalities))
+    Jh = np.zeros((n, adapter.num_equalities, adapter.num_vars))
+    for i, e in enumerate(adapter._constraints):
+        vals, J = adapter.evaluate_binding(i, X, gradients=gradients)
+        rows = slice(e.h0, e.h0 + e.eq_sel.size)
+        h[:, rows] = vals[:, e.eq_sel] + e.eq_off
+        if gradients:
+            Jh[:, rows] = J[:, e.eq_sel]
+    return h, Jh
+
+
+def test_batched_collocation_bindings_equal_each_binding_evaluated_alone():
+    # DirectCollocation: 20 collocation bindings on 7 variables each are evaluated in one
+    # batch (one gather, one AutoDiff set-up, one extraction). The same Eval calls on the
+    # same inputs: values and Jacobian rows equal each binding's own evaluation bit for
+    # bit, with and without gradients, and for the equality rows alone.
+    from drake_svgd.problems.drake_programs import make_pendulum_swingup
+    program = make_pendulum_swingup(num_knots=6)
+    adapter = ProgramAdapter(program.prog)
+    X = program.draw_starts(4, np.random.default_rng(0))
+    h, Jh = _rows_binding_by_binding(adapter, X, gradients=True)
+    E = adapter.evaluate(X)
+    np.testing.assert_array_equal(E.equalities, h)
+    np.testing.assert_array_equal(E.equality_jacobian, Jh)
+    np.testing.assert_array_equal(adapter.evaluate(X, gradients=False).equalities, h)
+    h_alone, Jh_alone = adapter.evaluate_equalities(X, gradients=True)
+    np.testing.assert_array_equal(h_alone, h)
+    np.testing.assert_array_equal(Jh_alone, Jh)
+    np.testing.assert_array_equal(adapter.evaluate_equalities(X), h)
+    # The running costs (bare Cost bindings on the AutoDiff path): the sum of each alone.
+    cost = sum(adapter.evaluate_binding(i, X, cost=True)[0][:, 0]
+               for i in range(len(adapter.cost_bindings)))
+    np.testing.assert_allclose(E.cost, cost, rtol=1e-14)
+
+
+def test_a_non_finite_output_inside_a_batch_names_its_binding_and_particle():
+    # Two Python constraints of one shape (one batch); the second is NaN where x0 > 0.5,
+    # which only particle 2 is: the error names that binding and particle 2.
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddConstraint(lambda z: np.array([z[0] + z[1]]), lb=[-1.0], ub=[1.0], vars=x,
+                       description="sum")
+    prog.AddConstraint(lambda z: np.array([z[0] * z[1] + (np.nan if z[0].value() > 0.5
+                                                          else 0.0)]),
+                       lb=[-1.0], ub=[1.0], vars=x, description="product")
+    adapter = ProgramAdapter(prog)
+    X = np.array([[0.1, 0.2], [0.3, -0.1], [0.9, 0.4]])
+    with pytest.raises(FloatingPointError, match=r"'product'.* at particle 2"):
+        adapter.evaluate(X)

@@ -15,6 +15,8 @@ name                      d     what
                                 cone, minimum distance, quadratic error cost
 ``ik_shelf_point``        7     the same with the position as 3 equalities (lower == upper)
 ``pendulum_swingup``      83    ``DirectCollocation`` pendulum swing-up (21 knots)
+``cartpole_swingup``      185   ``DirectCollocation`` cart-pole swing-up with input limits
+                                (Drake's cart-pole model, 31 knots)
 ``acrobot_obstacle``      21    ``KinematicTrajectoryOptimization`` of the acrobot around a box
 ``point_disc``            17    ``KinematicTrajectoryOptimization`` of a 2D point around a disc
 ``norms_l1_linf``         3     L1 + L-infinity norm costs in a box
@@ -49,6 +51,7 @@ __all__ = [
     "make_ik_shelf",
     "make_ik_shelf_point",
     "make_pendulum_swingup",
+    "make_cartpole_swingup",
     "make_acrobot_obstacle",
     "make_point_disc",
     "make_norms_l1_linf",
@@ -58,6 +61,7 @@ __all__ = [
     "make_plane_quadratic",
     "HS71_OPTIMUM",
     "ACROBOT_SDF",
+    "CARTPOLE_SDF",
     "ACROBOT_OBSTACLE",
     "SHELF_BOXES",
     "plane_quadratic_in_plane_std",
@@ -254,19 +258,7 @@ def make_pendulum_swingup(num_knots: int = 21, torque_limit: float = 3.0) -> Dra
 def _pendulum_program(prog, dircol, plant, context, num_knots, torque_limit) -> DrakeProgram:
     variables = prog.decision_variables()
     d = variables.size
-    h_cols = _columns(prog, [dircol.time_step(k)[0] for k in range(num_knots - 1)])
-    # DirectCollocation's state samples are the variables named x(.), knot-major (2 per knot);
-    # checked against its initial_state()/final_state() placeholders' indices.
-    names = [v.get_name() for v in variables]
-    x_cols = np.array([i for i, nm in enumerate(names) if nm.startswith("x(")])
-    u_cols = np.array([i for i, nm in enumerate(names) if nm.startswith("u(")])
-    if x_cols.size == 2 * num_knots:
-        x_cols = x_cols.reshape(num_knots, 2)
-    if (x_cols.shape != (num_knots, 2) or u_cols.size != num_knots
-            or not np.array_equal(x_cols[0], _columns(prog, dircol.initial_state()))
-            or not np.array_equal(x_cols[-1], _columns(prog, dircol.final_state()))):
-        raise RuntimeError("DirectCollocation's state variables are not laid out knot-major "
-                           "as expected; the start sampler needs updating")
+    h_cols, x_cols, u_cols = _knot_columns(prog, dircol, num_knots, 2)
     theta, rate = x_cols[:, 0], x_cols[:, 1]
 
     def draw(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -280,6 +272,86 @@ def _pendulum_program(prog, dircol, plant, context, num_knots, torque_limit) -> 
 
     return DrakeProgram("pendulum_swingup", prog, variables, draw, distinct_tolerance=0.1,
                         alpha=1.0, keepalive=(dircol, plant, context))
+
+
+# ----------------------------------------------------------------------------------------
+# b'. DirectCollocation cart-pole swing-up
+# ----------------------------------------------------------------------------------------
+#: Drake's cart-pole (share/drake/examples/multibody/cart_pole/cart_pole.sdf): a 10 kg cart
+#: on a prismatic joint along x (actuated), a 1 kg point mass 0.5 m down a pole on an
+#: unactuated pin; state (x, theta, xdot, thetadot), theta = 0 hanging down.
+CARTPOLE_SDF = "package://drake/examples/multibody/cart_pole/cart_pole.sdf"
+
+
+def make_cartpole_swingup(num_knots: int = 31, force_limit: float = 50.0,
+                          time_step: Tuple[float, float] = (0.05, 0.2)) -> DrakeProgram:
+    """``DirectCollocation`` swing-up of Drake's cart-pole with input limits.
+
+    ``MultibodyPlant`` from :data:`CARTPOLE_SDF` (continuous time), ``num_knots`` knots
+    with equal time steps in ``time_step``, ``|u| <= force_limit`` on the cart at every
+    knot, state (0, 0, 0, 0) -> (0, pi, 0, 0) (the pole from hanging to upright, the cart
+    back where it started), running cost ``u²``. Variables: ``num_knots - 1`` steps h,
+    ``4 num_knots`` states, ``num_knots`` inputs (185 for 31 knots). SNOPT from the starts
+    below ends in several local optima (pumping once or twice, either way round). Starts:
+    h uniform in its bounds, the cart position N(0, 0.5²), the pole angle on the straight
+    line from 0 to pi plus N(0, 0.5²) noise, both rates N(0, 1), u uniform in a fifth of
+    the force limit.
+    """
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+    from pydrake.planning import DirectCollocation
+
+    plant = MultibodyPlant(time_step=0.0)
+    Parser(plant).AddModelsFromUrl(CARTPOLE_SDF)
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    h_min, h_max = time_step
+    dircol = DirectCollocation(plant, context, num_time_samples=num_knots,
+                               minimum_time_step=h_min, maximum_time_step=h_max,
+                               input_port_index=plant.get_actuation_input_port().get_index())
+    prog = dircol.prog()
+    dircol.AddEqualTimeIntervalsConstraints()
+    u = dircol.input()
+    dircol.AddConstraintToAllKnotPoints(-force_limit <= u[0])
+    dircol.AddConstraintToAllKnotPoints(u[0] <= force_limit)
+    x0, xf = np.zeros(4), np.array([0.0, math.pi, 0.0, 0.0])
+    prog.AddBoundingBoxConstraint(x0, x0, dircol.initial_state())
+    prog.AddBoundingBoxConstraint(xf, xf, dircol.final_state())
+    dircol.AddRunningCost(u[0] ** 2)
+    h_cols, x_cols, u_cols = _knot_columns(prog, dircol, num_knots, 4)
+    d = prog.num_vars()
+
+    def draw(n: int, rng: np.random.Generator) -> np.ndarray:
+        Z = np.empty((n, d))
+        Z[:, h_cols] = rng.uniform(h_min, h_max, size=(n, h_cols.size))
+        Z[:, x_cols[:, 0]] = rng.normal(0.0, 0.5, size=(n, num_knots))
+        Z[:, x_cols[:, 1]] = np.linspace(0.0, math.pi, num_knots) + rng.normal(
+            0.0, 0.5, (n, num_knots))
+        Z[:, x_cols[:, 2:]] = rng.normal(0.0, 1.0, size=(n, num_knots, 2))
+        Z[:, u_cols] = rng.uniform(-0.2 * force_limit, 0.2 * force_limit,
+                                   size=(n, num_knots))
+        return Z
+
+    return DrakeProgram("cartpole_swingup", prog, prog.decision_variables(), draw,
+                        distinct_tolerance=0.1, alpha=1.0, keepalive=(dircol, plant, context))
+
+
+def _knot_columns(prog, dircol, num_knots: int, num_states: int):
+    """Columns of a DirectCollocation's steps h (num_knots - 1,), states (num_knots,
+    num_states) and inputs (num_knots,): its variables named h(.), x(.), u(.), the states
+    knot-major, checked against its initial_state()/final_state() placeholders' indices."""
+    names = [v.get_name() for v in prog.decision_variables()]
+    h_cols = _columns(prog, [dircol.time_step(k)[0] for k in range(num_knots - 1)])
+    x_cols = np.array([i for i, nm in enumerate(names) if nm.startswith("x(")])
+    u_cols = np.array([i for i, nm in enumerate(names) if nm.startswith("u(")])
+    if x_cols.size == num_states * num_knots:
+        x_cols = x_cols.reshape(num_knots, num_states)
+    if (x_cols.shape != (num_knots, num_states) or u_cols.size != num_knots
+            or not np.array_equal(x_cols[0], _columns(prog, dircol.initial_state()))
+            or not np.array_equal(x_cols[-1], _columns(prog, dircol.final_state()))):
+        raise RuntimeError("DirectCollocation's state variables are not laid out knot-major "
+                           "as expected; the start sampler needs updating")
+    return h_cols, x_cols, u_cols
 
 
 # ----------------------------------------------------------------------------------------
@@ -521,6 +593,7 @@ BUILDERS: Dict[str, Callable[[], DrakeProgram]] = {
     "ik_shelf": make_ik_shelf,
     "ik_shelf_point": make_ik_shelf_point,
     "pendulum_swingup": make_pendulum_swingup,
+    "cartpole_swingup": make_cartpole_swingup,
     "acrobot_obstacle": make_acrobot_obstacle,
     "point_disc": make_point_disc,
     "norms_l1_linf": make_norms_l1_linf,

@@ -51,6 +51,10 @@ class KernelEvaluation:
     repulsion: np.ndarray
     bandwidth: float
 
+    def apply(self, B: np.ndarray) -> np.ndarray:
+        """``matrix @ B`` (n, k) as a dense array (``matrix`` may be sparse)."""
+        return np.asarray(self.matrix @ B, dtype=float)
+
 
 class Kernel(Protocol):
     def __call__(self, X: np.ndarray) -> KernelEvaluation:
@@ -302,6 +306,18 @@ class FusedRBFEvaluation(KernelEvaluation):
             phi *= scale[:, None]
         phi /= n
         return phi
+
+    def apply(self, B: np.ndarray) -> np.ndarray:
+        """``matrix @ B`` in one pass over the tiles: the n x n matrix is never stored
+        (memory one tile plus B's size). A metric's kernel-averaged blocks (B the (n, d^2)
+        per-particle matrices) use it, so no default path holds an n x n array."""
+        X, h = self._X, self.bandwidth
+        n = X.shape[0]
+        B = np.asarray(B, dtype=float).reshape(n, -1)
+        if self._normalization == "n":
+            return _fused_rbf_pass(X, h, B, self._block, self._dtype)
+        R = _fused_rbf_pass(X, h, np.hstack([B, np.ones((n, 1))]), self._block, self._dtype)
+        return R[:, :-1] * self._scale(R[:, -1])[:, None]
 
     @property
     def repulsion(self) -> np.ndarray:

@@ -194,7 +194,7 @@ class GaussNewton:
             return gauss_newton_direction(
                 phi, A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
                 context.formulation, context.params, context.evaluation,
-                geometry.kernel.matrix, not context.smooth, context.active)
+                geometry.kernel, not context.smooth, context.active)
 
     def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray:
         # phi_i . A_i phi_i = phi_i . raw_i
@@ -228,8 +228,11 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
         if J.shape[1]:
             A_pen += np.swapaxes(J * np.maximum(k, 0.0)[:, :, None], 1, 2) @ J
 
-    def smooth(A):  # (1/n) sum_j k_ij A_j; K may be sparse (the independent kernel)
-        return np.asarray(K @ A.reshape(n, -1), dtype=float).reshape(n, d, d) / n
+    # K: a kernel evaluation (its ``apply`` goes tile by tile, no n x n matrix) or a matrix.
+    product = K.apply if hasattr(K, "apply") else (lambda B: np.asarray(K @ B, dtype=float))
+
+    def smooth(A):  # (1/n) sum_j k_ij A_j
+        return product(A.reshape(n, -1)).reshape(n, d, d) / n
 
     M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
     # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0); a particle
