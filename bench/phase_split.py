@@ -17,8 +17,8 @@ Kinds of work inside a phase:
 
 * ``evaluation``: the program's evaluations (``ProgramAdapter._evaluate``: Drake's AutoDiff
   ``Eval`` calls and the assembly of values and Jacobians);
-* ``metric``: the Gauss-Newton metric's assembly and solve (``gauss_newton_direction``) and
-  the secant update (``SecantCurvature.observe``);
+* ``metric``: the Gauss-Newton metric's assembly and solve (``gauss_newton_matrix``,
+  ``solve_on_free``) and the secant update (``SecantCurvature.observe``);
 * ``restoration solve``: the Levenberg-Marquardt restoration's factorisation and step
   (``restoration`` module's linear algebra);
 * ``kernel``: the RBF kernel's tile passes;
@@ -52,10 +52,11 @@ def _targets():
         (finish.Reseed, "__call__", "phase", "reseed"),
         (exact.MetropolisMoves, "__call__", "phase", "moves"),
         (program.ProgramAdapter, "_evaluate", "kind", "evaluation"),
-        (preconditioners, "gauss_newton_direction", "kind", "metric"),
+        (preconditioners, "gauss_newton_matrix", "kind", "metric"),
+        (preconditioners, "solve_on_free", "kind", "metric"),
         (preconditioners.SecantCurvature, "observe", "kind", "metric"),
-        (restoration, "_thin_svd", "kind", "restoration solve"),
-        (restoration, "_damped_step", "kind", "restoration solve"),
+        (restoration, "damped_system", "kind", "restoration solve"),
+        (restoration, "damped_step", "kind", "restoration solve"),
         (kernels, "_fused_rbf_pass", "kind", "kernel"),
         (kernels, "_rbf_tiles", "kind", "kernel"),
     ]

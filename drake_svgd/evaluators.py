@@ -28,10 +28,15 @@ particle then gets Drake's double value and the AutoDiff gradient at a point nud
 about 1e-9 along a fixed direction: a one-sided gradient, i.e. an element of the
 subdifferential of a piecewise-smooth function.
 
-A polynomial cost of degree above two (``prog.AddCost(x**4 + ...)``) becomes Drake's
-PolynomialCost, whose polynomial pydrake does not expose (the evaluator is a bare ``Cost``
-without symbolic evaluation), so it takes the per-particle path (exact, slower). Adding it
-as ``prog.AddCost(ExpressionCost(e), ExpressionCost(e).vars())`` gives the compiled path.
+A polynomial cost of degree above two (``prog.AddCost(x**4 + ...)``, and the running cost of
+``DirectCollocation.AddRunningCost``, ``h u^2``) becomes Drake's PolynomialCost, whose
+polynomial pydrake does not expose (the evaluator is a bare ``Cost`` without symbolic
+evaluation). Its polynomial is recovered from Drake's own values (:class:`_PolynomialKernel`:
+a least-squares fit on the monomials of the lowest degree, up to 6, that reproduces the
+values, then checked against Drake's values and AutoDiff gradients at other points; the
+coefficients are exact to about 1e-12 relative), and evaluated for all particles at once;
+a polynomial that no such fit reproduces stays on the per-particle path. Adding it as
+``prog.AddCost(ExpressionCost(e), ExpressionCost(e).vars())`` gives the compiled path.
 
 How ``batch_func`` is associated with a binding
 -----------------------------------------------
@@ -54,6 +59,8 @@ import scipy.sparse
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import (
     BoundingBoxConstraint,
+    Constraint,
+    Cost,
     ExponentialConeConstraint,
     ExpressionConstraint,
     ExpressionCost,
@@ -498,6 +505,120 @@ class _ExpressionKernel(BindingKernel):
 _SYMBOLIC_NAN = "NaN is detected during Symbolic computation"
 
 
+def _monomials(k: int, degree: int) -> np.ndarray:
+    """Exponents (q, k) of every monomial in k variables of total degree at most ``degree``."""
+    grids = np.stack(np.meshgrid(*[np.arange(degree + 1)] * k, indexing="ij"), axis=-1)
+    E = grids.reshape(-1, k)
+    E = E[E.sum(axis=1) <= degree]
+    return E[np.lexsort(np.c_[E[:, ::-1], E.sum(axis=1)].T)]
+
+
+class _PolynomialKernel(BindingKernel):
+    """A Drake PolynomialCost / PolynomialConstraint as monomials: ``c(z) = C^T phi(z)``
+    with ``phi_j(z) = prod_v z_v^E_jv``, for all particles at once.
+
+    :meth:`fit` recovers ``C`` from the evaluator's own double values (pydrake gives the
+    evaluator no polynomial and no symbolic ``Eval``) and keeps it only if Drake's values
+    and AutoDiff gradients at other points agree to 1e-9 relative.
+    """
+
+    kind = "polynomial"
+    MAX_DEGREE = 6
+    MAX_MONOMIALS = 400
+
+    def __init__(self, exponents: np.ndarray, coefficients: np.ndarray):
+        super().__init__(exponents.shape[1], coefficients.shape[1])
+        self._E = np.asarray(exponents, dtype=int)
+        self._C = np.asarray(coefficients, dtype=float)
+        self._degree = int(self._E.max(initial=0))
+
+    def _powers(self, Z: np.ndarray) -> np.ndarray:
+        """(n, k, degree + 1): z_v^e."""
+        P = np.empty(Z.shape + (self._degree + 1,))
+        P[..., 0] = 1.0
+        for e in range(1, self._degree + 1):
+            P[..., e] = P[..., e - 1] * Z
+        return P
+
+    def features(self, Z: np.ndarray, gradients: bool):
+        """phi (n, q) and, with ``gradients``, d phi / dz (n, q, k)."""
+        n, k = Z.shape
+        P = self._powers(np.asarray(Z, dtype=float))
+        factors = [P[:, v][:, self._E[:, v]] for v in range(k)]      # z_v^E_jv, (n, q)
+        phi = factors[0].copy()
+        for f in factors[1:]:
+            phi *= f
+        if not gradients:
+            return phi, None
+        dphi = np.empty((n, self._E.shape[0], k))
+        for v in range(k):
+            e = self._E[:, v]
+            dv = e * P[:, v][:, np.maximum(e - 1, 0)]
+            for u in range(k):
+                if u != v:
+                    dv *= factors[u]
+            dphi[:, :, v] = dv
+        return phi, dphi
+
+    def __call__(self, Z, gradients=True):
+        phi, dphi = self.features(Z, gradients)
+        vals = phi @ self._C
+        J = np.einsum("nqk,qm->nmk", dphi, self._C) if gradients else None
+        return vals, J
+
+    @classmethod
+    def fit(cls, evaluator) -> Optional["_PolynomialKernel"]:
+        """The kernel of ``evaluator`` (a bare polynomial evaluator), or None when no
+        polynomial of degree up to ``MAX_DEGREE`` reproduces it."""
+        k, m = int(evaluator.num_vars()), int(evaluator.num_outputs())
+        if k == 0:
+            return None
+        rng = np.random.default_rng(20240613)
+        for degree in range(1, cls.MAX_DEGREE + 1):
+            E = _monomials(k, degree)
+            if E.shape[0] > cls.MAX_MONOMIALS:
+                return None
+            Z = rng.uniform(-1.5, 1.5, size=(2 * E.shape[0] + 4, k))
+            try:
+                V = np.array([np.asarray(evaluator.Eval(z), float).reshape(m) for z in Z])
+            except Exception:  # noqa: BLE001  not evaluable there: the generic path decides
+                return None
+            if not np.all(np.isfinite(V)):
+                return None
+            Phi, _ = cls(E, np.zeros((E.shape[0], m))).features(Z, False)
+            C = np.linalg.lstsq(Phi, V, rcond=None)[0]
+            if np.max(np.abs(Phi @ C - V)) > 1e-10 * (1.0 + np.max(np.abs(V))):
+                continue
+            # The monomials the fit uses (the others' coefficients are rounding noise),
+            # refitted alone: fewer terms, and coefficients at the rounding of the values.
+            support = np.any(np.abs(C) > 1e-11 * max(np.max(np.abs(C)), 1e-300), axis=1)
+            E, Phi = E[support], Phi[:, support]
+            C = np.linalg.lstsq(Phi, V, rcond=None)[0]
+            kernel = cls(E, C)
+            return kernel if kernel._agrees(evaluator, rng) else None
+        return None
+
+    def _agrees(self, evaluator, rng) -> bool:
+        """Drake's values and AutoDiff gradients at fresh points, wider than the fit's."""
+        k, m = self.num_vars, self.num_outputs
+        Z = rng.uniform(-4.0, 4.0, size=(6, k))
+        vals, J = self(Z, True)
+        for z, v, j in zip(Z, vals, J):
+            y = np.asarray(evaluator.Eval(InitializeAutoDiff(z.reshape(k, 1),
+                                                             np.eye(k)))).reshape(m)
+            value, grad = np.asarray(ExtractValue(y), float).reshape(m), ExtractGradient(y)
+            if grad.shape != (m, k):
+                return False
+            scale = 1.0 + np.max(np.abs(value))
+            if (np.max(np.abs(v - value)) > 1e-9 * scale
+                    or np.max(np.abs(j - grad)) > 1e-9 * (1.0 + np.max(np.abs(grad)))):
+                return False
+        return True
+
+
+_POLYNOMIAL_NAMES = ("PolynomialCost", "PolynomialConstraint")
+
+
 class _GenericKernel(BindingKernel):
     """Per-particle ``evaluator.Eval`` (AutoDiffXd for gradients, doubles otherwise).
 
@@ -659,9 +780,15 @@ def evaluate_generic_batch(kernels: Sequence["_GenericKernel"], Z: np.ndarray,
         outs = list(map(_call_one, itertools.cycle(evals), inputs))
     except Exception:  # noqa: BLE001  redone one kernel at a time: the error names it
         outs = _outputs_by_kernel(kernels, Z, gradients)
-    if any(np.shape(o) != (m,) for o, m in zip(outs, itertools.cycle(sizes))):
+    lengths = np.fromiter(map(len, outs), dtype=int, count=len(outs))
+    if not np.array_equal(lengths, np.tile(sizes, n)):
         return None
-    Y = np.concatenate(outs) if outs else np.zeros(0)
+    try:
+        Y = np.concatenate(outs) if outs else np.zeros(0)
+    except ValueError:              # outputs that are not vectors
+        return None
+    if Y.ndim != 1:
+        return None
     if not gradients:
         if Y.dtype == object:
             return None
@@ -943,7 +1070,8 @@ def make_kernel(binding, name: Optional[str] = None) -> BindingKernel:
     """Pick the fastest correct kernel for ``binding``.
 
     Order: an attached ``batch_func``; a closed-form fast path for the evaluator's type;
-    a SymPy-compiled Expression{Cost,Constraint}; the generic per-particle AutoDiff loop.
+    a SymPy-compiled Expression{Cost,Constraint}; a Drake polynomial evaluator's recovered
+    monomials; the generic per-particle AutoDiff loop.
     BoundingBoxConstraint is not a kernel: the program adapter turns it into the box.
     """
     ev = binding.evaluator()
@@ -964,6 +1092,10 @@ def make_kernel(binding, name: Optional[str] = None) -> BindingKernel:
             return kern
     elif isinstance(ev, ExpressionConstraint):
         kern = _expression_kernel(ev, list(np.asarray(ev.expressions()).reshape(-1)))
+        if kern is not None:
+            return kern
+    elif type(ev) in (Cost, Constraint) and str(binding).startswith(_POLYNOMIAL_NAMES):
+        kern = _PolynomialKernel.fit(ev)
         if kern is not None:
             return kern
     return _GenericKernel(ev, name)

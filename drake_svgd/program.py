@@ -489,18 +489,18 @@ class ProgramAdapter:
     def _has_equalities(self, key) -> bool:
         return not key[0] and self._constraints[key[1]].eq_sel.size > 0
 
-    def _batches(self, gradients: bool, jacobians: str, equalities_only: bool
-                 ) -> List[_Batch]:
+    def _batches(self, gradients: bool, jacobians: str, equalities_only: bool,
+                 costs: bool = True) -> List[_Batch]:
         """The generic bindings evaluated in batches in this mode (built once per mode):
         the bindings on as many variables, with and without Jacobians apart. Bindings
         listing a variable twice keep the per-binding path."""
-        mode = (gradients, jacobians, equalities_only)
+        mode = (gradients, jacobians, equalities_only, costs)
         plans = self._batch_plans.get(mode)
         if plans is not None:
             return plans
         groups: Dict[tuple, list] = {}
         for key in self._opaque:
-            if equalities_only and not self._has_equalities(key):
+            if (equalities_only and not self._has_equalities(key)) or (key[0] and not costs):
                 continue
             e = (self._costs if key[0] else self._constraints)[key[1]]
             if not isinstance(e.kernel, _GenericKernel) or e.merge is not None:
@@ -551,14 +551,14 @@ class ProgramAdapter:
         return plans
 
     def _run_batches(self, X: np.ndarray, gradients: bool, jacobians: str,
-                     equalities_only: bool, check: bool, h, g, Jh, Jg):
+                     equalities_only: bool, costs: bool, check: bool, h, g, Jh, Jg):
         """Evaluate the batched generic bindings and write their constraint rows into
         ``h``, ``g``, ``Jh``, ``Jg`` (``Jh``/``Jg`` may be None). Returns the keys written
         and the raw outputs the caller still handles: every cost, and every binding of a
         batch with a non-finite output (the caller's checks name it or mark it)."""
         handled, raw = set(), {}
         n = X.shape[0]
-        for batch in self._batches(gradients, jacobians, equalities_only):
+        for batch in self._batches(gradients, jacobians, equalities_only, costs):
             out = evaluate_generic_batch(batch.kernels, X[:, batch.columns], batch.gradients)
             if out is None:
                 kernels = batch.kernels
@@ -623,9 +623,11 @@ class ProgramAdapter:
         return out
 
     def _evaluate(self, X: np.ndarray, gradients: bool, check: bool,
-                  jacobians: str = "all", equalities_only: bool = False) -> Evaluation:
+                  jacobians: str = "all", equalities_only: bool = False,
+                  costs: bool = True) -> Evaluation:
         """``equalities_only``: only the bindings with equality rows (the cost and ``g`` are
-        left at 0; ``jacobians`` is then "equalities")."""
+        left at 0; ``jacobians`` is then "equalities"). ``costs`` False: no cost binding
+        (the cost is left at 0, its gradient None)."""
         n, d = X.shape
         mh, mg = self.num_equalities, self.num_inequalities
         cost = np.zeros(n)
@@ -639,16 +641,19 @@ class ProgramAdapter:
         if gradients:
             Jh = np.zeros((1 if constant else n, mh, d))
         if every:
-            dcost = np.zeros((n, d))
+            dcost = np.zeros((n, d)) if costs else None
             Jg = np.zeros((1 if constant else n, mg, d))
         handled, remote = set(), {}
         if self.parallel is None:
             # Here (no executor): the batched generic bindings first, written in place.
             handled, remote = self._run_batches(X, gradients, jacobians, equalities_only,
-                                                check, h, g, Jh, Jg)
+                                                costs, check, h, g, Jh, Jg)
+        skip = remote.keys() | handled
+        if not costs:
+            skip |= {key for key in self._opaque if key[0]}
         remote.update(self._opaque_outputs(X, gradients, jacobians, equalities_only,
-                                           skip=remote.keys() | handled))
-        for i, e in enumerate(() if equalities_only else self._costs):
+                                           skip=skip))
+        for i, e in enumerate(() if equalities_only or not costs else self._costs):
             vals, J = self._eval_entry(e, X, every, check, remote.get((True, i)))
             cost += vals[:, 0]
             if every:
@@ -688,6 +693,14 @@ class ProgramAdapter:
                 Jg = np.broadcast_to(Jg, (n, mg, d))
         return Evaluation(cost=cost, equalities=h, inequalities=g, cost_gradient=dcost,
                           equality_jacobian=Jh, inequality_jacobian=Jg)
+
+    def evaluate_constraints(self, X: np.ndarray, gradients: bool = True) -> Evaluation:
+        """:meth:`evaluate` without the costs (the cost is 0, its gradient None): a
+        restoration onto the constraint set needs the rows and their Jacobians only."""
+        X = self._check_X(X)
+        if not np.all(np.isfinite(X)):
+            return self.evaluate(X, gradients)        # raises, naming the particle
+        return self._evaluate(X, gradients, check=True, costs=False)
 
     def evaluate_equalities(self, X: np.ndarray, gradients: bool = False):
         """The equality residuals ``h`` (n, m_h) alone, and with ``gradients`` their Jacobian

@@ -462,8 +462,9 @@ def test_expression_bindings_take_the_compiled_path():
 
 def test_polynomial_cost_above_degree_two():
     # Drake turns a degree-4 polynomial into a PolynomialCost whose polynomial pydrake does
-    # not expose (a bare Cost, no symbolic Eval): it takes the per-particle path, still
-    # exact. Added as an ExpressionCost, the same polynomial is compiled.
+    # not expose (a bare Cost, no symbolic Eval): its monomials are recovered from Drake's
+    # values, and it matches the same polynomial compiled as an ExpressionCost (and Drake's
+    # AutoDiff) to rounding, also far outside the points it was fitted on.
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(2, "x")
     e = x[0] ** 4 + x[0] * x[1] ** 3 + 1.0
@@ -471,12 +472,32 @@ def test_polynomial_cost_above_degree_two():
     assert "PolynomialCost" in str(poly)
     prog.AddCost(ExpressionCost(e), ExpressionCost(e).vars())
     adapter = ProgramAdapter(prog)
-    assert list(adapter.kernel_kinds.values()) == ["generic", "expression"]
-    X = np.random.default_rng(3).uniform(-1, 1, (4, 2))
+    assert list(adapter.kernel_kinds.values()) == ["polynomial", "expression"]
+    X = np.random.default_rng(3).uniform(-10, 10, (4, 2))
     v0, J0 = adapter.evaluate_binding(0, X, cost=True)
     v1, J1 = adapter.evaluate_binding(1, X, cost=True)
-    np.testing.assert_allclose(v1, v0, rtol=1e-13)
-    np.testing.assert_allclose(J1, J0, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(v0, v1, rtol=1e-12)
+    np.testing.assert_allclose(J0, J1, rtol=1e-12)
+    for k, xk in enumerate(X):
+        y = prog.EvalBinding(poly, InitializeAutoDiff(xk))
+        np.testing.assert_allclose(v0[k], ExtractValue(y).reshape(-1), rtol=1e-12)
+        np.testing.assert_allclose(J0[k], ExtractGradient(y), rtol=1e-12)
+    # The monomials found are the polynomial's own: x0^4, x0 x1^3 and the constant.
+    kernel = adapter._costs[0].kernel
+    terms = {tuple(E): c for E, c in zip(kernel._E.tolist(), kernel._C[:, 0])}
+    assert set(terms) == {(4, 0), (1, 3), (0, 0)}
+    np.testing.assert_allclose([terms[(4, 0)], terms[(1, 3)], terms[(0, 0)]], [1, 1, 1],
+                               rtol=1e-12)
+
+
+def test_a_polynomial_of_too_high_degree_stays_on_the_autodiff_path():
+    # Degree 7 is above the fit's limit: no fit reproduces Drake's values, so the binding
+    # keeps the exact per-particle AutoDiff path.
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    prog.AddCost(x[0] ** 7 + x[1] ** 3)
+    adapter = ProgramAdapter(prog)
+    assert list(adapter.kernel_kinds.values()) == ["generic"]
 
 
 def _kink_program():

@@ -24,8 +24,14 @@ import numpy as np
 
 from .base import Geometry
 from .kernels import _single_threaded_blas
+from .linalg import weighted_gram
 
-__all__ = ["Identity", "ConstantMetric", "GaussNewton", "SecantCurvature", "CurvatureContext"]
+__all__ = ["Identity", "ConstantMetric", "GaussNewton", "SecantCurvature", "CurvatureContext",
+           "gauss_newton_matrix", "gauss_newton_direction", "solve_on_free"]
+
+
+#: The largest metric a GaussNewton keeps between the two solves of one step.
+_MEMO_BYTES = 64 * 2 ** 20
 
 
 class CurvatureContext(NamedTuple):
@@ -165,12 +171,21 @@ class GaussNewton:
     name = "gauss_newton"
 
     def __init__(self, cost_hessian):
+        # The last metric, with the objects it was built from: a step solves twice at one
+        # point (again without the coordinates its first trial pushes through a bound), and
+        # the second solve reuses the matrix. The references keep those objects alive, so
+        # an identity match is a match of the step's inputs; the results do not change.
+        # Kept only up to _MEMO_BYTES (a finished run's recipe holds it), never pickled.
+        self._memo = None
         if isinstance(cost_hessian, SecantCurvature):
             self.secant: Optional[SecantCurvature] = cost_hessian
             self.cost_hessian = None
         else:
             self.secant = None
             self.cost_hessian = np.asarray(cost_hessian, dtype=float)
+
+    def __getstate__(self):
+        return {**self.__dict__, "_memo": None}
 
     def check(self, num_vars: int) -> None:
         if self.secant is None:
@@ -185,16 +200,26 @@ class GaussNewton:
     def __call__(self, phi, geometry: Geometry, context: CurvatureContext):
         # Small products: threaded BLAS made K @ (n, d^2) an order of magnitude slower on a
         # loaded 2-core machine, so one thread (as the kernel's tiles).
-        if self.secant is None:
-            d = geometry.map_derivative
-            A_cost = context.alpha * d[:, :, None] * self.cost_hessian[None] * d[:, None, :]
-        else:
-            A_cost = self.secant.cost_part(context.state)
+        key = (geometry, context.evaluation, context.params, context.state)
+        memo = self._memo
         with _single_threaded_blas():
-            return gauss_newton_direction(
-                phi, A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
-                context.formulation, context.params, context.evaluation,
-                geometry.kernel, not context.smooth, context.active)
+            if memo is not None and all(a is b for a, b in zip(memo[0], key)) \
+                    and memo[1] == (context.alpha, context.smooth):
+                M = memo[2]
+            else:
+                if self.secant is None:
+                    d = geometry.map_derivative
+                    A_cost = (context.alpha * d[:, :, None] * self.cost_hessian[None]
+                              * d[:, None, :])
+                else:
+                    A_cost = self.secant.cost_part(context.state)
+                M = gauss_newton_matrix(
+                    A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
+                    context.formulation, context.params, context.evaluation,
+                    geometry.kernel, not context.smooth)
+                self._memo = ((key, (context.alpha, context.smooth), M)
+                              if M.nbytes <= _MEMO_BYTES else None)
+            return solve_on_free(M, phi, context.active)
 
     def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray:
         # phi_i . A_i phi_i = phi_i . raw_i
@@ -216,30 +241,39 @@ def residual_curvature(formulation, params, E, delta: float = 1e-7):
     return np.nan_to_num(kh, posinf=0.0, neginf=0.0), np.nan_to_num(kg, posinf=0.0, neginf=0.0)
 
 
-def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
-                           active=None):
-    """M^-1 phi, batched, with the cost part ``A_cost`` (n, d, d) given; see
-    :class:`GaussNewton` (``is_q``: no smoothing over neighbours). Coordinates marked
-    ``active`` (n, d) are left out of the solve and get 0."""
-    n, d = phi.shape
+def gauss_newton_matrix(A_cost, Jh, Jg, formulation, params, E, K, is_q) -> np.ndarray:
+    """The metric M (n, d, d) of :class:`GaussNewton`: ``A_cost + J^T diag(L'') J`` per
+    particle (the products over the Jacobians' nonzeros, ``stein.linalg.weighted_gram``),
+    smoothed over neighbours by the kernel unless ``is_q``, with a tiny ridge.
+
+    ``K``: a kernel evaluation (its ``apply`` passes over the kernel's tiles, no n x n
+    matrix) or a matrix."""
+    n, d = A_cost.shape[0], A_cost.shape[-1]
     kh, kg = residual_curvature(formulation, params, E)
-    A_pen = np.zeros((n, d, d))
+    A = np.array(A_cost, dtype=float, copy=True)
     for k, J in ((kh, Jh), (kg, Jg)):
         if J.shape[1]:
-            A_pen += np.swapaxes(J * np.maximum(k, 0.0)[:, :, None], 1, 2) @ J
-
-    # K: a kernel evaluation (its ``apply`` goes tile by tile, no n x n matrix) or a matrix.
-    product = K.apply if hasattr(K, "apply") else (lambda B: np.asarray(K @ B, dtype=float))
-
-    def smooth(A):  # (1/n) sum_j k_ij A_j
-        return product(A.reshape(n, -1)).reshape(n, d, d) / n
-
-    M = A_cost + A_pen if is_q else smooth(A_cost + A_pen)
+            A += weighted_gram(J, np.maximum(k, 0.0))
+    if is_q:
+        M = A
+    else:       # (1/n) sum_j k_ij A_j
+        product = K.apply if hasattr(K, "apply") else (
+            lambda B: np.asarray(K @ B, dtype=float))
+        M = product(A.reshape(n, -1)).reshape(n, d, d)
+        M /= n
     # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0); a particle
     # with no curvature at all takes a plain step (M_i = I).
-    largest = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
-    ridge = np.where(largest > 0, 1e-12 * largest, 1.0)
-    M += ridge[:, None, None] * np.eye(d)[None]
+    diagonal = M.reshape(n, -1)[:, ::d + 1]
+    largest = np.max(np.abs(diagonal), axis=1, initial=0.0)
+    diagonal += np.where(largest > 0, 1e-12 * largest, 1.0)[:, None]
+    M.reshape(n, -1)[:, ::d + 1] = diagonal
+    return M
+
+
+def solve_on_free(M: np.ndarray, phi: np.ndarray, active=None) -> np.ndarray:
+    """``M_i^-1 phi_i`` (n, d) on the coordinates not marked ``active`` (n, d); those get
+    0 (projected Newton)."""
+    n, d = phi.shape
     if active is not None and active.any():
         free = ~active
         scale = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
@@ -248,3 +282,12 @@ def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
         M[idx[0], idx[1], idx[1]] = scale[idx[0]]
         phi = np.where(active, 0.0, phi)
     return np.linalg.solve(M, phi[..., None])[..., 0]
+
+
+def gauss_newton_direction(phi, A_cost, Jh, Jg, formulation, params, E, K, is_q,
+                           active=None):
+    """M^-1 phi, batched, with the cost part ``A_cost`` (n, d, d) given; see
+    :class:`GaussNewton` (``is_q``: no smoothing over neighbours). Coordinates marked
+    ``active`` (n, d) are left out of the solve and get 0."""
+    M = gauss_newton_matrix(A_cost, Jh, Jg, formulation, params, E, K, is_q)
+    return solve_on_free(M, phi, active)

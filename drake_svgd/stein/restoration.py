@@ -7,22 +7,24 @@ near minimum-norm correction). No kernel and no cost: a particle that is already
 returned bit for bit, so the restoration cannot pile particles onto the boundary.
 
 Particle i minimises its own merit ``||r_i(x)||^2``, with ``r`` the equalities and the
-margin-shifted active inequalities ``max(g + margin, 0)``. With the Jacobian ``J = U S V^T``
-(thin SVD, batched over particles) the damped step is
+margin-shifted active inequalities ``max(g + margin, 0)``. The damped step is
 
-    dx = -(J^T J + lambda I)^-1 J^T r = -V diag(s / (s^2 + lambda)) U^T r,
+    dx = -(J^T J + lambda I)^-1 J^T r = -J^T (J J^T + lambda I)^-1 r,
 
 which exists for any shape and rank of J: more rows than variables (an over-determined or
 redundant set), a rank-deficient or zero Jacobian (the step then has no component along the
-missing directions). The damping adapts per particle in Moré's trust-region form of
+missing directions). It is solved with the Gram matrix of the smaller space, batched over
+particles (``stein.linalg.damped_step``: for a trajectory program a fraction of the work
+of a thin SVD of J). The damping adapts per particle in Moré's trust-region form of
 Levenberg-Marquardt: each particle has a step bound ``radius`` (infinite at first, so the
-first step is the Gauss-Newton minimum-norm correction, damped by ``mu * s_max^2`` only),
-and ``lambda`` is the smallest damping whose step fits in it, found on the SVD by bisection
+first step is the Gauss-Newton minimum-norm correction, damped by ``mu`` times the Gram
+matrix's trace only), and ``lambda`` is the smallest damping whose step fits in it
 (``||dx(lambda)||`` decreases in lambda). A trial that does not decrease the merit halves
-the radius, as does a poor one (gain ratio < 1/4); a good one (> 3/4) doubles it. One SVD
-per iteration serves every trial, and trials are evaluated with gradients, so an accepted
-one needs no second evaluation. Coordinates at a box bound that the step would push through
-are frozen and the step re-solved without them; trial points are clipped into the box.
+the radius, as does a poor one (gain ratio < 1/4); a good one (> 3/4) doubles it. One Gram
+matrix per iteration serves every trial, and trials are evaluated with the constraints'
+Jacobians (no cost: the merit has none), so an accepted one needs no second evaluation.
+Coordinates at a box bound that the step would push through are frozen and the step
+re-solved without them; trial points are clipped into the box.
 
 A non-finite value or Jacobian is the particle's own problem, never the run's: at a trial
 point it rejects the trial (larger damping); at the start the particle is left where it is
@@ -36,14 +38,10 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from .linalg import damped_step, damped_system
 from .problem import BatchedProblem, Evaluation, max_violation
 
 __all__ = ["restore_feasibility", "RestorationInfo"]
-
-# lambda = mu * s_max^2 + _TINY keeps s / (s^2 + lambda) defined when J = 0.
-_TINY = np.finfo(float).tiny
-_NEWTON_ITERATIONS = 8    # on the secular equation: quadratic convergence from the long side
-
 
 class RestorationInfo(NamedTuple):
     """What the restoration did.
@@ -97,60 +95,10 @@ def _violation(E: Evaluation, X: np.ndarray, lower, upper, margin,
     return np.where(finite, v, np.inf)
 
 
-def _thin_svd(J: np.ndarray):
-    """Batched thin SVD; a particle whose SVD fails gets s = 0 (no step, it stalls)."""
-    try:
-        return np.linalg.svd(J, full_matrices=False)
-    except np.linalg.LinAlgError:
-        n, m, d = J.shape
-        k = min(m, d)
-        U, s, Vt = np.zeros((n, m, k)), np.zeros((n, k)), np.zeros((n, k, d))
-        for p in range(n):  # only after the batched call failed: find the culprit
-            try:
-                U[p], s[p], Vt[p] = np.linalg.svd(J[p], full_matrices=False)
-            except np.linalg.LinAlgError:
-                pass
-        return U, s, Vt
-
-
-def _damped_step(U, s, Vt, r, mu, radius):
-    """The damped step ``-V diag(s / (s^2 + lambda)) U^T r`` no longer than ``radius``.
-
-    ``lambda >= mu * s_max^2``, raised (per particle) until the step fits: the step length
-    ``||p(lambda)|| = ||diag(s / (s^2 + lambda)) U^T r||`` (V has orthonormal columns)
-    decreases in lambda. Where it is too long, Newton's method on the secular equation
-    ``1 / ||p(lambda)|| = 1 / radius`` (concave in lambda, so iterates from the long side
-    rise monotonically to the root; Moré & Sorensen) finds lambda in a few iterations; a
-    final factor keeps the step inside the bound.
-    """
-    c = np.einsum("nmk,nm->nk", U, r)
-    s_max = np.max(s, axis=1, initial=0.0)
-    lam = mu * s_max ** 2 + _TINY
-    sc = s * c
-
-    def length(lam):
-        return np.sqrt(np.sum((sc / (s * s + lam[:, None])) ** 2, axis=1))
-
-    long = length(lam) > radius
-    if long.any():
-        sl, ql, rl = s[long] ** 2, sc[long], radius[long]
-        # Each term alone bounds the root from below: |s_k c_k| / (s_k^2 + lambda) <= radius.
-        x = np.maximum(lam[long], np.max(np.abs(ql) / rl[:, None] - sl, axis=1))
-        for _ in range(_NEWTON_ITERATIONS):
-            den = sl + x[:, None]
-            q = ql / den
-            norm = np.sqrt(np.sum(q * q, axis=1))
-            dnorm = np.sum(q * q / den, axis=1) / norm       # -d||p||/d lambda
-            # phi = 1/||p|| - 1/radius, phi' = dnorm / ||p||^2.
-            x = x + (norm / rl - 1.0) * norm / np.maximum(dnorm, _TINY)
-            x = np.maximum(x, lam[long])
-        lam[long] = x
-        # At the root to rounding; where the iterations stopped short, scale the step in.
-        scale = np.minimum(1.0, radius / np.maximum(length(lam), _TINY))
-    else:
-        scale = np.ones_like(lam)
-    coef = c * (s / (s * s + lam[:, None])) * scale[:, None]
-    return -np.einsum("nkd,nk->nd", Vt, coef)
+def _replace_rows(a: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.array(a, copy=True)
+    out[rows] = values
+    return out
 
 
 def _nan_evaluation(n: int, d: int, m_h: int, m_g: int, gradients: bool) -> Evaluation:
@@ -166,7 +114,7 @@ def _nan_evaluation(n: int, d: int, m_h: int, m_g: int, gradients: bool) -> Eval
 def _concat(parts) -> Evaluation:
     def cat(name):
         values = [getattr(p, name) for p in parts]
-        return None if values[0] is None else np.concatenate(values, axis=0)
+        return None if any(v is None for v in values) else np.concatenate(values, axis=0)
     return Evaluation(cost=cat("cost"), equalities=cat("equalities"),
                       inequalities=cat("inequalities"), cost_gradient=cat("cost_gradient"),
                       equality_jacobian=cat("equality_jacobian"),
@@ -174,12 +122,15 @@ def _concat(parts) -> Evaluation:
 
 
 def _evaluate(problem: BatchedProblem, Z: np.ndarray) -> Evaluation:
-    """``problem.evaluate(Z)``; a ``FloatingPointError`` marks the particles responsible NaN.
+    """The constraints and their Jacobians at ``Z`` (``problem.evaluate_constraints`` where
+    the problem has it: the merit needs no cost); a ``FloatingPointError`` marks the
+    particles responsible NaN.
 
     Bisection: k bad particles among n cost O(k log n) extra calls, none if all are finite.
     """
+    evaluate = getattr(problem, "evaluate_constraints", problem.evaluate)
     try:
-        return problem.evaluate(Z, gradients=True)
+        return evaluate(Z, gradients=True)
     except FloatingPointError:
         if Z.shape[0] == 1:
             return _nan_evaluation(1, Z.shape[1], problem.num_equalities,
@@ -255,20 +206,20 @@ def restore_feasibility(problem: BatchedProblem, X: np.ndarray, tolerance: float
     iteration = 0
     while todo.size and iteration < max_iterations:
         iteration += 1
-        U, s, Vt = _thin_svd(J)
-        step = _damped_step(U, s, Vt, r, mu, radius)
+        system = damped_system(J, r)
+        step = damped_step(system, mu, radius)
         # Freeze coordinates that sit on a bound and would be pushed through it, re-solve.
         blocked = ((Xa <= lower) & (step < 0)) | ((Xa >= upper) & (step > 0))
         rows = np.flatnonzero(blocked.any(axis=1))
         if rows.size:
-            Ub, sb, Vtb = _thin_svd(J[rows] * (~blocked[rows])[:, None, :])
-            U, s, Vt = U.copy(), s.copy(), Vt.copy()
-            U[rows], s[rows], Vt[rows] = Ub, sb, Vtb
+            frozen = damped_system(J[rows] * (~blocked[rows])[:, None, :], r[rows])
+            system = type(system)(*(f if isinstance(f, bool) else _replace_rows(f, rows, g)
+                                    for f, g in zip(system, frozen)))
         pending = np.ones(todo.size, dtype=bool)
         stalled = np.zeros(todo.size, dtype=bool)
         for _ in range(max_backtracks):
             p = np.flatnonzero(pending)
-            step = _damped_step(U[p], s[p], Vt[p], r[p], mu[p], radius[p])
+            step = damped_step(system.take(p), mu[p], radius[p])
             step[blocked[p] | ~np.isfinite(step).all(axis=1, keepdims=True)] = 0.0
             Z = np.clip(Xa[p] + step, lower, upper)
             moved = np.sqrt(np.sum((Z - Xa[p]) ** 2, axis=1))
