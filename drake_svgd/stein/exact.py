@@ -60,6 +60,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 import numpy as np
 
 from .discrepancy import move_trust
+from .linalg import solve_batched
 from .problem import BatchedProblem, max_violation
 
 __all__ = [
@@ -156,7 +157,7 @@ def project_along_normals(equalities: Callable, Y0: np.ndarray, N: np.ndarray,
             M = A[active]
         if not active.size:
             break
-        a[active] -= np.linalg.solve(M, h[..., None])[..., 0]
+        a[active] -= solve_batched(M, h)
         # Newton every iteration without ``values``; with it, only where the chord is slow.
         refresh = A is None or bool(np.any(size > 0.25 * previous[active]))
         previous[active] = size

@@ -35,7 +35,7 @@ import scipy.sparse
 
 from .kernels import _single_threaded_blas
 
-__all__ = ["DampedSystem", "damped_system", "damped_step", "weighted_gram",
+__all__ = ["DampedSystem", "damped_system", "damped_step", "weighted_gram", "solve_batched",
            "NEWTON_ITERATIONS", "PIVOT"]
 
 #: Newton iterations on the secular equation: quadratic convergence from the long side.
@@ -274,3 +274,10 @@ def weighted_gram(J: np.ndarray, w: np.ndarray, pattern: Optional[np.ndarray] = 
                                     shape=(target.size, d * d))
         out = (S.T @ terms.reshape(n, -1).T).T
         return np.asarray(out).reshape(n, d, d)
+
+
+def solve_batched(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M_i^-1 b_i`` (n, m) for square ``M`` (n, m, m): ``np.linalg.solve``'s LU solve,
+    on one BLAS thread (see the module docstring)."""
+    with _single_threaded_blas():
+        return np.linalg.solve(M, b[..., None])[..., 0]
