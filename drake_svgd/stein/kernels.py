@@ -55,6 +55,11 @@ class KernelEvaluation:
         """``matrix @ B`` (n, k) as a dense array (``matrix`` may be sparse)."""
         return np.asarray(self.matrix @ B, dtype=float)
 
+    def block(self, rows: slice, cols: slice) -> np.ndarray:
+        """``matrix[rows, cols]`` as a dense array."""
+        K = self.matrix[rows][:, cols]
+        return np.asarray(K.toarray() if scipy.sparse.issparse(K) else K, dtype=float)
+
 
 class Kernel(Protocol):
     def __call__(self, X: np.ndarray) -> KernelEvaluation:
@@ -318,6 +323,25 @@ class FusedRBFEvaluation(KernelEvaluation):
             return _fused_rbf_pass(X, h, B, self._block, self._dtype)
         R = _fused_rbf_pass(X, h, np.hstack([B, np.ones((n, 1))]), self._block, self._dtype)
         return R[:, :-1] * self._scale(R[:, -1])[:, None]
+
+    def block(self, rows: slice, cols: slice) -> np.ndarray:
+        """``matrix[rows, cols]`` computed alone (a row-normalised kernel's scale from one
+        pass for the row masses, kept for the next block)."""
+        X, h = self._X, self.bandwidth
+        L, R = X[rows], X[cols]
+        D = np.einsum("ij,ij->i", L, L)[:, None] + np.einsum("ij,ij->i", R, R)[None, :]
+        D -= 2.0 * (L @ R.T)
+        np.maximum(D, 0.0, out=D)
+        K = np.exp(-D / h)
+        if self._normalization == "n":
+            return K
+        scale = self._cache.get("row_scale")
+        if scale is None:
+            n = X.shape[0]
+            scale = self._scale(_fused_rbf_pass(X, h, np.ones((n, 1)), self._block,
+                                                self._dtype)[:, 0])
+            self._cache["row_scale"] = scale
+        return K * scale[rows][:, None]
 
     @property
     def repulsion(self) -> np.ndarray:

@@ -25,6 +25,7 @@ import numpy as np
 from .base import Geometry
 from .kernels import _single_threaded_blas
 from .linalg import weighted_gram
+from .problem import _constant_rows
 
 __all__ = ["Identity", "ConstantMetric", "GaussNewton", "SecantCurvature", "CurvatureContext",
            "gauss_newton_matrix", "gauss_newton_direction", "solve_on_free"]
@@ -32,6 +33,8 @@ __all__ = ["Identity", "ConstantMetric", "GaussNewton", "SecantCurvature", "Curv
 
 #: The largest metric a GaussNewton keeps between the two solves of one step.
 _MEMO_BYTES = 64 * 2 ** 20
+#: Above this size the (n, d, d) metric is formed and solved a block of particles at a time.
+_DENSE_BYTES = 128 * 2 ** 20
 
 
 class CurvatureContext(NamedTuple):
@@ -198,28 +201,86 @@ class GaussNewton:
         return state if self.secant is None else self.secant.observe(state, s, y, moved)
 
     def __call__(self, phi, geometry: Geometry, context: CurvatureContext):
-        # Small products: threaded BLAS made K @ (n, d^2) an order of magnitude slower on a
-        # loaded 2-core machine, so one thread (as the kernel's tiles).
-        key = (geometry, context.evaluation, context.params, context.state)
-        memo = self._memo
+        n, d = phi.shape
+        # Small products: a threaded BLAS on a loaded 2-core machine spends more on its
+        # threads than on them, so one thread (as the kernel's tiles).
         with _single_threaded_blas():
+            if n * d * d * 8 > _DENSE_BYTES:
+                return self._by_blocks(phi, geometry, context)
+            key = (geometry, context.evaluation, context.params, context.state)
+            memo = self._memo
             if memo is not None and all(a is b for a, b in zip(memo[0], key)) \
                     and memo[1] == (context.alpha, context.smooth):
                 M = memo[2]
             else:
-                if self.secant is None:
-                    d = geometry.map_derivative
-                    A_cost = (context.alpha * d[:, :, None] * self.cost_hessian[None]
-                              * d[:, None, :])
-                else:
-                    A_cost = self.secant.cost_part(context.state)
                 M = gauss_newton_matrix(
-                    A_cost, geometry.equality_jacobian, geometry.inequality_jacobian,
+                    self._cost_part(geometry, context, slice(None)),
+                    geometry.equality_jacobian, geometry.inequality_jacobian,
                     context.formulation, context.params, context.evaluation,
                     geometry.kernel, not context.smooth)
                 self._memo = ((key, (context.alpha, context.smooth), M)
                               if M.nbytes <= _MEMO_BYTES else None)
             return solve_on_free(M, phi, context.active)
+
+    def _cost_part(self, geometry: Geometry, context: CurvatureContext, rows) -> np.ndarray:
+        """alpha D C D (constant C) or the secant estimate, for the particles ``rows``."""
+        if self.secant is None:
+            D = geometry.map_derivative[rows]
+            return context.alpha * D[:, :, None] * self.cost_hessian[None] * D[:, None, :]
+        return self.secant.cost_part(context.state[rows])
+
+    def _by_blocks(self, phi, geometry: Geometry, context: CurvatureContext) -> np.ndarray:
+        """The dense path's solve with no (n, d, d) array: the metric of one block of
+        particles at a time (``_DENSE_BYTES`` each) is formed and solved.
+
+        Where every particle's cost part is one matrix (a constant Hessian, the box map's
+        derivative one) and the constraint Jacobians are constant (linear rows), the
+        smoothed metric is ``alpha C m_i / n + J^T diag((K w)_i / n) J`` with the kernel's
+        row sums ``m = K 1`` and kernel-averaged curvatures ``K w``: one kernel pass over
+        (n, 1 + rows), not over (n, d^2). Otherwise block (I, J) of the kernel is formed and
+        ``M_I += K_IJ A_J``, with ``A_J`` formed again for each block I.
+        """
+        n, d = phi.shape
+        E, Jh, Jg = context.evaluation, geometry.equality_jacobian, geometry.inequality_jacobian
+        kh, kg = residual_curvature(context.formulation, context.params, E)
+        wh, wg = np.maximum(kh, 0.0), np.maximum(kg, 0.0)
+        size = max(1, _DENSE_BYTES // (8 * d * d))
+        blocks = [slice(i, min(i + size, n)) for i in range(0, n, size)]
+        active = context.active
+        out = np.empty_like(phi)
+
+        def own(rows):      # A_j for the particles ``rows``
+            A = np.array(self._cost_part(geometry, context, rows), dtype=float, copy=True)
+            for w, J in ((wh, Jh), (wg, Jg)):
+                if J.shape[1]:
+                    A += weighted_gram(J[rows], w[rows])
+            return A
+
+        constant = (self.secant is None and np.all(geometry.map_derivative == 1.0)
+                    and all(J.shape[1] == 0 or _constant_rows(J) for J in (Jh, Jg)))
+        if context.smooth and constant:
+            W = np.concatenate([np.ones((n, 1)), wh, wg], axis=1)
+            KW = _product(geometry.kernel)(W) / n
+            mass, KW = KW[:, 0], KW[:, 1:]
+            J = np.concatenate([Jh[0], Jg[0]], axis=0)
+        for rows in blocks:
+            if not context.smooth:
+                M = own(rows)
+            elif constant:
+                c = rows.stop - rows.start
+                M = context.alpha * mass[rows, None, None] * self.cost_hessian[None]
+                if J.shape[0]:
+                    M += weighted_gram(np.broadcast_to(J, (c,) + J.shape), KW[rows])
+            else:
+                M = np.zeros((rows.stop - rows.start, d, d))
+                flat = M.reshape(M.shape[0], -1)
+                for cols in blocks:
+                    A = own(cols)
+                    flat += geometry.kernel.block(rows, cols) @ A.reshape(A.shape[0], -1)
+                M /= n
+            _add_ridge(M)
+            out[rows] = solve_on_free(M, phi[rows], None if active is None else active[rows])
+        return out
 
     def norm_sq(self, phi: np.ndarray, raw: np.ndarray) -> np.ndarray:
         # phi_i . A_i phi_i = phi_i . raw_i
@@ -257,12 +318,21 @@ def gauss_newton_matrix(A_cost, Jh, Jg, formulation, params, E, K, is_q) -> np.n
     if is_q:
         M = A
     else:       # (1/n) sum_j k_ij A_j
-        product = K.apply if hasattr(K, "apply") else (
-            lambda B: np.asarray(K @ B, dtype=float))
-        M = product(A.reshape(n, -1)).reshape(n, d, d)
+        M = _product(K)(A.reshape(n, -1)).reshape(n, d, d)
         M /= n
-    # A tiny ridge keeps M_i invertible where a box map saturates (D_i -> 0); a particle
-    # with no curvature at all takes a plain step (M_i = I).
+    return _add_ridge(M)
+
+
+def _product(K):
+    """``B -> K @ B``: a kernel evaluation's ``apply`` (over the kernel's tiles, no n x n
+    matrix) or a matrix's product."""
+    return K.apply if hasattr(K, "apply") else (lambda B: np.asarray(K @ B, dtype=float))
+
+
+def _add_ridge(M: np.ndarray) -> np.ndarray:
+    """A tiny ridge (in place) keeps M_i invertible where a box map saturates (D_i -> 0); a
+    particle with no curvature at all takes a plain step (M_i = I)."""
+    n, d = M.shape[0], M.shape[-1]
     diagonal = M.reshape(n, -1)[:, ::d + 1]
     largest = np.max(np.abs(diagonal), axis=1, initial=0.0)
     diagonal += np.where(largest > 0, 1e-12 * largest, 1.0)[:, None]
