@@ -40,11 +40,13 @@ KINDS = ("evaluation", "metric", "restoration solve", "kernel", "rest")
 
 def _targets():
     """(owner, attribute, role, label) of every wrapped function. ``role`` is "phase" or
-    "kind"; a phase wrapper only counts as a phase when no phase is running yet."""
+    "kind"; a phase wrapper only counts as a phase when no phase is running yet. Names a
+    version of the library does not have are left out (the split of an older checkout
+    reads the same)."""
     from drake_svgd import program, solver
     from drake_svgd.stein import drivers, exact, finish, kernels, preconditioners, restoration
 
-    return [
+    wanted = [
         (finish.FeasibleStart, "__call__", "phase", "start"),
         (solver, "run", "phase", "svgd"),
         (drivers, "_apply_at_cap", "phase", "at_cap"),
@@ -54,12 +56,17 @@ def _targets():
         (program.ProgramAdapter, "_evaluate", "kind", "evaluation"),
         (preconditioners, "gauss_newton_matrix", "kind", "metric"),
         (preconditioners, "solve_on_free", "kind", "metric"),
+        (preconditioners, "gauss_newton_direction", "kind", "metric"),
         (preconditioners.SecantCurvature, "observe", "kind", "metric"),
         (restoration, "damped_system", "kind", "restoration solve"),
         (restoration, "damped_step", "kind", "restoration solve"),
+        (restoration, "_thin_svd", "kind", "restoration solve"),
+        (restoration, "_damped_step", "kind", "restoration solve"),
         (kernels, "_fused_rbf_pass", "kind", "kernel"),
         (kernels, "_rbf_tiles", "kind", "kernel"),
     ]
+    return [t for t in wanted if (t[1] in t[0].__dict__ if isinstance(t[0], type)
+                                  else hasattr(t[0], t[1]))]
 
 
 class _Recorder:

@@ -770,6 +770,8 @@ def evaluate_generic_batch(kernels: Sequence["_GenericKernel"], Z: np.ndarray,
     rows = np.ascontiguousarray(Z).reshape(n * B, k)
     sizes = np.array([kernel.num_outputs for kernel in kernels])
     total = int(sizes.sum())
+    if n == 0:
+        return np.zeros((0, total)), (np.zeros((0, total, k)) if gradients else None)
     try:
         if gradients:
             # InitializeAutoDiff(value, gradient) reads value in column-major order: entry

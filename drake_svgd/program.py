@@ -577,7 +577,7 @@ class ProgramAdapter:
                 h[:, batch.h_dst] = V[:, batch.h_src] + batch.h_off
             if batch.g_dst.size:
                 g[:, batch.g_dst] = V[:, batch.g_src] * batch.g_sign + batch.g_off
-            if G is not None:
+            if G is not None and n:
                 flat = G.reshape(n, -1)
                 if batch.Jh_dst.size:
                     Jh.reshape(n, -1)[:, batch.Jh_dst] = flat[:, batch.Jh_src]

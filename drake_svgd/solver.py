@@ -23,6 +23,7 @@ from .result import SvgdResult, SvgdStatus
 from .stein.drivers import nonfinite_rows, run
 from .stein.finish import apply_all, with_alpha
 from .stein.initial import initial_particles
+from .stein.kernels import _single_threaded_blas
 from .stein.methods import for_problem
 from .stein.problem import BatchedProblem, max_violation
 
@@ -58,7 +59,10 @@ def sample(problem: BatchedProblem, initial_guess=None,
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
                            initial_guess, options.num_particles, rng, options.initial_std,
                            program_guess)
-    with _run_mode(problem, X0, options.alpha):
+    # One BLAS thread for the run: its products and solves are small and batched (a
+    # kernel tile, a metric or Newton matrix per particle), and a threaded BLAS on a shared
+    # small machine spends more on its threads than on them (bench_drake_programs).
+    with _run_mode(problem, X0, options.alpha), _single_threaded_blas():
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
                                             inequality_names)
     # The verdict: exact values, in this process, from the user's own program.
