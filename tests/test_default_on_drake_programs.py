@@ -72,3 +72,16 @@ def test_hs71_particles_stay_in_the_box_and_the_best_is_at_the_optimum_at_every_
         assert np.all((X >= 1.0 - 1e-6) & (X <= 5.0 + 1e-6))
         best = program_costs(program.prog, X).min()
         assert best <= HS71_OPTIMUM * 1.001, f"seed {seed}: best particle {best:.4f}"
+
+
+@pytest.mark.slow
+def test_the_cartpole_ends_feasible_and_converged(full_size):
+    # DirectCollocation of Drake's cart-pole (185 variables; its dynamics through
+    # MultibodyPlant's AutoDiff make one evaluation of 4 particles ~0.1 s): every particle
+    # feasible by the program's own check and the run converged.
+    if not full_size:
+        pytest.skip("the cart-pole takes a minute or more: --full")
+    program, _, result = _solve("cartpole_swingup", 4)
+    feasible = program_feasible(program.prog, result.particles, 1e-6)
+    assert feasible.all(), result.summary()
+    assert result.status is SvgdStatus.SUCCESS, result.summary()

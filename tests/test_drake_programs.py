@@ -58,14 +58,16 @@ _FIRST_STARTS = 6
 
 
 #: SNOPT takes 1-2 s per start on the cart-pole (its dynamics through MultibodyPlant's
-#: AutoDiff): slow.
+#: AutoDiff): with --full only.
 _SLOW_FOR_SNOPT = ("cartpole_swingup",)
 
 
 @needs_snopt
 @pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.slow)
                                   if name in _SLOW_FOR_SNOPT else name for name in NUM_VARS])
-def test_snopt_finds_feasible_answers_and_check_satisfied_agrees(programs, name):
+def test_snopt_finds_feasible_answers_and_check_satisfied_agrees(programs, name, full_size):
+    if name in _SLOW_FOR_SNOPT and not full_size:
+        pytest.skip("SNOPT on the cart-pole takes 1-2 s per start: --full")
     p = programs[name]
     starts = p.draw_starts(_FIRST_STARTS, np.random.default_rng(0))
     res = solve_from_starts(p.prog, starts, "snopt")
@@ -190,3 +192,41 @@ def test_bench_reports_an_svgd_exception_as_its_status():
                                     skip_default=True, solvers=(), log=lambda _: None)
     assert len(rows) == 1 and rows[0]["feasible"] is None
     assert rows[0]["status"].startswith("ValueError: `method` must be one of")
+
+
+@needs_snopt
+def test_bench_gives_a_trajectory_row_its_phase_split_and_ratios():
+    # point_disc is a KinematicTrajectoryOptimization: its SVGD row carries the phase split
+    # (the phases' times add up to the instrumented run's wall, the SVGD loop made
+    # evaluations), the SNOPT row the count of SNOPT's function evaluations, and the ratio
+    # table SVGD's wall over SNOPT's from the same run.
+    rows = bench_drake_programs.run(["point_disc"], [3], solvers=("snopt",),
+                                    log=lambda _: None)
+    snopt, svgd = rows
+    assert snopt["function_evaluations"] >= 3          # at least one per start
+    split = svgd["split"]
+    total = sum(sum(kinds.values()) for kinds in split["seconds"].values())
+    assert total == pytest.approx(split["wall"], rel=1e-9)
+    assert split["evaluations"]["svgd"]["with_gradients"] >= svgd["steps"]
+    (ratio,) = bench_drake_programs.ratio_rows(rows)
+    assert ratio["over_snopt"] == pytest.approx(svgd["seconds"] / snopt["seconds"])
+    assert ratio["ipopt_seconds"] is None and ratio["converged"] == svgd["converged"]
+    table = bench_drake_programs.ratio_table(rows)
+    assert "| point_disc | draw | 3 |" in table
+    assert "point_disc phase" in bench_drake_programs.split_tables(rows)
+
+
+def test_guess_starts_are_drawn_around_the_programs_initial_guess(programs):
+    # The acrobot's initial guess: control points 0, duration 2 (its constructor's); the
+    # guess starts are N(guess, 1) reflected into the box: centred there, inside the box.
+    p = programs["acrobot_obstacle"]
+    X = bench_drake_programs.draw_starts(p, 400, "guess")
+    from drake_svgd.program import ProgramAdapter
+    adapter = ProgramAdapter(p.prog)
+    assert np.all((X >= adapter.lower) & (X <= adapter.upper))
+    guess = np.nan_to_num(adapter.initial_guess)
+    # 400 draws of std 1 (folded near the duration's bound 0.5): means within 0.2.
+    np.testing.assert_allclose(X[:, :-1].mean(axis=0), guess[:-1], atol=0.2)
+    assert abs(X[:, -1].mean() - 2.0) < 0.2
+    with pytest.raises(ValueError, match="`kind` must be 'draw' or 'guess'"):
+        bench_drake_programs.draw_starts(p, 2, "other")
