@@ -781,3 +781,30 @@ def test_a_non_finite_output_inside_a_batch_names_its_binding_and_particle():
     X = np.array([[0.1, 0.2], [0.3, -0.1], [0.9, 0.4]])
     with pytest.raises(FloatingPointError, match=r"'product'.* at particle 2"):
         adapter.evaluate(X)
+
+
+def test_evaluate_constraints_gives_the_rows_without_evaluating_the_costs():
+    # A restoration needs the constraint rows and their Jacobians only: the same values as
+    # the full evaluation, the cost left at 0 with no gradient, and the cost bindings not
+    # called at all (a Python cost that counts its calls).
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(2, "x")
+    calls = []
+
+    def cost(z):
+        calls.append(1)
+        return z[0] ** 2 + z[1]
+    prog.AddCost(cost, vars=x)
+    prog.AddConstraint(lambda z: np.array([z[0] * z[1]]), lb=[-1.0], ub=[1.0], vars=x)
+    prog.AddLinearEqualityConstraint(np.array([[1.0, 2.0]]), np.array([0.5]), x)
+    adapter = ProgramAdapter(prog)
+    X = particles(2, seed=9)
+    full = adapter.evaluate(X)
+    calls.clear()
+    alone = adapter.evaluate_constraints(X)
+    assert not calls
+    np.testing.assert_array_equal(alone.equalities, full.equalities)
+    np.testing.assert_array_equal(alone.inequalities, full.inequalities)
+    np.testing.assert_array_equal(alone.equality_jacobian, full.equality_jacobian)
+    np.testing.assert_array_equal(alone.inequality_jacobian, full.inequality_jacobian)
+    assert np.all(alone.cost == 0.0) and alone.cost_gradient is None
