@@ -179,6 +179,18 @@ def headline_rows(ran: List[str]) -> List[Dict[str, str]]:
             add("drake_programs", "(program, n) cells with all n answers feasible @1e-6",
                 ", ".join(f"{k} {sum(v)}/{len(v)}" for k, v in by.items()),
                 "SNOPT / IPOPT multi-start from the same starts")
+        for e in dp.get("ratios", []):
+            if e["solver"] == "SVGD default" and e.get("over_snopt") is not None:
+                add("drake_programs", f"{e['program']} ({e['starts']} starts), n = {e['n']}",
+                    f"{e['over_snopt']:.1f}x SNOPT's wall, {e['feasible']}/{e['n']} feasible, "
+                    f"{'converged' if e['converged'] else 'not converged'}",
+                    "SNOPT multi-start from the same starts")
+    mem = _load("memory") if "memory" in ran else None
+    for r in (mem or {}).get("metric_rows", []):
+        add("memory", f"default Solve, {r['case']}, n = {r['n']}, d = {r['d']}",
+            f"max RSS {r['max_rss_mb']:.0f} MB",
+            f"an (n, n) matrix {r['kernel_matrix_mb']:.0f} MB, one (n, d, d) array "
+            f"{r['blocks_mb']:.0f} MB")
     tq = _load("time_to_quality") if "time_to_quality" in ran else None
     if tq:
         by = {}

@@ -20,7 +20,7 @@ Usage::
 
     python bench/bench_drake_programs.py [--programs ik_shelf hs71 ...] [--n 20 ...]
         [--full] [--option max_steps=500 ...] [--skip-default] [--seed 0] [--repeat 1]
-        [--json bench/results/drake_programs.json]
+        [--solvers snopt ipopt] [--json bench/results/drake_programs.json]
 
 Quick: n = 20 for every program (the cart-pole: n = 10); ``--full`` adds n = 50 and 100
 for the IK programs. ``--repeat k`` runs every solver k times on its starts and reports the
@@ -333,6 +333,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the starts")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run each solver this many times, report the fastest")
+    ap.add_argument("--solvers", nargs="*", default=["snopt", "ipopt"],
+                    choices=["snopt", "ipopt"], help="multi-start peers (default both)")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                    "results", "drake_programs.json"))
     args = ap.parse_args(argv)
@@ -343,7 +345,8 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     print(table([]), flush=True)
     rows = run(args.programs, args.n, extra, args.skip_default, args.full, args.seed,
-               log=lambda line: print(line, flush=True), repeat=args.repeat)
+               solvers=tuple(args.solvers), log=lambda line: print(line, flush=True),
+               repeat=args.repeat)
     load_after = os.getloadavg()
     print(f"\n{table(rows)}\n")
     splits = split_tables(rows)
