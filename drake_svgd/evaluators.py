@@ -28,10 +28,15 @@ particle then gets Drake's double value and the AutoDiff gradient at a point nud
 about 1e-9 along a fixed direction: a one-sided gradient, i.e. an element of the
 subdifferential of a piecewise-smooth function.
 
-A polynomial cost of degree above two (``prog.AddCost(x**4 + ...)``) becomes Drake's
-PolynomialCost, whose polynomial pydrake does not expose (the evaluator is a bare ``Cost``
-without symbolic evaluation), so it takes the per-particle path (exact, slower). Adding it
-as ``prog.AddCost(ExpressionCost(e), ExpressionCost(e).vars())`` gives the compiled path.
+A polynomial cost of degree above two (``prog.AddCost(x**4 + ...)``, and the running cost of
+``DirectCollocation.AddRunningCost``, ``h u^2``) becomes Drake's PolynomialCost, whose
+polynomial pydrake does not expose (the evaluator is a bare ``Cost`` without symbolic
+evaluation). Its polynomial is recovered from Drake's own values (:class:`_PolynomialKernel`:
+a least-squares fit on the monomials of the lowest degree, up to 6, that reproduces the
+values, then checked against Drake's values and AutoDiff gradients at other points; the
+coefficients are exact to about 1e-12 relative), and evaluated for all particles at once;
+a polynomial that no such fit reproduces stays on the per-particle path. Adding it as
+``prog.AddCost(ExpressionCost(e), ExpressionCost(e).vars())`` gives the compiled path.
 
 How ``batch_func`` is associated with a binding
 -----------------------------------------------
@@ -45,6 +50,7 @@ The registry keeps the evaluator (and ``batch_func``) alive for the life of the 
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Tuple
 
@@ -53,6 +59,8 @@ import scipy.sparse
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import (
     BoundingBoxConstraint,
+    Constraint,
+    Cost,
     ExponentialConeConstraint,
     ExpressionConstraint,
     ExpressionCost,
@@ -497,6 +505,120 @@ class _ExpressionKernel(BindingKernel):
 _SYMBOLIC_NAN = "NaN is detected during Symbolic computation"
 
 
+def _monomials(k: int, degree: int) -> np.ndarray:
+    """Exponents (q, k) of every monomial in k variables of total degree at most ``degree``."""
+    grids = np.stack(np.meshgrid(*[np.arange(degree + 1)] * k, indexing="ij"), axis=-1)
+    E = grids.reshape(-1, k)
+    E = E[E.sum(axis=1) <= degree]
+    return E[np.lexsort(np.c_[E[:, ::-1], E.sum(axis=1)].T)]
+
+
+class _PolynomialKernel(BindingKernel):
+    """A Drake PolynomialCost / PolynomialConstraint as monomials: ``c(z) = C^T phi(z)``
+    with ``phi_j(z) = prod_v z_v^E_jv``, for all particles at once.
+
+    :meth:`fit` recovers ``C`` from the evaluator's own double values (pydrake gives the
+    evaluator no polynomial and no symbolic ``Eval``) and keeps it only if Drake's values
+    and AutoDiff gradients at other points agree to 1e-9 relative.
+    """
+
+    kind = "polynomial"
+    MAX_DEGREE = 6
+    MAX_MONOMIALS = 400
+
+    def __init__(self, exponents: np.ndarray, coefficients: np.ndarray):
+        super().__init__(exponents.shape[1], coefficients.shape[1])
+        self._E = np.asarray(exponents, dtype=int)
+        self._C = np.asarray(coefficients, dtype=float)
+        self._degree = int(self._E.max(initial=0))
+
+    def _powers(self, Z: np.ndarray) -> np.ndarray:
+        """(n, k, degree + 1): z_v^e."""
+        P = np.empty(Z.shape + (self._degree + 1,))
+        P[..., 0] = 1.0
+        for e in range(1, self._degree + 1):
+            P[..., e] = P[..., e - 1] * Z
+        return P
+
+    def features(self, Z: np.ndarray, gradients: bool):
+        """phi (n, q) and, with ``gradients``, d phi / dz (n, q, k)."""
+        n, k = Z.shape
+        P = self._powers(np.asarray(Z, dtype=float))
+        factors = [P[:, v][:, self._E[:, v]] for v in range(k)]      # z_v^E_jv, (n, q)
+        phi = factors[0].copy()
+        for f in factors[1:]:
+            phi *= f
+        if not gradients:
+            return phi, None
+        dphi = np.empty((n, self._E.shape[0], k))
+        for v in range(k):
+            e = self._E[:, v]
+            dv = e * P[:, v][:, np.maximum(e - 1, 0)]
+            for u in range(k):
+                if u != v:
+                    dv *= factors[u]
+            dphi[:, :, v] = dv
+        return phi, dphi
+
+    def __call__(self, Z, gradients=True):
+        phi, dphi = self.features(Z, gradients)
+        vals = phi @ self._C
+        J = np.einsum("nqk,qm->nmk", dphi, self._C) if gradients else None
+        return vals, J
+
+    @classmethod
+    def fit(cls, evaluator) -> Optional["_PolynomialKernel"]:
+        """The kernel of ``evaluator`` (a bare polynomial evaluator), or None when no
+        polynomial of degree up to ``MAX_DEGREE`` reproduces it."""
+        k, m = int(evaluator.num_vars()), int(evaluator.num_outputs())
+        if k == 0:
+            return None
+        rng = np.random.default_rng(20240613)
+        for degree in range(1, cls.MAX_DEGREE + 1):
+            E = _monomials(k, degree)
+            if E.shape[0] > cls.MAX_MONOMIALS:
+                return None
+            Z = rng.uniform(-1.5, 1.5, size=(2 * E.shape[0] + 4, k))
+            try:
+                V = np.array([np.asarray(evaluator.Eval(z), float).reshape(m) for z in Z])
+            except Exception:  # noqa: BLE001  not evaluable there: the generic path decides
+                return None
+            if not np.all(np.isfinite(V)):
+                return None
+            Phi, _ = cls(E, np.zeros((E.shape[0], m))).features(Z, False)
+            C = np.linalg.lstsq(Phi, V, rcond=None)[0]
+            if np.max(np.abs(Phi @ C - V)) > 1e-10 * (1.0 + np.max(np.abs(V))):
+                continue
+            # The monomials the fit uses (the others' coefficients are rounding noise),
+            # refitted alone: fewer terms, and coefficients at the rounding of the values.
+            support = np.any(np.abs(C) > 1e-11 * max(np.max(np.abs(C)), 1e-300), axis=1)
+            E, Phi = E[support], Phi[:, support]
+            C = np.linalg.lstsq(Phi, V, rcond=None)[0]
+            kernel = cls(E, C)
+            return kernel if kernel._agrees(evaluator, rng) else None
+        return None
+
+    def _agrees(self, evaluator, rng) -> bool:
+        """Drake's values and AutoDiff gradients at fresh points, wider than the fit's."""
+        k, m = self.num_vars, self.num_outputs
+        Z = rng.uniform(-4.0, 4.0, size=(6, k))
+        vals, J = self(Z, True)
+        for z, v, j in zip(Z, vals, J):
+            y = np.asarray(evaluator.Eval(InitializeAutoDiff(z.reshape(k, 1),
+                                                             np.eye(k)))).reshape(m)
+            value, grad = np.asarray(ExtractValue(y), float).reshape(m), ExtractGradient(y)
+            if grad.shape != (m, k):
+                return False
+            scale = 1.0 + np.max(np.abs(value))
+            if (np.max(np.abs(v - value)) > 1e-9 * scale
+                    or np.max(np.abs(j - grad)) > 1e-9 * (1.0 + np.max(np.abs(grad)))):
+                return False
+        return True
+
+
+_POLYNOMIAL_NAMES = ("PolynomialCost", "PolynomialConstraint")
+
+
 class _GenericKernel(BindingKernel):
     """Per-particle ``evaluator.Eval`` (AutoDiffXd for gradients, doubles otherwise).
 
@@ -622,6 +744,92 @@ def evaluate_generic_group(kernels, Zs) -> list:
                           G[offset:stop].reshape(size, m, k))
             offset = stop
     return results
+
+
+def evaluate_generic_batch(kernels: Sequence["_GenericKernel"], Z: np.ndarray,
+                           gradients: bool) -> Optional[KernelOutput]:
+    """Every generic kernel at every particle, in one pass: ``Z`` (n, B, k) holds binding
+    b's variables at particle p in ``Z[p, b]``.
+
+    Returns ``(values (n, M), jacobian (n, M, k) or None)`` with ``M`` the kernels' outputs
+    side by side (kernel b's at ``M_b = sum of the outputs before it``), or None when an
+    evaluator returned something else than one AutoDiff (or float) vector per call (then
+    :func:`evaluate_generic_group` handles them one by one).
+
+    Why: a trajectory program has one such binding per knot, so each evaluation is n x B
+    ``Eval`` calls of a few variables each. The rows are taken from the particles by one
+    gather, their AutoDiff inputs made by one ``InitializeAutoDiff``, the calls made in one
+    ``map`` over the rows and every output extracted by one ``ExtractValue`` /
+    ``ExtractGradient``: pydrake's per-call costs of those are most of the time of a call
+    on a few variables. The values and derivatives are those of the calls one by one
+    (the same ``Eval`` on the same inputs). A call that raises is redone kernel by kernel,
+    so the error names the binding and the particle as :class:`_GenericKernel` does.
+    """
+    n, B, k = Z.shape
+    evals = [kernel._eval for kernel in kernels]
+    rows = np.ascontiguousarray(Z).reshape(n * B, k)
+    sizes = np.array([kernel.num_outputs for kernel in kernels])
+    total = int(sizes.sum())
+    if n == 0:
+        return np.zeros((0, total)), (np.zeros((0, total, k)) if gradients else None)
+    try:
+        if gradients:
+            # InitializeAutoDiff(value, gradient) reads value in column-major order: entry
+            # j is rows[j % (n B), j // (n B)], so its gradient row is e_{j // (n B)}.
+            inputs = InitializeAutoDiff(rows, np.repeat(np.eye(k), n * B, axis=0))
+        else:
+            inputs = rows
+        outs = list(map(_call_one, itertools.cycle(evals), inputs))
+    except Exception:  # noqa: BLE001  redone one kernel at a time: the error names it
+        outs = _outputs_by_kernel(kernels, Z, gradients)
+    lengths = np.fromiter(map(len, outs), dtype=int, count=len(outs))
+    if not np.array_equal(lengths, np.tile(sizes, n)):
+        return None
+    try:
+        Y = np.concatenate(outs) if outs else np.zeros(0)
+    except ValueError:              # outputs that are not vectors
+        return None
+    if Y.ndim != 1:
+        return None
+    if not gradients:
+        if Y.dtype == object:
+            return None
+        return np.asarray(Y, float).reshape(n, total), None
+    if Y.dtype != object:
+        return None
+    try:
+        values = np.asarray(ExtractValue(Y), float).reshape(n, total)
+        G = ExtractGradient(Y)
+    except (TypeError, RuntimeError, ValueError):   # floats among the AutoDiff outputs
+        return None
+    if G.shape[1] == 0:
+        G = np.zeros((Y.size, k))
+    elif G.shape[1] != k:
+        raise ValueError(f"evaluator returned AutoDiff outputs with {G.shape[1]} derivatives; "
+                         f"expected {k} (one per bound variable)")
+    return values, G.reshape(n, total, k)
+
+
+def _call_one(E, z):
+    return E(z)
+
+
+def _outputs_by_kernel(kernels, Z: np.ndarray, gradients: bool) -> list:
+    """The outputs of :func:`evaluate_generic_batch`'s calls, made kernel by kernel with
+    each kernel's own handling (a kink's one-sided gradient, errors naming the binding and
+    the particle), in the batch's particle-major order."""
+    n, B, k = Z.shape
+    per_kernel = []
+    for b, kernel in enumerate(kernels):
+        Zb = np.ascontiguousarray(Z[:, b])
+        if gradients:
+            Ad = InitializeAutoDiff(Zb, np.repeat(np.eye(k), n, axis=0))
+            per_kernel.append([np.asarray(o) for o in kernel._autodiff_outputs(Zb, Ad)])
+        else:
+            E = kernel._eval
+            per_kernel.append([np.asarray(kernel._call(E, z, p))
+                               for p, z in enumerate(Zb)])
+    return [per_kernel[b][p] for p in range(n) for b in range(B)]
 
 
 # --------------------------------------------------------------------------------------
@@ -864,7 +1072,8 @@ def make_kernel(binding, name: Optional[str] = None) -> BindingKernel:
     """Pick the fastest correct kernel for ``binding``.
 
     Order: an attached ``batch_func``; a closed-form fast path for the evaluator's type;
-    a SymPy-compiled Expression{Cost,Constraint}; the generic per-particle AutoDiff loop.
+    a SymPy-compiled Expression{Cost,Constraint}; a Drake polynomial evaluator's recovered
+    monomials; the generic per-particle AutoDiff loop.
     BoundingBoxConstraint is not a kernel: the program adapter turns it into the box.
     """
     ev = binding.evaluator()
@@ -885,6 +1094,10 @@ def make_kernel(binding, name: Optional[str] = None) -> BindingKernel:
             return kern
     elif isinstance(ev, ExpressionConstraint):
         kern = _expression_kernel(ev, list(np.asarray(ev.expressions()).reshape(-1)))
+        if kern is not None:
+            return kern
+    elif type(ev) in (Cost, Constraint) and str(binding).startswith(_POLYNOMIAL_NAMES):
+        kern = _PolynomialKernel.fit(ev)
         if kern is not None:
             return kern
     return _GenericKernel(ev, name)

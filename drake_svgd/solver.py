@@ -24,6 +24,7 @@ from .result import SvgdResult, SvgdStatus
 from .stein.drivers import OnStep, Progress, RecordParticles, nonfinite_rows, run
 from .stein.finish import apply_all, with_alpha
 from .stein.initial import initial_particles
+from .stein.kernels import _single_threaded_blas
 from .stein.methods import for_problem
 from .stein.problem import BatchedProblem, max_violation
 
@@ -70,7 +71,10 @@ def _sample(problem, initial_guess, options, program_guess, inequality_names,
     parts = recipe.parts(options.alpha)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
                            initial_guess, options.num_particles, rng, 1.0, program_guess)
-    with _run_mode(problem, X0, options.alpha):
+    # One BLAS thread for the run: its products and solves are small and batched (a
+    # kernel tile, a metric or Newton matrix per particle), and a threaded BLAS on a shared
+    # small machine spends more on its threads than on them (bench_drake_programs).
+    with _run_mode(problem, X0, options.alpha), _single_threaded_blas():
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
                                             inequality_names, start,
                                             before_step or options.before_step)

@@ -51,6 +51,15 @@ class KernelEvaluation:
     repulsion: np.ndarray
     bandwidth: float
 
+    def apply(self, B: np.ndarray) -> np.ndarray:
+        """``matrix @ B`` (n, k) as a dense array (``matrix`` may be sparse)."""
+        return np.asarray(self.matrix @ B, dtype=float)
+
+    def block(self, rows: slice, cols: slice) -> np.ndarray:
+        """``matrix[rows, cols]`` as a dense array."""
+        K = self.matrix[rows][:, cols]
+        return np.asarray(K.toarray() if scipy.sparse.issparse(K) else K, dtype=float)
+
 
 class Kernel(Protocol):
     def __call__(self, X: np.ndarray) -> KernelEvaluation:
@@ -302,6 +311,37 @@ class FusedRBFEvaluation(KernelEvaluation):
             phi *= scale[:, None]
         phi /= n
         return phi
+
+    def apply(self, B: np.ndarray) -> np.ndarray:
+        """``matrix @ B`` in one pass over the tiles: the n x n matrix is never stored
+        (memory one tile plus B's size). A metric's kernel-averaged blocks (B the (n, d^2)
+        per-particle matrices) use it, so no default path holds an n x n array."""
+        X, h = self._X, self.bandwidth
+        n = X.shape[0]
+        B = np.asarray(B, dtype=float).reshape(n, -1)
+        if self._normalization == "n":
+            return _fused_rbf_pass(X, h, B, self._block, self._dtype)
+        R = _fused_rbf_pass(X, h, np.hstack([B, np.ones((n, 1))]), self._block, self._dtype)
+        return R[:, :-1] * self._scale(R[:, -1])[:, None]
+
+    def block(self, rows: slice, cols: slice) -> np.ndarray:
+        """``matrix[rows, cols]`` computed alone (a row-normalised kernel's scale from one
+        pass for the row masses, kept for the next block)."""
+        X, h = self._X, self.bandwidth
+        L, R = X[rows], X[cols]
+        D = np.einsum("ij,ij->i", L, L)[:, None] + np.einsum("ij,ij->i", R, R)[None, :]
+        D -= 2.0 * (L @ R.T)
+        np.maximum(D, 0.0, out=D)
+        K = np.exp(-D / h)
+        if self._normalization == "n":
+            return K
+        scale = self._cache.get("row_scale")
+        if scale is None:
+            n = X.shape[0]
+            scale = self._scale(_fused_rbf_pass(X, h, np.ones((n, 1)), self._block,
+                                                self._dtype)[:, 0])
+            self._cache["row_scale"] = scale
+        return K * scale[rows][:, None]
 
     @property
     def repulsion(self) -> np.ndarray:
