@@ -85,6 +85,9 @@ __all__ = [
 
 PROPOSALS = ("auto", "random_walk", "langevin")
 ADAPTATIONS = ("jump_distance", "shared", "per_particle")
+#: The fixed-step draws :class:`MetropolisMoves` keeps of each chain (evenly thinned beyond
+#: that): its report's ``"chains"``, which ``SvgdResult.to_inference_data`` reads.
+MAX_RECORDED_DRAWS = 100
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -988,6 +991,10 @@ class MetropolisMoves:
     A particle whose start violates the constraints by more than the run's tolerance, or
     that cannot be put on ``{h = 0}`` to the projection tolerance, is left where it is and
     counted in the report; a particle is never left less feasible than the tolerance.
+
+    The report's ``"chains"`` (n, draws, d) are each particle's states after its fixed-step
+    moves (at most ``MAX_RECORDED_DRAWS``, evenly thinned beyond that): the Markov chains
+    ``SvgdResult.to_inference_data`` hands to ArviZ.
     """
 
     alpha: Optional[float] = None
@@ -1071,7 +1078,8 @@ class MetropolisMoves:
                   "num_infeasible_start": num_infeasible_start,
                   "num_off_manifold": num_off_manifold}
         if not eligible.any() or self.num_moves == 0:
-            return X.copy(), {**report, "num_moved": 0, "acceptance_rate": float("nan"),
+            return X.copy(), {**report, "chains": np.zeros((n, 0, d)), "num_moved": 0,
+                              "acceptance_rate": float("nan"),
                               "burn_in_acceptance_rate": float("nan"),
                               "mean_move_distance": 0.0, "max_move_distance": 0.0,
                               "median_step_size": float("nan"), "num_modes": 1}
@@ -1126,7 +1134,8 @@ class MetropolisMoves:
                              projection_tolerance=projection_tolerance,
                              max_newton=self.max_newton, active=eligible, reflect=self.reflect,
                              adaptation=self.adaptation, jumps=mixture,
-                             adaptation_offset=offset)
+                             adaptation_offset=offset,
+                             record_every=_record_every(length - adapting))
             offset += adapting
             step = float(np.median(run.state.step[eligible]))
             current = np.where(eligible[:, None], metric.to_problem(run.state.X), current)
@@ -1156,7 +1165,10 @@ class MetropolisMoves:
         elif unjumped:
             from .modes import unchecked_modes
             modes = unchecked_modes(unjumped)
+        chains = _fixed_step_draws(run.samples, burn_in - first_stretch,
+                                   _record_every(sampling), metric, keep, X)
         return X_new, {**report,
+                       "chains": chains,
                        # The final set under the fixed-step moves, and the set they started
                        # from under all of them (stein.discrepancy.move_trust).
                        "trust": move_trust(first, X_new, accepted, run.acceptance, sampling,
@@ -1194,6 +1206,31 @@ class MetropolisMoves:
         if self.jumps is not None and labels.max(initial=0) > 0:
             mixture = self.jumps.fit(chain, metric.to_chain(X), labels)
         return chain, metric, mixture
+
+
+def _record_every(num_fixed_step_moves: int) -> Optional[int]:
+    """Record every k-th move, k the smallest keeping at most ``MAX_RECORDED_DRAWS`` of the
+    fixed-step moves; None (no recording) for a stretch without any."""
+    if num_fixed_step_moves <= 0:
+        return None
+    return -(-num_fixed_step_moves // MAX_RECORDED_DRAWS)
+
+
+def _fixed_step_draws(samples: np.ndarray, burn_in: int, every: Optional[int],
+                      metric: ChainMetric, keep: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Each particle's chain after the burn-in, (n, draws, d) in the problem's coordinates.
+
+    ``samples[j]`` of :func:`run_chains` follows move ``j * every - 1`` of the stretch, so
+    the draws after the stretch's ``burn_in`` adapting moves start at
+    ``j = ceil((burn_in + 1) / every)``. A particle the moves did not keep stays at its
+    start ``X`` in every draw. No fixed-step move: (n, 0, d).
+    """
+    n, d = X.shape
+    if every is None:
+        return np.zeros((n, 0, d))
+    draws = metric.to_problem(samples[-(-(burn_in + 1) // every):])
+    draws = np.where(keep[None, :, None], draws, X[None])
+    return np.ascontiguousarray(np.swapaxes(draws, 0, 1))
 
 
 class _MetricScale(NamedTuple):
