@@ -448,6 +448,38 @@ class SvgdResult:
                               float("nan"), 0)
         return report["start_trust"]
 
+    # --- diagnostics and pictures (drake_svgd.inference_data, drake_svgd.pictures) -------
+    def to_inference_data(self):
+        """An ArviZ ``InferenceData``: the draws under the program's variable names, the
+        Metropolis finish's chains as chains (so ``arviz.summary`` reports effective sizes),
+        cost, violation and ``lp`` as sample statistics
+        (:func:`drake_svgd.inference_data.to_inference_data`). Needs the ``diagnostics``
+        extra (ArviZ)."""
+        from .inference_data import to_inference_data
+        return to_inference_data(self)
+
+    def plot(self, variables=None, *, max_variables: int = 4, path: Optional[str] = None):
+        """The particles' pair plot, a matplotlib ``Figure``
+        (:func:`drake_svgd.pictures.pair_plot`): the first ``max_variables`` variables, or
+        ``variables`` (pydrake Variables, or names such as ``"q(2)"`` or ``"q"``); ``path``
+        writes a PNG."""
+        from .pictures import pair_plot
+        return pair_plot(self, variables, max_variables=max_variables, path=path)
+
+    def show_in_meshcat(self, plant, scene_graph, *, positions=None, meshcat=None,
+                        num_shown: int = 8, opacity: float = 0.35,
+                        path: Optional[str] = None):
+        """Ghosted robot configurations of the particles in Meshcat
+        (:func:`drake_svgd.pictures.show_particles_in_meshcat`) for a program over a
+        MultibodyPlant's positions: ``plant`` and the ``scene_graph`` it is registered
+        with, ``positions`` the program's variables for them (all decision variables by
+        default); the best particle and ``num_shown - 1`` far from each other; ``path``
+        writes the scene as a static HTML page. Returns the Meshcat."""
+        from .pictures import show_particles_in_meshcat
+        return show_particles_in_meshcat(self, plant, scene_graph, positions=positions,
+                                         meshcat=meshcat, num_shown=num_shown,
+                                         opacity=opacity, path=path)
+
     def summary(self) -> str:
         notes = []
         if self.num_restored:

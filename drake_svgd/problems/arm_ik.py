@@ -475,32 +475,15 @@ class ArmIkProblem:
             ax.scatter([pT[0]], [pT[1]], [pT[2]], color="r", marker="x")
         return ax
 
-    def export_meshcat_html(self, qs: np.ndarray, path: str, dt: float = 0.5) -> str:
-        """Write a self-contained meshcat HTML animation of configurations ``qs`` (n, 7).
-
-        Starts a local Meshcat server (localhost) on a fresh copy of the scene; returns path.
-        """
-        from pydrake.geometry import MeshcatVisualizer, StartMeshcat
+    def export_meshcat_html(self, qs: np.ndarray, path: str) -> str:
+        """Write a self-contained Meshcat HTML page of configurations ``qs`` (n, 7), ghosted
+        over the scene (:func:`drake_svgd.pictures.show_configurations_in_meshcat`, on a
+        local Meshcat server); returns path."""
+        from ..pictures import export_meshcat_html, show_configurations_in_meshcat
 
         Q = _check_particles(qs, self.num_q, "qs")
-        meshcat = StartMeshcat()
-        builder = DiagramBuilder()
-        plant, scene_graph = build_arm_scene(builder, self.table_height)
-        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
-        diagram = builder.Build()
-        ctx = diagram.CreateDefaultContext()
-        pctx = plant.GetMyContextFromRoot(ctx)
-        meshcat.StartRecording(set_visualizations_while_recording=False)
-        for i, q in enumerate(Q):
-            ctx.SetTime(i * dt)
-            plant.SetPositions(pctx, q)
-            diagram.ForcedPublish(ctx)
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
-        html = meshcat.StaticHtml()
-        with open(path, "w") as fh:
-            fh.write(html)
-        return path
+        meshcat = show_configurations_in_meshcat(self.plant, self.scene_graph, Q)
+        return export_meshcat_html(meshcat, path)
 
 
 def _weights_matrix(weights) -> np.ndarray:
