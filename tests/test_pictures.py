@@ -1,0 +1,189 @@
+"""drake_svgd.pictures: the pair plot of any program's particles, and the iiwa's particle
+set ghosted in Meshcat, exported as a page that a headless Chromium draws."""
+import base64
+import os
+import re
+import shutil
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+from matplotlib.image import imread
+from pydrake.geometry import SceneGraph
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.solvers import MathematicalProgram
+from pydrake.symbolic import Variable
+from pydrake.systems.framework import DiagramBuilder
+
+from drake_svgd import SvgdOptions, SvgdSolver
+from drake_svgd.pictures import show_configurations_in_meshcat
+from drake_svgd.problems.arm_ik import EE_FRAME, build_arm_scene
+
+
+def distinct_colours(image: np.ndarray) -> int:
+    """How many RGB colours an image (floats in [0, 1]) holds, at 8 bits per channel."""
+    rgb = np.round(255 * image[..., :3]).astype(np.int64).reshape(-1, 3)
+    return len(np.unique(rgb @ np.array([1 << 16, 1 << 8, 1])))
+
+
+# --- pair plot ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def plane():
+    """A Gaussian on the plane sum(x) = 1 in 5 variables x and one y (default Solve)."""
+    prog = MathematicalProgram()
+    x = prog.NewContinuousVariables(5, "x")
+    y = prog.NewContinuousVariables(1, "y")
+    z = prog.decision_variables()
+    prog.AddQuadraticCost(2.0 * np.eye(6), np.zeros(6), z)
+    prog.AddLinearConstraint(np.ones((1, 5)), [1.0], [1.0], x)
+    prog.AddBoundingBoxConstraint(-3, 3, z)
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=30, alpha=2.0, seed=0))
+    return result, x, y
+
+
+def test_pair_plot_of_the_first_variables_by_default(plane, tmp_path):
+    result, x, y = plane
+    path = tmp_path / "pairs.png"
+    fig = result.plot(path=path)
+    # Four variables: 4 histograms and 6 scatter plots below the diagonal.
+    assert len(fig.axes) == 4 * 5 // 2
+    assert [ax.get_xlabel() for ax in fig.axes if ax.get_xlabel()] == [
+        "x(0)", "x(1)", "x(2)", "x(3)"]
+    image = imread(path)
+    assert image.shape[0] > 400 and distinct_colours(image) > 50
+    # Each scatter plot holds every particle at its coordinates.
+    scatter = fig.axes[1]  # row 1, column 0: x(1) against x(0)
+    np.testing.assert_array_equal(scatter.collections[0].get_offsets(),
+                                  result.particles[:, [0, 1]])
+
+
+def test_pair_plot_of_named_variables(plane):
+    result, x, y = plane
+    assert len(result.plot([y[0], x[2]]).axes) == 3
+    assert len(result.plot("y").axes) == 1
+    fig = result.plot(["x", "y(0)"])  # all of x, then y(0)
+    assert len(fig.axes) == 6 * 7 // 2
+    assert fig.axes[-1].get_xlabel() == "y(0)"
+    assert len(result.plot(max_variables=2).axes) == 3
+
+
+def test_pair_plot_of_something_not_in_the_program_is_an_error(plane):
+    result, *_ = plane
+    with pytest.raises(ValueError, match=r"'w\(0\)' is not a variable of the program"):
+        result.plot(["w(0)"])
+    with pytest.raises(ValueError, match="'stranger' is not a decision variable"):
+        result.plot([Variable("stranger")])
+    with pytest.raises(TypeError, match="pydrake Variables or variable names"):
+        result.plot([3])
+    with pytest.raises(ValueError, match="`variables` is empty"):
+        result.plot([])
+
+
+# --- Meshcat ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def arm():
+    """IK of the iiwa (models/iiwa14) over the table: hand origin in a 10 cm box in front of
+    the robot, a quadratic cost about q = 0, a default Solve of 8 particles."""
+    builder = DiagramBuilder()
+    plant, scene_graph = build_arm_scene(builder)
+    diagram = builder.Build()
+    context = plant.CreateDefaultContext()
+    ik = InverseKinematics(plant, context, with_joint_limits=True)
+    ik.AddPositionConstraint(plant.GetFrameByName(EE_FRAME), np.zeros(3), plant.world_frame(),
+                             [0.45, -0.2, 0.45], [0.55, 0.2, 0.55])
+    prog = ik.get_mutable_prog()
+    prog.AddQuadraticErrorCost(np.eye(7), np.zeros(7), ik.q())
+    result = SvgdSolver().Solve(prog, None, SvgdOptions(num_particles=8, alpha=1.0, seed=0))
+    return result, plant, scene_graph, ik, diagram
+
+
+def page_commands(html: str):
+    """The Meshcat commands a ``StaticHtml`` page replays: msgpack bytes, base64 in the
+    page's ``data:`` URLs."""
+    payloads = re.findall(r"data:application/octet-binary;base64,([A-Za-z0-9+/=]+)", html)
+    return [base64.b64decode(p) for p in payloads]
+
+
+def test_meshcat_shows_the_particles_as_ghosts_over_the_fixed_scene(arm, tmp_path):
+    result, plant, scene_graph, ik, _ = arm
+    path = tmp_path / "ghosts.html"
+    meshcat = result.show_in_meshcat(plant, scene_graph, num_shown=4, path=path)
+    for i in range(4):
+        assert meshcat.HasPath(f"/particles/{i}/iiwa14/iiwa_link_7/0")
+    assert not meshcat.HasPath("/particles/4")
+    # Welded to the world: drawn once.
+    assert meshcat.HasPath("/particles/fixed/table/table_top/0")
+    assert meshcat.HasPath("/particles/fixed/iiwa14/iiwa_link_0/0")
+    assert not meshcat.HasPath("/particles/0/iiwa14/iiwa_link_0")
+    commands = page_commands(path.read_text())
+    drawn = [c for c in commands if b"set_object" in c and b"/particles/" in c]
+    # 4 ghosts of the 10 moving geometries of links 1-7, and the base and the table once.
+    assert len(drawn) == 4 * 10 + 2
+    ghost = [c for c in drawn if b"/particles/3/iiwa14/iiwa_link_7/0" in c]
+    assert len(ghost) == 1 and b"transparent\xc3" in ghost[0]  # msgpack true
+    table = [c for c in drawn if b"/particles/fixed/table/table_top/0" in c]
+    assert len(table) == 1 and b"transparent\xc2" in table[0]  # msgpack false
+    # The same drawing with the positions named.
+    again = result.show_in_meshcat(plant, scene_graph, positions=ik.q(), num_shown=2,
+                                   meshcat=meshcat)
+    assert again is meshcat and not meshcat.HasPath("/particles/2")
+
+
+def test_meshcat_on_a_program_without_the_plant_is_an_error(arm, plane):
+    result, plant, scene_graph, ik, _ = arm
+    other, *_ = plane
+    with pytest.raises(ValueError, match="6 decision variables and the plant 7 positions"):
+        other.show_in_meshcat(plant, scene_graph)
+    with pytest.raises(TypeError, match="`plant` must be a pydrake MultibodyPlant"):
+        result.show_in_meshcat(None, scene_graph)
+    with pytest.raises(ValueError, match="no geometry registered with this `scene_graph`"):
+        result.show_in_meshcat(plant, SceneGraph())
+    with pytest.raises(ValueError, match="the plant's 7 positions, got 3"):
+        result.show_in_meshcat(plant, scene_graph, positions=ik.q()[:3])
+    with pytest.raises(ValueError, match="`num_shown` must be an int >= 1"):
+        result.show_in_meshcat(plant, scene_graph, num_shown=0)
+    with pytest.raises(ValueError, match=r"`configurations` must be \(n >= 1, 7\)"):
+        show_configurations_in_meshcat(plant, scene_graph, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"`opacity` must be in \(0, 1\]"):
+        show_configurations_in_meshcat(plant, scene_graph, np.zeros(7), opacity=0.0)
+
+
+CHROMIUM = shutil.which("chromium")
+
+
+def screenshot(html: str, png: str, profile: str, timeout: float = 240.0) -> None:
+    """Headless Chromium's screenshot of a local page, offline (nothing fetched)."""
+    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+               "--no-first-run", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}",
+               f"--screenshot={png}", "--window-size=800,600", f"file://{html}"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               start_new_session=True)
+    try:
+        _, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)  # the browser and its helper processes
+        process.communicate()
+        raise
+    assert os.path.exists(png), err.decode(errors="replace")[-2000:]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install "
+                                             "chromium)")
+def test_the_exported_page_draws_the_robot_in_chromium(arm, tmp_path):
+    result, plant, scene_graph, *_ = arm
+    html = tmp_path / "ghosts.html"
+    result.show_in_meshcat(plant, scene_graph, num_shown=6, path=html)
+    png = tmp_path / "ghosts.png"
+    screenshot(str(html), str(png), str(tmp_path / "profile"))
+    image = imread(png)[..., :3]
+    assert image.shape == (600, 800, 3)
+    # Meshcat's empty scene is a grey gradient with a thin axes triad: ~550 distinct colours
+    # and ~120 warm pixels (red clearly above blue) in this window. The iiwa's orange links
+    # and the table, shaded and overlapping, give thousands of each.
+    colours = distinct_colours(image)
+    warm = (image[..., 0] - image[..., 2] > 0.2) & (image[..., 0] > image[..., 1])
+    assert colours > 2000, colours
+    assert warm.sum() > 3000, warm.sum()
