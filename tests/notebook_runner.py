@@ -17,6 +17,9 @@ def run_notebook(path: Path, env: dict, tmp_path: Path):
     paired = jupytext.read(script)
     assert [c.source for c in notebook.cells] == [c.source for c in paired.cells], (
         f"{path.name} is out of date: run `jupytext --sync {script}`")
+    # The kernel imports this checkout's drake_svgd, whichever one is installed.
+    path = os.environ.get("PYTHONPATH")
+    env = {**env, "PYTHONPATH": os.pathsep.join([str(ROOT)] + ([path] if path else []))}
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:

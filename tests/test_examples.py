@@ -10,3 +10,6 @@ def test_toy_2d_notebook_runs(tmp_path):
     text = notebook_text(nb)
     assert "| p | quadratic_penalty |" in text
     assert (out / "toy_2d.png").stat().st_size > 10_000
+    # The pictures: the pair plot, and ArviZ's summary of the Metropolis chains.
+    assert (out / "toy_2d_pairs.png").stat().st_size > 10_000
+    assert "ess_bulk" in text and "x[1]" in text

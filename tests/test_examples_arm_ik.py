@@ -16,3 +16,6 @@ def test_arm_ik_notebook_runs(tmp_path):
     assert "| SNOPT solves |" in text
     assert "| reference (random walk) |" in text
     assert (out / "arm_ik.png").stat().st_size > 10_000
+    assert (out / "arm_ik_pairs.png").stat().st_size > 10_000
+    assert "static page of the particles:" in text
+    assert (out / "arm_ik_particles.html").stat().st_size > 1_000_000  # Meshcat's viewer

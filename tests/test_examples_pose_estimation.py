@@ -15,3 +15,4 @@ def test_pose_estimation_notebook_runs(tmp_path):
     assert "max tilt before the projection" in text
     for name in ("constrained_qp", "unconstrained_icp"):
         assert (out / f"pose_estimation_{name}.png").stat().st_size > 20_000
+    assert (out / "pose_estimation_pairs.png").stat().st_size > 10_000

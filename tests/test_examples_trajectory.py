@@ -14,3 +14,4 @@ def test_trajectory_notebook_runs(tmp_path):
     assert "| straight | SNOPT |" in text and "| p | quadratic_penalty |" in text
     assert "every path passes the clearance check:" in text
     assert (out / "trajectory_comparison_straight.png").stat().st_size > 10_000
+    assert (out / "trajectory_pairs.png").stat().st_size > 10_000

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -69,6 +71,25 @@ print("every particle satisfies CheckSatisfied at 1e-6:",
 print("rotation / distance from the target pose:\n", np.round(arm.pose_errors(Q), 3))
 
 # %% [markdown]
+# ## The particles, looked at
+#
+# ``result.plot(arm.q)`` draws the pair plot of the seven joint angles (colour: cost).
+# ``result.show_in_meshcat(plant, scene_graph)`` draws the best particle and the ones
+# farthest from each other as translucent robots over the table in Meshcat (served on
+# localhost while the kernel runs); ``path=`` also writes the scene as a static HTML page.
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+os.makedirs(OUT_DIR, exist_ok=True)
+pairs = os.path.join(OUT_DIR, "arm_ik_pairs.png")
+result.plot(arm.q, path=pairs)
+display(Image(filename=pairs))
+page = os.path.join(OUT_DIR, "arm_ik_particles.html")
+meshcat = result.show_in_meshcat(arm.plant, arm.scene_graph, num_shown=6, path=page)
+print("Meshcat:", meshcat.web_url(), "| static page of the particles:", page)
+
+# %% [markdown]
 # ## The paper's table, our ablation and the SNOPT comparison
 
 # %%
@@ -94,7 +115,5 @@ print(format_spread(report.spread, report.alpha))
 # solutions
 
 # %%
-from IPython.display import Image, display  # noqa: E402
-
 display(Image(filename=report.figure))
 print("Meshcat HTML of the four solutions:", report.meshcat_html)

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -89,6 +91,20 @@ print(f"median position error {1e3 * np.median(errors.position_norm):.1f} mm, "
       f"max violation {result.violations.max():.1e}")
 
 # %% [markdown]
+# ## The particles' positions
+#
+# ``result.plot(variables)`` draws the pair plot of the variables named (here the can's
+# position ``p_WO``, all three of its elements), colour = cost.
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+os.makedirs(OUT_DIR, exist_ok=True)
+pairs = os.path.join(OUT_DIR, "pose_estimation_pairs.png")
+result.plot("p_WO", path=pairs)
+display(Image(filename=pairs))
+
+# %% [markdown]
 # ## Every case: constrained (quadratic penalty, augmented Lagrangian) and unconstrained
 # (Stein ICP's start, broad start)
 
@@ -100,7 +116,5 @@ print(format_table(report))
 # ## The figures (paper Figs. ICP_with_constraints and ICP_without_constraints)
 
 # %%
-from IPython.display import Image, display  # noqa: E402
-
 for name in ("constrained_qp", "unconstrained_icp", "comparison"):
     display(Image(filename=report.figures[name]))

@@ -50,6 +50,26 @@ if __name__ == "__main__":
               for p in result.GetParticles(toy.x)))
 
 # %% [markdown]
+# ## The particles, looked at
+#
+# ``result.plot()`` draws the particles' pair plot (colour: cost). ``result.to_inference_data()``
+# gives an ArviZ ``InferenceData`` (the ``diagnostics`` extra: ``pip install
+# "drake_svgd[diagnostics]"``): the draws under the program's variable names, each
+# particle's chain of Metropolis moves (the default's finish) as a chain, so
+# ``arviz.summary`` reports effective sample sizes and R-hat.
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+if __name__ == "__main__":
+    import arviz
+
+    os.makedirs(OUT_DIR, exist_ok=True)
+    result.plot(path=os.path.join(OUT_DIR, "toy_2d_pairs.png"))
+    display(Image(filename=os.path.join(OUT_DIR, "toy_2d_pairs.png")))
+    print(arviz.summary(result.to_inference_data()))
+
+# %% [markdown]
 # ## Every cell of the paper's table, plus our default
 #
 # The cells run in parallel worker processes (``workers``, one per CPU unless given), each
@@ -67,7 +87,5 @@ if __name__ == "__main__":
 # ## The figure (paper Fig. 1 style)
 
 # %%
-from IPython.display import Image, display  # noqa: E402
-
 if __name__ == "__main__":
     display(Image(filename=report.figure))

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -65,6 +67,20 @@ print("every path passes the clearance check:", bool(check_trajectories(problem,
       "| homotopy classes:", problem.count_homotopy_classes(result.particles, tol=1e-6))
 
 # %% [markdown]
+# ## Two waypoints across the particles
+#
+# ``result.plot(variables)`` draws the pair plot of the variables named (here the x and y of
+# waypoints 5 and 15; by default the program's first four variables), colour = cost.
+
+# %%
+from IPython.display import Image, display  # noqa: E402
+
+os.makedirs(OUT_DIR, exist_ok=True)
+pairs = os.path.join(OUT_DIR, "trajectory_pairs.png")
+result.plot(problem.waypoints[[5, 15]], path=pairs)
+display(Image(filename=pairs))
+
+# %% [markdown]
 # ## Every method from the same particles, two kinds of start, steps over seeds
 
 # %%
@@ -78,8 +94,6 @@ print(format_tables(report))
 # Red paths fail the clearance check at 1e-6.
 
 # %%
-from IPython.display import Image, display  # noqa: E402
-
 for name in ("outer_perturbed", "comparison_perturbed", "comparison_straight", "steps"):
     if name in report.figures:
         display(Image(filename=report.figures[name]))
