@@ -47,14 +47,14 @@ def plot_columns(result: "SvgdResult", variables: Any = None,
     None gives the first ``max_variables`` columns."""
     names = variable_names(result)
     if variables is None:
+        if not (isinstance(max_variables, (int, np.integer)) and max_variables >= 1):
+            raise ValueError(f"`max_variables` must be an int >= 1, got {max_variables!r}")
         return np.arange(min(len(names), int(max_variables)))
     items = (list(np.asarray(variables, dtype=object).ravel())
              if not isinstance(variables, str) else [variables])
     if not items:
         raise ValueError("`variables` is empty; name at least one variable of the program")
-    by_name = {}
-    for group in variable_groups(names):
-        by_name[group.name] = group.columns
+    by_name = {group.name: group.columns for group in variable_groups(names)}
     for column, name in enumerate(names):
         by_name.setdefault(name, np.array([column]))
     columns: List[int] = []
@@ -84,8 +84,8 @@ def pair_plot(result: "SvgdResult", variables: Any = None, *,
     infeasible particle marked by a red cross.
 
     ``variables`` as in :func:`plot_columns`; ``path`` writes a PNG there; ``size`` is a
-    panel's side in inches. A matplotlib ``Figure`` is returned (not registered with pyplot,
-    so nothing is left open; a notebook shows it as a cell's value).
+    panel's side in inches. A matplotlib ``Figure`` is returned, not registered with pyplot
+    (nothing is left open however many plots are made).
     """
     from matplotlib.figure import Figure
 
@@ -111,7 +111,7 @@ def pair_plot(result: "SvgdResult", variables: Any = None, *,
                            cmap="viridis")
                 if (~feasible).any():
                     ax.scatter(X[~feasible, j], X[~feasible, i], marker="x", color="red",
-                               s=20, label="infeasible")
+                               s=20)
             if i == k - 1:
                 ax.set_xlabel(names[columns[j]])
             if j == 0 and i > 0:
@@ -179,12 +179,17 @@ def _illustration_geometry(plant, scene_graph) -> List[_Geometry]:
     return out
 
 
+#: Where the camera looks from (world frame, toward the drawing's centre): from -y, a little
+#: from +x and above, so a robot reaching along +x is seen side-on.
+_VIEW_DIRECTION = np.array([0.35, -1.0, 0.55]) / np.linalg.norm([0.35, -1.0, 0.55])
+
+
 def _frame_camera(meshcat, points: np.ndarray) -> None:
-    """Look at the drawn points' bounding box from the front right, above."""
+    """Look at the bounding box of ``points`` (the configurations' geometry origins) from
+    ``_VIEW_DIRECTION``, far enough to see all of it."""
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     radius = max(float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) / 2, 0.1)
-    direction = np.array([1.0, -1.4, 0.8]) / np.linalg.norm([1.0, -1.4, 0.8])
-    meshcat.SetCameraPose(centre + 3.0 * radius * direction, centre)
+    meshcat.SetCameraPose(centre + 2.4 * radius * _VIEW_DIRECTION, centre)
 
 
 def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarray,
@@ -196,7 +201,7 @@ def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarra
     <= 1) under ``/{prefix}/{i}``; geometry in the same place in every configuration once,
     opaque, under ``/{prefix}/fixed``. ``meshcat``: draw into this one (a new
     ``StartMeshcat()``, serving on localhost, by default); ``frame_camera`` points the
-    camera at the drawing. Returns the Meshcat.
+    camera at the configurations' moving geometry. Returns the Meshcat.
     """
     from pydrake.geometry import Rgba, StartMeshcat
 
@@ -220,7 +225,7 @@ def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarra
         plant.SetPositions(context, q)
         poses.append([plant.EvalBodyPoseInWorld(context, g.body) @ g.X_BG for g in geometry])
     meshcat.Delete(f"/{prefix}")
-    points = []
+    moving = []
     for j, g in enumerate(geometry):
         first = poses[0][j].GetAsMatrix4()
         fixed = all(np.allclose(p[j].GetAsMatrix4(), first, rtol=0, atol=1e-12)
@@ -231,9 +236,10 @@ def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarra
             a = g.rgba.a() * (1.0 if fixed else opacity)
             meshcat.SetObject(path, g.shape, Rgba(g.rgba.r(), g.rgba.g(), g.rgba.b(), a))
             meshcat.SetTransform(path, poses[i][j])
-            points.append(poses[i][j].translation())
-    if frame_camera and points:
-        _frame_camera(meshcat, np.array(points))
+            if not fixed:
+                moving.append(poses[i][j].translation())
+    if frame_camera and moving:
+        _frame_camera(meshcat, np.array(moving))
     return meshcat
 
 
@@ -246,7 +252,15 @@ def _position_columns(result: "SvgdResult", plant, positions) -> np.ndarray:
                              "positions: pass `positions=` (the program's variables for the "
                              "plant's positions, e.g. InverseKinematics.q())")
         return np.arange(nq)
-    _, columns = result._columns(positions)
+    items = np.asarray(positions, dtype=object).ravel()
+    if not all(hasattr(v, "get_id") for v in items):
+        raise TypeError("`positions` must be pydrake Variables (the program's variables for "
+                        "the plant's positions)")
+    outside = [v.get_name() for v in items if v.get_id() not in result._index]
+    if outside:
+        raise ValueError(f"`positions`: {outside[0]!r} is not a decision variable of the "
+                         "solved program")
+    columns = np.array([result._index[v.get_id()] for v in items], dtype=int)
     if columns.size != nq:
         raise ValueError(f"`positions` must be the plant's {nq} positions, got "
                          f"{columns.size} variables")

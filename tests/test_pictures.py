@@ -78,6 +78,8 @@ def test_pair_plot_of_something_not_in_the_program_is_an_error(plane):
         result.plot([3])
     with pytest.raises(ValueError, match="`variables` is empty"):
         result.plot([])
+    with pytest.raises(ValueError, match="`max_variables` must be an int >= 1"):
+        result.plot(max_variables=0)
 
 
 # --- Meshcat ----------------------------------------------------------------------------------
@@ -141,6 +143,8 @@ def test_meshcat_on_a_program_without_the_plant_is_an_error(arm, plane):
         result.show_in_meshcat(plant, SceneGraph())
     with pytest.raises(ValueError, match="the plant's 7 positions, got 3"):
         result.show_in_meshcat(plant, scene_graph, positions=ik.q()[:3])
+    with pytest.raises(ValueError, match="`positions`: 'stranger' is not a decision variable"):
+        result.show_in_meshcat(plant, scene_graph, positions=[Variable("stranger")])
     with pytest.raises(ValueError, match="`num_shown` must be an int >= 1"):
         result.show_in_meshcat(plant, scene_graph, num_shown=0)
     with pytest.raises(ValueError, match=r"`configurations` must be \(n >= 1, 7\)"):
