@@ -156,7 +156,20 @@ def _path_part(name: str) -> str:
     return re.sub(r"[^\w.-]", "_", name)
 
 
-def _illustration_geometry(plant, scene_graph) -> List[_Geometry]:
+def _drawn_geometry(plant, scene_graph) -> List[_Geometry]:
+    """The plant's illustration geometry (its proximity geometry, grey, for a plant that has
+    none), in body order."""
+    from pydrake.geometry import Role
+
+    geometry = _geometry_with_role(plant, scene_graph, Role.kIllustration)
+    if not geometry:
+        geometry = _geometry_with_role(plant, scene_graph, Role.kProximity)
+    if not geometry:
+        raise ValueError("`plant` has no illustration or proximity geometry to draw")
+    return geometry
+
+
+def _geometry_with_role(plant, scene_graph, role) -> List[_Geometry]:
     from pydrake.geometry import Rgba, Role
     from pydrake.multibody.tree import BodyIndex
 
@@ -169,8 +182,9 @@ def _illustration_geometry(plant, scene_graph) -> List[_Geometry]:
         if frame is None:
             continue
         owner = _path_part(plant.GetModelInstanceName(body.model_instance()))
-        for g, geometry in enumerate(inspector.GetGeometries(frame, Role.kIllustration)):
-            properties = inspector.GetIllustrationProperties(geometry)
+        for g, geometry in enumerate(inspector.GetGeometries(frame, role)):
+            properties = (inspector.GetIllustrationProperties(geometry)
+                          if role == Role.kIllustration else None)
             rgba = (properties.GetPropertyOrDefault("phong", "diffuse", default)
                     if properties is not None else default)
             name = f"{owner}/{_path_part(body.name())}/{g}"
@@ -199,7 +213,9 @@ def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarra
 
     Each configuration's moving geometry is drawn with the alpha ``opacity`` (0 < opacity
     <= 1) under ``/{prefix}/{i}``; geometry in the same place in every configuration once,
-    opaque, under ``/{prefix}/fixed``. ``meshcat``: draw into this one (a new
+    opaque, under ``/{prefix}/fixed``; what was drawn under ``/{prefix}`` before is deleted.
+    The illustration geometry is drawn (the proximity geometry, grey, for a plant without
+    any). ``meshcat``: draw into this one (a new
     ``StartMeshcat()``, serving on localhost, by default); ``frame_camera`` points the
     camera at the configurations' moving geometry. Returns the Meshcat.
     """
@@ -218,7 +234,7 @@ def show_configurations_in_meshcat(plant, scene_graph, configurations: np.ndarra
     if not 0 < opacity <= 1:
         raise ValueError(f"`opacity` must be in (0, 1], got {opacity!r}")
     meshcat = StartMeshcat() if meshcat is None else meshcat
-    geometry = _illustration_geometry(plant, scene_graph)
+    geometry = _drawn_geometry(plant, scene_graph)
     context = plant.CreateDefaultContext()
     poses = []  # per configuration, X_WG of every geometry
     for q in Q:

@@ -10,8 +10,11 @@ import subprocess
 import numpy as np
 import pytest
 from matplotlib.image import imread
-from pydrake.geometry import SceneGraph
+from pydrake.geometry import SceneGraph, Sphere
+from pydrake.math import RigidTransform
 from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
+from pydrake.multibody.tree import RevoluteJoint, SpatialInertia
 from pydrake.solvers import MathematicalProgram
 from pydrake.symbolic import Variable
 from pydrake.systems.framework import DiagramBuilder
@@ -151,6 +154,29 @@ def test_meshcat_on_a_program_without_the_plant_is_an_error(arm, plane):
         show_configurations_in_meshcat(plant, scene_graph, np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"`opacity` must be in \(0, 1\]"):
         show_configurations_in_meshcat(plant, scene_graph, np.zeros(7), opacity=0.0)
+
+
+def pendulum(with_geometry: bool):
+    """A one-joint plant whose only geometry (if any) is a collision sphere on the bob."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    bob = plant.AddRigidBody("bob", SpatialInertia.SolidSphereWithMass(1.0, 0.1))
+    plant.AddJoint(RevoluteJoint("pin", plant.world_frame(), bob.body_frame(), [0, 1, 0]))
+    if with_geometry:
+        plant.RegisterCollisionGeometry(bob, RigidTransform([0, 0, -1.0]), Sphere(0.1),
+                                        "bob", CoulombFriction(0.5, 0.5))
+    plant.Finalize()
+    return plant, scene_graph
+
+
+def test_a_plant_without_illustration_geometry_is_drawn_from_its_collision_geometry():
+    plant, scene_graph = pendulum(with_geometry=True)
+    meshcat = show_configurations_in_meshcat(plant, scene_graph, [[0.0], [1.0]])
+    assert meshcat.HasPath("/particles/0/DefaultModelInstance/bob/0")
+    assert meshcat.HasPath("/particles/1/DefaultModelInstance/bob/0")
+    plant, scene_graph = pendulum(with_geometry=False)
+    with pytest.raises(ValueError, match="no illustration or proximity geometry"):
+        show_configurations_in_meshcat(plant, scene_graph, [[0.0]], meshcat)
 
 
 CHROMIUM = shutil.which("chromium")
