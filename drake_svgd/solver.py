@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import threading
 import time
-from typing import Optional, Union
+from typing import Callable, Optional, Union
 
 import numpy as np
 
@@ -48,23 +49,32 @@ def _check_interior(problem, X, formulation, names):
 
 def sample(problem: BatchedProblem, initial_guess=None,
            options: Optional[SvgdOptions] = None, *, program_guess=None,
-           inequality_names=None, decision_variables=None) -> SvgdResult:
-    """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed)."""
+           inequality_names=None, decision_variables=None,
+           before_step: Optional[Callable[[int], None]] = None) -> SvgdResult:
+    """Run constrained SVGD on any :class:`BatchedProblem` (no Drake needed).
+
+    ``before_step`` is called instead of ``options.before_step`` (the solver's, which also
+    tells an executor's workers to redraw); the result keeps ``options`` as given.
+    """
     options = options or SvgdOptions()
+    with _process_state_kept():
+        return _sample(problem, initial_guess, options, program_guess, inequality_names,
+                       decision_variables, before_step)
+
+
+def _sample(problem, initial_guess, options, program_guess, inequality_names,
+            decision_variables, before_step) -> SvgdResult:
     start = time.perf_counter()
     rng = np.random.default_rng(options.seed)
     recipe = for_problem(options.recipe, problem)
-    parts = recipe.parts(options.alpha, resample=options.before_step)
+    parts = recipe.parts(options.alpha, resample=before_step or options.before_step)
     X0 = initial_particles(np.asarray(problem.lower, float), np.asarray(problem.upper, float),
                            initial_guess, options.num_particles, rng, options.initial_std,
                            program_guess)
     with _run_mode(problem, X0, options.alpha):
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
-                                            inequality_names)
-    # The verdict: exact values, in this process, from the user's own program.
-    evaluate_here = getattr(problem, "evaluate_here", problem.evaluate)
-    evaluation = evaluate_here(particles, gradients=False)
-    violation = max_violation(evaluation, particles, problem.lower, problem.upper)
+                                            inequality_names, start)
+    costs, violation = _verdict(problem, particles)
     all_feasible = bool(np.all(violation <= options.tolerance))
     check = None
     if all_feasible and out.inner_converged:
@@ -75,7 +85,7 @@ def sample(problem: BatchedProblem, initial_guess=None,
     else:
         status = SvgdStatus.INFEASIBLE_PARTICLES
     return SvgdResult(
-        particles=particles, costs=evaluation.cost.copy(), violations=violation,
+        particles=particles, costs=costs, violations=violation,
         tolerance=options.tolerance, num_gradient_steps=out.num_steps,
         num_outer_iterations=out.num_outer_iterations, status=status, history=out.history,
         wall_time=time.perf_counter() - start, options=options,
@@ -113,6 +123,92 @@ def _check(problem, particles, options, moves, rng):
         return MoveTrust(float("nan"), np.zeros(d), 0.0, 1.0, float("nan"), float("nan"),
                          False, ("no particle could be moved to check the set",), 0)
     return report["start_trust"]
+
+
+_RUNNING = threading.Lock()
+_RUNS = {"count": 0, "limits": None}
+
+
+@contextlib.contextmanager
+def _process_state_kept():
+    """The process's BLAS/OpenMP thread limits as they were before the first of the runs
+    going on in this process, restored when the last one ends, also on error.
+
+    Why counted over runs and not per run: a run limits BLAS to one thread around its
+    kernel tiles (``threadpoolctl``, process-wide for OpenBLAS), and two runs in two
+    threads interleave those limits, so the one that exits last would otherwise restore
+    the other's limit of one thread for the whole process.
+    """
+    with _RUNNING:
+        if _RUNS["count"] == 0:
+            _RUNS["limits"] = _thread_limits()
+        _RUNS["count"] += 1
+    try:
+        yield
+    finally:
+        with _RUNNING:
+            _RUNS["count"] -= 1
+            if _RUNS["count"] == 0 and _RUNS["limits"] is not None:
+                for library, num_threads in _RUNS["limits"]:
+                    if library.get_num_threads() != num_threads:
+                        library.set_num_threads(num_threads)
+                _RUNS["limits"] = None
+
+
+_CONTROLLER = []
+
+
+def _thread_limits():
+    """The thread-pool libraries and their thread counts now (None without threadpoolctl).
+
+    The libraries are found once per process (a few milliseconds); reading their counts
+    then takes microseconds.
+    """
+    if not _CONTROLLER:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _CONTROLLER.append(ThreadpoolController())
+        except ImportError:  # optional dependency: nothing is limited then
+            _CONTROLLER.append(None)
+    if _CONTROLLER[0] is None:
+        return None
+    return [(library, library.get_num_threads())
+            for library in _CONTROLLER[0].lib_controllers]
+
+
+def _verdict(problem, particles: np.ndarray):
+    """Exact costs and violations (n,), in this process, from the user's own program.
+
+    A particle whose point or values are not finite is reported (cost NaN, violation inf:
+    infeasible), never an exception: the run has finished, and one particle's fault must not
+    discard the others.
+    """
+    n = particles.shape[0]
+    costs, violation = np.full(n, np.nan), np.full(n, np.inf)
+    rows = np.flatnonzero(np.isfinite(particles).all(axis=1))
+    if rows.size:
+        evaluate_here = getattr(problem, "evaluate_here", problem.evaluate)
+        with _nonfinite_marked(problem), np.errstate(invalid="ignore", over="ignore"):
+            E = evaluate_here(particles[rows], gradients=False)
+            v = max_violation(E, particles[rows], problem.lower, problem.upper)
+        finite = np.isfinite(E.cost) & np.isfinite(v)
+        costs[rows] = E.cost
+        violation[rows[finite]] = v[finite]
+    return costs, violation
+
+
+@contextlib.contextmanager
+def _nonfinite_marked(problem):
+    """A Drake adapter leaves non-finite values in its evaluation instead of raising."""
+    mode = getattr(problem, "nonfinite", None)
+    if mode is None:
+        yield
+        return
+    problem.nonfinite = "mark"
+    try:
+        yield
+    finally:
+        problem.nonfinite = mode
 
 
 def _trust(problem, particles, alpha, curvature=None):
@@ -162,7 +258,16 @@ def _run_mode(problem, X0, alpha: float):
         problem.smooth_costs(0.0)
 
 
-def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
+def _budget(recipe, options, started: float):
+    """The recipe's budget, with what is left of ``max_wall_time`` since ``started``."""
+    budget = recipe.budget()
+    if options.max_wall_time is None:
+        return budget
+    left = options.max_wall_time - (time.perf_counter() - started)
+    return budget._replace(max_wall_time=max(left, 0.0))
+
+
+def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names, started):
     """Start parts, the SVGD run, finish parts; the particles, the run, their reports."""
     X0, start_reports = apply_all(with_alpha(recipe.start, options.alpha), problem, X0,
                                   options.tolerance, rng)
@@ -185,8 +290,9 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
             # the exact cones.
             smooth_cones(1e-3)
         out = run(problem, X0, parts, alpha=options.alpha, tolerance=phase_tolerance,
-                  budget=recipe.budget(), record_particles=options.record_particles,
-                  progress=progress, rng=rng, on_step=getattr(problem, "visualize", None))
+                  budget=_budget(recipe, options, started),
+                  record_particles=options.record_particles, progress=progress, rng=rng,
+                  on_step=getattr(problem, "visualize", None))
     finally:
         if smooth_cones is not None:
             smooth_cones(0.0)
@@ -200,6 +306,12 @@ def _run_phases(problem, X0, options, recipe, parts, rng, inequality_names):
         if out.at_cap_reports:
             moves["at_cap"] = out.at_cap_reports
     return particles, out, moves
+
+
+def _redraw_everywhere(before_step, parallel, step: int) -> None:
+    """The user's redraw here, then the workers' (they replay it before their next chunk)."""
+    before_step(step)
+    parallel.redrawn(step)
 
 
 class SvgdSolver:
@@ -222,6 +334,20 @@ class SvgdSolver:
     max_workers : int or pydrake ``Parallelism``, optional
         The most processes evaluating at once, this one included (default: the pool's
         size plus this process).
+    worker_timeout : float, optional
+        Seconds a worker may take for its chunk beyond the time this process takes for its
+        own: then the run ends with a ``parallel.WorkerTimeout`` (a ``TimeoutError``)
+        naming the worker, the binding and the particles (a process pool's worker is
+        interrupted in the binding; one that cannot be, and a Dask worker's task, is
+        abandoned, a process pool's processes ended so the pool can still be shut down).
+        Default: 100 times this process's own chunk time, at least 60 s and at most the
+        options' ``max_wall_time``.
+
+    With an executor, ``SvgdOptions.before_step`` reaches the workers: it is pickled at
+    the start of ``Solve`` and each worker calls its copy for every step, in order, before
+    it evaluates (so it must change state that the factory's program reads, e.g. a
+    module-level variable, the same at the same step index); the workers' values at the
+    probe points are checked against this process's after each redraw.
 
     Why here and not in :class:`SvgdOptions`: the options describe the algorithm and stay
     plain data (comparable, replaceable, readable from pydrake ``SolverOptions``); how the
@@ -231,7 +357,8 @@ class SvgdSolver:
     checked against, and bound to, that one program.
     """
 
-    def __init__(self, executor=None, program_factory=None, max_workers=None):
+    def __init__(self, executor=None, program_factory=None, max_workers=None,
+                 worker_timeout: Optional[float] = None):
         if executor is not None and not callable(getattr(executor, "submit", None)):
             raise ValueError(f"`executor` must be a concurrent.futures.Executor (with "
                              f"submit()), got {type(executor).__name__}")
@@ -253,9 +380,15 @@ class SvgdSolver:
                 and max_workers >= 1):
             raise ValueError(f"`max_workers` must be a positive int or None, got "
                              f"{max_workers!r}")
+        from .parallel import check_timeout
+        check_timeout(worker_timeout)
+        if worker_timeout is not None and executor is None:
+            raise ValueError("`worker_timeout` is only used with `executor`; pass an "
+                             "executor or drop the timeout")
         self.executor = executor
         self.program_factory = program_factory
         self.max_workers = max_workers
+        self.worker_timeout = worker_timeout
 
     @staticmethod
     def id():
@@ -298,11 +431,16 @@ class SvgdSolver:
         if self.executor is not None:
             from .parallel import ExecutorEvaluation
             parallel = ExecutorEvaluation(self.executor, self.program_factory,
-                                          self.max_workers)
+                                          self.max_workers, timeout=self.worker_timeout,
+                                          time_budget=options.max_wall_time)
         adapter = ProgramAdapter(prog, parallel=parallel)
+        before_step = None
+        if parallel is not None and parallel.active and options.before_step is not None:
+            parallel.replay_redraws(options.before_step)
+            before_step = functools.partial(_redraw_everywhere, options.before_step, parallel)
         return sample(adapter, initial_guess, options, program_guess=adapter.initial_guess,
                       inequality_names=getattr(adapter, "inequality_names", None),
-                      decision_variables=prog.decision_variables())
+                      decision_variables=prog.decision_variables(), before_step=before_step)
 
     @staticmethod
     def _options(solver_options, prog=None) -> SvgdOptions:
