@@ -39,11 +39,13 @@ class VariableGroup(NamedTuple):
 
 
 def variable_names(result: "SvgdResult") -> List[str]:
-    """The names of the particles' columns: the decision variables' ``get_name()``, or
-    ``x(0)`` … for a result without decision variables (``sample`` on a BatchedProblem)."""
-    if result.decision_variables is None:
+    """The names of the particles' columns: the decision variables' ``get_name()`` (also
+    for a loaded or unpickled result, ``SvgdResult.variable_names``), or ``x(0)`` … where
+    they are unknown (``sample`` on a BatchedProblem)."""
+    names = result.variable_names
+    if names is None:
         return [f"x({i})" for i in range(result.particles.shape[1])]
-    return [v.get_name() for v in result.decision_variables]
+    return list(names)
 
 
 def _parse(name: str) -> Tuple[str, Optional[Tuple[int, ...]]]:
@@ -112,9 +114,9 @@ def variable_groups(names: Sequence[str]) -> List[VariableGroup]:
 def metropolis_chains(result: "SvgdResult") -> Optional[np.ndarray]:
     """The last Metropolis finish's chains, (n, draws, d), or None where there are none."""
     for report in reversed((result.restoration or {}).get("finish", [])):
-        chains = report.get("chains")
-        if chains is not None and chains.shape[1] > 0:
-            return chains
+        chains = report.get("chains") if isinstance(report, dict) else None
+        if chains is not None and np.shape(chains)[1] > 0:
+            return np.asarray(chains, dtype=float)
     return None
 
 
@@ -124,10 +126,6 @@ def _draw_statistics(result: "SvgdResult", draws: np.ndarray) -> Tuple[np.ndarra
     from .stein.problem import max_violation
 
     problem = result._problem
-    if problem is None:
-        raise ValueError("this result holds Metropolis chains but was built without its "
-                         "problem; to_inference_data() needs the run that made it to "
-                         "evaluate the draws")
     flat = draws.reshape(-1, draws.shape[-1])
     evaluate = getattr(problem, "evaluate_here", problem.evaluate)
     evaluation = evaluate(flat, gradients=False)
@@ -140,9 +138,10 @@ def to_inference_data(result: "SvgdResult") -> Any:
     """An ArviZ ``InferenceData`` of ``result`` (see the module docstring).
 
     ``posterior``: one variable per :func:`variable_groups` entry, dims ``(chain, draw,
-    *shape)``; ``sample_stats``: ``cost``, ``violation`` and ``lp``. With Metropolis
-    chains there is one chain per particle (its draws after the burn-in, the last one the
-    particle), else one chain of the n particles. ``posterior.attrs["draws"]`` says which
+    *shape)``; ``sample_stats``: ``cost``, ``violation`` and ``lp`` (of the chains' draws
+    only where the run's program is at hand to evaluate them: not for a loaded or unpickled
+    result). With Metropolis chains there is one chain per particle (its draws after the
+    burn-in), else one chain of the n particles. ``posterior.attrs["draws"]`` says which
     (``"metropolis_chains"`` or ``"particles"``).
     """
     try:
@@ -156,20 +155,23 @@ def to_inference_data(result: "SvgdResult") -> Any:
                           "pip install 'drake_svgd[diagnostics]' (or pip install arviz)"
                           ) from err
     chains = metropolis_chains(result)
-    if chains is not None:
-        draws = chains
-        cost, violation = _draw_statistics(result, chains)
-        kind = "metropolis_chains"
-    else:
-        draws = result.particles[None]
+    if chains is None:
+        draws, kind = result.particles[None], "particles"
         cost, violation = result.costs[None], result.violations[None]
-        kind = "particles"
+    else:
+        draws, kind = chains, "metropolis_chains"
+        # A loaded or unpickled result has no program to evaluate the draws with.
+        cost = violation = None
+        if result._problem is not None:
+            cost, violation = _draw_statistics(result, chains)
     num_chains, num_draws = draws.shape[:2]
     posterior = {group.name: draws[:, :, group.columns].reshape((num_chains, num_draws)
                                                                 + group.shape)
                  for group in variable_groups(variable_names(result))}
-    alpha = float(result.options.alpha) if result.options is not None else float("nan")
-    sample_stats = {"cost": cost, "violation": violation, "lp": -alpha * cost}
+    alpha = getattr(result.options, "alpha", None)
+    alpha = float("nan") if alpha is None else float(alpha)
+    sample_stats = (None if cost is None else
+                    {"cost": cost, "violation": violation, "lp": -alpha * cost})
     attrs = {"inference_library": "drake_svgd", "draws": kind, "alpha": alpha,
              "status": result.status.value, "num_particles": int(result.particles.shape[0])}
     return arviz.from_dict(posterior=posterior, sample_stats=sample_stats,

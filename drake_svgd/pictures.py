@@ -66,14 +66,21 @@ def plot_columns(result: "SvgdResult", variables: Any = None,
                                  f"(its variables: {known}{', ...' if len(by_name) > 12 else ''})")
             columns += [int(c) for c in by_name[item]]
         elif hasattr(item, "get_id"):
-            if item.get_id() not in result._index:
-                raise ValueError(f"`variables`: {item.get_name()!r} is not a decision variable "
-                                 "of the solved program")
-            columns.append(result._index[item.get_id()])
+            columns.append(_variable_column(result, item, "variables"))
         else:
             raise TypeError("`variables` must hold pydrake Variables or variable names, got "
                             f"{type(item).__name__}")
     return np.array(columns, dtype=int)
+
+
+def _variable_column(result: "SvgdResult", variable, argument: str) -> int:
+    """The particle column of one pydrake Variable (by id, or by name for a loaded result:
+    ``SvgdResult._columns``), or a ValueError naming it and ``argument``."""
+    try:
+        return int(result._columns([variable])[1][0])
+    except ValueError:
+        raise ValueError(f"`{argument}`: {variable.get_name()!r} is not a decision variable "
+                         "of the solved program") from None
 
 
 def pair_plot(result: "SvgdResult", variables: Any = None, *,
@@ -272,11 +279,7 @@ def _position_columns(result: "SvgdResult", plant, positions) -> np.ndarray:
     if not all(hasattr(v, "get_id") for v in items):
         raise TypeError("`positions` must be pydrake Variables (the program's variables for "
                         "the plant's positions)")
-    outside = [v.get_name() for v in items if v.get_id() not in result._index]
-    if outside:
-        raise ValueError(f"`positions`: {outside[0]!r} is not a decision variable of the "
-                         "solved program")
-    columns = np.array([result._index[v.get_id()] for v in items], dtype=int)
+    columns = np.array([_variable_column(result, v, "positions") for v in items], dtype=int)
     if columns.size != nq:
         raise ValueError(f"`positions` must be the plant's {nq} positions, got "
                          f"{columns.size} variables")

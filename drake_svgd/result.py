@@ -587,10 +587,11 @@ class SvgdResult:
         :meth:`SvgdResult.load`, no pickle involved).
 
         Arrays: ``particles`` (n, d), ``costs`` (n,), ``violations`` (n,), ``variable_names``
-        (d,) and, for a run with ``record_particles``, ``history_particles_<k>`` for history
-        entry k. ``meta``: one JSON string with ``format`` ("drake_svgd.SvgdResult"),
-        ``version``, the scalars (``tolerance``, ``status``, ``stop_reason``, counts,
-        ``wall_time``), ``options`` and ``recipe`` (their fields; an object is written as
+        (d,), for a run with ``record_particles``, ``history_particles_<k>`` for history
+        entry k, and ``finish_chains_<k>`` for the Metropolis chains of finish report k.
+        ``meta``: one JSON string with ``format`` ("drake_svgd.SvgdResult"), ``version``,
+        the scalars (``tolerance``, ``status``, ``stop_reason``, counts, ``wall_time``),
+        ``options`` and ``recipe`` (their fields; an object is written as
         ``{"__object__": repr}``), ``history`` and ``restoration`` (numbers, strings, lists).
         The program and its variables are not written: the loaded result finds particles by
         variable name.
@@ -611,7 +612,8 @@ class SvgdResult:
                 "status": self.status.value, "history": history,
                 **{name: getattr(self, name) for name in _SAVED_SCALARS},
                 "options": self.options, "recipe": self.recipe,
-                "restoration": self.restoration, "check": _check_data(self.check)}
+                "restoration": _chains_to_arrays(self.restoration, arrays),
+                "check": _check_data(self.check)}
         arrays["meta"] = np.array(json.dumps(_json_data(meta)))
         with open(path, "wb") as f:
             np.savez_compressed(f, **arrays)
@@ -636,18 +638,41 @@ class SvgdResult:
         for k, entry in enumerate(history):
             if f"history_particles_{k}" in arrays:
                 entry["particles"] = arrays[f"history_particles_{k}"]
+        restoration = _chains_from_arrays(_from_json(meta["restoration"]), arrays)
         names = arrays.get("variable_names")
         names = None if names is None else tuple(str(v) for v in names)
         return cls(particles=arrays["particles"], costs=arrays["costs"],
                    violations=arrays["violations"], status=SvgdStatus(meta["status"]),
                    history=history, options=_from_json(meta["options"]),
                    recipe=_from_json(meta["recipe"]),
-                   restoration=_from_json(meta["restoration"]),
+                   restoration=restoration,
                    check=_check_from_data(meta.get("check")), _names=names, _by_name={} if names is None else _unique_names(names),
                    **{name: meta[name] for name in _SAVED_SCALARS})
 
 
 # --- persistence helpers ---------------------------------------------------------------------
+
+def _chains_to_arrays(restoration, arrays: dict):
+    """``restoration`` with each finish report's Metropolis ``"chains"`` moved to
+    ``arrays["finish_chains_<k>"]`` (report k), so they are saved as arrays, not JSON."""
+    if not restoration or not restoration.get("finish"):
+        return restoration
+    finish = []
+    for k, report in enumerate(restoration["finish"]):
+        if isinstance(report, dict) and "chains" in report:
+            report = dict(report)
+            arrays[f"finish_chains_{k}"] = np.asarray(report.pop("chains"), float)
+        finish.append(report)
+    return {**restoration, "finish": finish}
+
+
+def _chains_from_arrays(restoration, arrays: dict):
+    """The inverse of :func:`_chains_to_arrays` on a loaded ``restoration``."""
+    for k, report in enumerate((restoration or {}).get("finish", [])):
+        if f"finish_chains_{k}" in arrays:
+            report["chains"] = arrays[f"finish_chains_{k}"]
+    return restoration
+
 
 def _check_data(check) -> Optional[dict]:
     """The check (a ``MoveTrust``, its ``ModeCheck`` inside) as plain data."""

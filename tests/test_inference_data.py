@@ -1,6 +1,5 @@
 """SvgdResult.to_inference_data: ArviZ InferenceData under the program's variable names, the
 Metropolis finish's chains as chains (drake_svgd.inference_data, stein.exact's report)."""
-import dataclasses
 import math
 import sys
 
@@ -152,7 +151,28 @@ def test_without_arviz_the_error_names_the_extra(solved, monkeypatch):
         result.to_inference_data()
 
 
-def test_chains_without_their_problem_are_an_error(solved):
+# --- results kept -------------------------------------------------------------------------
+def test_a_saved_and_loaded_result_keeps_its_chains_as_arrays(solved, tmp_path):
     result, *_ = solved
-    with pytest.raises(ValueError, match="built without its problem"):
-        dataclasses.replace(result, _problem=None).to_inference_data()
+    path = tmp_path / "result.npz"
+    result.save(path)
+    with np.load(path, allow_pickle=False) as data:
+        saved = [k for k in data.files if k.startswith("finish_chains_")]
+        assert len(saved) == 1 and data[saved[0]].shape == (N, 25, 7)
+        assert "\"chains\"" not in str(data["meta"])  # not also written into the JSON
+    loaded = type(result).load(path)
+    idata, original = loaded.to_inference_data(), result.to_inference_data()
+    assert list(idata.posterior.data_vars) == ["x", "y", "M"]  # found by name after load
+    for name in ("x", "y", "M"):
+        np.testing.assert_array_equal(idata.posterior[name], original.posterior[name])
+    # The loaded result has no program to evaluate the draws with: no sample statistics.
+    assert "sample_stats" not in idata.groups()
+    assert np.all(np.isfinite(arviz.summary(idata)["ess_bulk"]))
+
+
+def test_an_unpickled_copy_gives_the_same_inference_data(solved):
+    import pickle
+    result, *_ = solved
+    copy = pickle.loads(pickle.dumps(result))
+    np.testing.assert_array_equal(copy.to_inference_data().posterior["M"],
+                                  result.to_inference_data().posterior["M"])

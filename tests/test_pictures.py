@@ -22,6 +22,7 @@ from pydrake.systems.framework import DiagramBuilder
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.pictures import show_configurations_in_meshcat
 from drake_svgd.problems.arm_ik import EE_FRAME, build_arm_scene
+from drake_svgd.result import SvgdResult
 
 
 def distinct_colours(image: np.ndarray) -> int:
@@ -69,6 +70,16 @@ def test_pair_plot_of_named_variables(plane):
     assert len(fig.axes) == 6 * 7 // 2
     assert fig.axes[-1].get_xlabel() == "y(0)"
     assert len(result.plot(max_variables=2).axes) == 3
+
+
+def test_a_loaded_result_plots_its_variables_found_by_name(plane, tmp_path):
+    result, x, y = plane
+    result.save(tmp_path / "plane.npz")
+    loaded = SvgdResult.load(tmp_path / "plane.npz")
+    fig = loaded.plot([x[1], y[0]])
+    assert [ax.get_xlabel() for ax in fig.axes if ax.get_xlabel()] == ["x(1)", "y(0)"]
+    np.testing.assert_array_equal(fig.axes[1].collections[0].get_offsets(),
+                                  result.particles[:, [1, 5]])
 
 
 def test_pair_plot_of_something_not_in_the_program_is_an_error(plane):
