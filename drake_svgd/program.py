@@ -31,7 +31,7 @@ Expression costs/constraints, and a per-particle AutoDiff loop for everything el
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from pydrake.solvers import (
@@ -146,6 +146,46 @@ class _Batch:
                 for key, a, b in zip(self.keys, self.offsets[:-1], self.offsets[1:])}
 
 
+def _write_rows(e: "_Entry", vals: np.ndarray, J, wanted: bool, every: bool,
+                equalities_only: bool, h: np.ndarray, g: np.ndarray, Jh, Jg) -> None:
+    """One constraint binding's values (and Jacobian rows) written into ``h``/``g`` (and
+    ``Jh``/``Jg``) at its offsets, lower-bound rows signed."""
+    ne, ni = e.eq_sel.size, e.in_sel.size
+    if wanted:
+        # A constant Jacobian is one (m, k) matrix broadcast over the particles:
+        # its rows are selected and signed once and broadcast into place, never
+        # copied per particle.
+        Ju = e.local_jacobian_to_unique(J[:1] if e.kernel.constant_jacobian else J)
+        cols = _as_slice(e.ucols)
+    if ne:
+        h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
+        if wanted:
+            Jh[:, e.h0:e.h0 + ne, cols] = Ju[:, e.eq_sel, :]
+    if ni and not equalities_only:
+        g[:, e.g0:e.g0 + ni] = vals[:, e.in_sel] * e.in_sign + e.in_off
+        if every and isinstance(cols, slice) and Ju.shape[0] == Jg.shape[0]:
+            # Rows taken straight into their block (no (n, rows, k) temporary); the
+            # lower rows (sign -1) negated there, which is the same product.
+            block = Jg[:, e.g0:e.g0 + ni, cols]
+            np.take(Ju, e.in_sel, axis=1, out=block, mode="clip")
+            num_upper = int(np.count_nonzero(e.in_sign > 0))
+            np.negative(block[:, num_upper:], out=block[:, num_upper:])
+        elif every:
+            rows = Ju[:, e.in_sel, :]       # a copy (fancy index): sign it in place
+            rows *= e.in_sign[:, None]
+            Jg[:, e.g0:e.g0 + ni, cols] = rows
+
+
+def _check_continuous(prog: MathematicalProgram) -> None:
+    for i in range(int(prog.num_vars())):
+        v = prog.decision_variable(i)
+        if v.get_type() != Variable.Type.CONTINUOUS:
+            raise ValueError(
+                f"decision variable {v.get_name()} (index {i}) has type "
+                f"{v.get_type().name}; drake_svgd samples continuous variables only "
+                f"(expected {Variable.Type.CONTINUOUS.name})")
+
+
 class ProgramAdapter:
     """Batched evaluation of a ``MathematicalProgram`` (implements ``BatchedProblem``).
 
@@ -221,13 +261,7 @@ class ProgramAdapter:
         if d == 0:
             raise ValueError("the program has no decision variables, so there is nothing to "
                              "sample; add them with prog.NewContinuousVariables(...)")
-        for i in range(d):
-            v = prog.decision_variable(i)
-            if v.get_type() != Variable.Type.CONTINUOUS:
-                raise ValueError(
-                    f"decision variable {v.get_name()} (index {i}) has type "
-                    f"{v.get_type().name}; drake_svgd samples continuous variables only "
-                    f"(expected {Variable.Type.CONTINUOUS.name})")
+        _check_continuous(prog)
         self.initial_guess = np.asarray(prog.GetInitialGuess(self.decision_variables),
                                         float).reshape(d)
 
@@ -266,36 +300,56 @@ class ProgramAdapter:
             if isinstance(ev, BoundingBoxConstraint):
                 self._add_box(b, name)
                 continue
-            e = self._make_entry(b, name)
-            lb = np.asarray(ev.lower_bound(), float).reshape(-1)
-            ub = np.asarray(ev.upper_bound(), float).reshape(-1)
-            m = e.kernel.num_outputs
-            if lb.size != m or ub.size != m:
-                raise ValueError(f"constraint {name}: bounds have {lb.size}/{ub.size} entries "
-                                 f"but the evaluator has {m} outputs")
-            bad = np.flatnonzero((lb > ub) | np.isnan(lb) | np.isnan(ub)
-                                 | ((lb == ub) & ~np.isfinite(lb)))
-            if bad.size:
-                r = int(bad[0])
-                raise ValueError(f"constraint {name} row {r}: bounds lb={lb[r]} ub={ub[r]} "
-                                 f"are infeasible; expected lb <= ub with lb == ub finite")
-            eq = np.flatnonzero(lb == ub)
-            up = np.flatnonzero((lb != ub) & np.isfinite(ub))
-            lo = np.flatnonzero((lb != ub) & np.isfinite(lb))
-            e.eq_sel, e.eq_off, e.h0 = eq, -lb[eq], h0
-            e.in_sel = np.concatenate([up, lo])
-            e.in_sign = np.concatenate([np.ones(up.size), -np.ones(lo.size)])
-            e.in_off = np.concatenate([-ub[up], lb[lo]])
-            e.g0 = g0
-            h0 += eq.size
-            g0 += e.in_sel.size
-            row = (lambda r: f" row {r}") if m > 1 else (lambda r: "")
-            self.equality_names += [f"{name}{row(r)}" for r in eq]
-            self.inequality_names += [f"{name}{row(r)} upper" for r in up]
-            self.inequality_names += [f"{name}{row(r)} lower" for r in lo]
-            self._constraints.append(e)
+            h0, g0 = self._add_constraint(b, name, h0, g0)
         self.num_equalities = h0
         self.num_inequalities = g0
+        self._check_box()
+        if require_proper_target:
+            self.check_proper_target()
+        self.parallel = parallel
+        if parallel is not None:
+            parallel.attach(self)
+        self._opaque = ([(True, i) for i, e in enumerate(self._costs)
+                         if e.kernel.kind == "generic"]
+                        + [(False, i) for i, e in enumerate(self._constraints)
+                           if e.kernel.kind == "generic"])
+        self.gradients_are_free = any(e.kernel.gradients_with_values
+                                      for e in self._costs + self._constraints)
+        self._batch_plans: Dict[tuple, List[_Batch]] = {}
+
+    def _add_constraint(self, b, name: str, h0: int, g0: int) -> Tuple[int, int]:
+        """One constraint binding: its rows split into equalities and one-sided
+        inequalities, numbered from ``h0`` / ``g0``; returns the next offsets."""
+        ev = b.evaluator()
+        e = self._make_entry(b, name)
+        lb = np.asarray(ev.lower_bound(), float).reshape(-1)
+        ub = np.asarray(ev.upper_bound(), float).reshape(-1)
+        m = e.kernel.num_outputs
+        if lb.size != m or ub.size != m:
+            raise ValueError(f"constraint {name}: bounds have {lb.size}/{ub.size} entries "
+                             f"but the evaluator has {m} outputs")
+        bad = np.flatnonzero((lb > ub) | np.isnan(lb) | np.isnan(ub)
+                             | ((lb == ub) & ~np.isfinite(lb)))
+        if bad.size:
+            r = int(bad[0])
+            raise ValueError(f"constraint {name} row {r}: bounds lb={lb[r]} ub={ub[r]} "
+                             f"are infeasible; expected lb <= ub with lb == ub finite")
+        eq = np.flatnonzero(lb == ub)
+        up = np.flatnonzero((lb != ub) & np.isfinite(ub))
+        lo = np.flatnonzero((lb != ub) & np.isfinite(lb))
+        e.eq_sel, e.eq_off, e.h0 = eq, -lb[eq], h0
+        e.in_sel = np.concatenate([up, lo])
+        e.in_sign = np.concatenate([np.ones(up.size), -np.ones(lo.size)])
+        e.in_off = np.concatenate([-ub[up], lb[lo]])
+        e.g0 = g0
+        row = (lambda r: f" row {r}") if m > 1 else (lambda r: "")
+        self.equality_names += [f"{name}{row(r)}" for r in eq]
+        self.inequality_names += [f"{name}{row(r)} upper" for r in up]
+        self.inequality_names += [f"{name}{row(r)} lower" for r in lo]
+        self._constraints.append(e)
+        return h0 + eq.size, g0 + e.in_sel.size
+
+    def _check_box(self) -> None:
         empty = np.flatnonzero(self.lower > self.upper)
         if empty.size:
             i = int(empty[0])
@@ -312,18 +366,6 @@ class ProgramAdapter:
                 f"the box of {self.decision_variables[i].get_name()} (index {i}) is "
                 f"[{self.lower[i]:.6g}, {self.upper[i]:.6g}]: its width overflows float64; "
                 f"use -inf/inf for an unbounded side (from {', '.join(self._box_bindings)})")
-        if require_proper_target:
-            self.check_proper_target()
-        self.parallel = parallel
-        if parallel is not None:
-            parallel.attach(self)
-        self._opaque = ([(True, i) for i, e in enumerate(self._costs)
-                         if e.kernel.kind == "generic"]
-                        + [(False, i) for i, e in enumerate(self._constraints)
-                           if e.kernel.kind == "generic"])
-        self.gradients_are_free = any(e.kernel.gradients_with_values
-                                      for e in self._costs + self._constraints)
-        self._batch_plans: Dict[tuple, List[_Batch]] = {}
 
     def check_proper_target(self) -> None:
         """Raise for variables unbounded in the box and in no cost or constraint (see Notes)."""
@@ -669,34 +711,12 @@ class ProgramAdapter:
             if every:
                 dcost[:, e.ucols] += e.local_jacobian_to_unique(J[:, 0, :])
         for i, e in enumerate(self._constraints):
-            ne, ni = e.eq_sel.size, e.in_sel.size
+            ne = e.eq_sel.size
             if (equalities_only and not ne) or (False, i) in handled:
                 continue
             wanted = self._wants_jacobian((False, i), gradients, jacobians)
             vals, J = self._eval_entry(e, X, wanted, check, remote.get((False, i)))
-            if wanted:
-                # A constant Jacobian is one (m, k) matrix broadcast over the particles:
-                # its rows are selected and signed once and broadcast into place, never
-                # copied per particle.
-                Ju = e.local_jacobian_to_unique(J[:1] if e.kernel.constant_jacobian else J)
-                cols = _as_slice(e.ucols)
-            if ne:
-                h[:, e.h0:e.h0 + ne] = vals[:, e.eq_sel] + e.eq_off
-                if wanted:
-                    Jh[:, e.h0:e.h0 + ne, cols] = Ju[:, e.eq_sel, :]
-            if ni and not equalities_only:
-                g[:, e.g0:e.g0 + ni] = vals[:, e.in_sel] * e.in_sign + e.in_off
-                if every and isinstance(cols, slice) and Ju.shape[0] == Jg.shape[0]:
-                    # Rows taken straight into their block (no (n, rows, k) temporary); the
-                    # lower rows (sign -1) negated there, which is the same product.
-                    block = Jg[:, e.g0:e.g0 + ni, cols]
-                    np.take(Ju, e.in_sel, axis=1, out=block, mode="clip")
-                    num_upper = int(np.count_nonzero(e.in_sign > 0))
-                    np.negative(block[:, num_upper:], out=block[:, num_upper:])
-                elif every:
-                    rows = Ju[:, e.in_sel, :]       # a copy (fancy index): sign it in place
-                    rows *= e.in_sign[:, None]
-                    Jg[:, e.g0:e.g0 + ni, cols] = rows
+            _write_rows(e, vals, J, wanted, every, equalities_only, h, g, Jh, Jg)
         if gradients and constant:
             Jh = np.broadcast_to(Jh, (n, mh, d))
             if every:

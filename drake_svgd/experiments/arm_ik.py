@@ -310,6 +310,80 @@ def run_snopt(problem: ArmIkProblem, initial: np.ndarray,
 # ----------------------------------------------------------------------------------------
 # The experiment
 # ----------------------------------------------------------------------------------------
+def _log_row(log, row: IkRow) -> None:
+    if log is None:
+        return
+    stf = "-" if row.steps_to_feasible is None else row.steps_to_feasible
+    log(f"  {row.label:48s} n={row.num_particles:<4d} feasible after {stf} steps; "
+        f"final feasible {row.feasible_fraction:.2f} ({row.restored} restored), "
+        f"mean alpha f {row.alpha_f_mean:.2f}, {row.gradient_steps} steps, "
+        f"{row.wall_time:.1f} s")
+
+
+def _reference_run(problem, snopt: Optional[SnoptReport], alpha: float, steps: int,
+                   seed: int, log):
+    """The random-walk reference started from the SNOPT solutions (None without them)."""
+    if not steps or snopt is None or not len(snopt.solutions):
+        return None, None, None
+    t0 = time.perf_counter()
+    # Chains start at the solutions near the target's mode (alpha f <= 3, the 90 %
+    # quantile of chi2_3 / 2): a chain started in a local minimum of f (a few SNOPT
+    # solutions sit at alpha f ~7) stays there for the whole walk and over-weights a
+    # region of relative density ~exp(-7).
+    starts = snopt.solutions
+    near = alpha * problem.cost_batch(starts)[0] <= 3.0
+    if near.sum() >= 5:
+        starts = starts[near]
+    reference, acceptance = reference_samples(problem, starts, alpha, int(steps), seed=seed)
+    reference_af = alpha * problem.cost_batch(reference)[0]
+    if log is not None:
+        log(f"  reference: {len(starts)} chains x {steps} steps, "
+            f"acceptance {acceptance:.2f}, mean alpha f {reference_af.mean():.2f}, "
+            f"{time.perf_counter() - t0:.0f} s")
+    return reference, acceptance, reference_af
+
+
+def _spread_rows(report: "ArmIkReport", problem, design: str, alpha: float,
+                 reference_af) -> None:
+    if report.reference is not None:
+        report.spread.append(spread_row(problem, "reference (random walk)", report.reference,
+                                        alpha))
+    for key, Q in report.particles.items():
+        method, formulation, n = key.split("/")
+        if formulation == "augmented_lagrangian":
+            report.spread.append(spread_row(problem, f"{method}/AL ({design})", Q, alpha,
+                                            reference_af))
+    snopt = report.snopt
+    if snopt is not None and len(snopt.solutions):
+        report.spread.append(spread_row(problem, "SNOPT solutions", snopt.solutions, alpha,
+                                        reference_af))
+
+
+def _write_outputs(report: "ArmIkReport", problem, out_dir: str, make_figure: bool,
+                   meshcat: bool, alpha: float, log) -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if make_figure:
+        report.figure = str(plot_arm_ik(report, problem, out / "arm_ik.png"))
+        key = _figure_key(report) if meshcat else None
+        if key is not None:
+            Q = report.particles[key]
+            try:
+                report.meshcat_html = problem.export_meshcat_html(
+                    Q[farthest_points(Q)], str(out / "arm_ik_four_solutions.html"))
+            except Exception as err:  # a Meshcat server may not start in a sandbox
+                if log is not None:
+                    log(f"  meshcat export failed: {err}")
+    (out / "arm_ik.json").write_text(json.dumps(report.to_json(), indent=2))
+    (out / "arm_ik.md").write_text(format_table(report) + "\n" + format_ablation(report)
+                                   + "\n" + format_snopt(report.snopt) + "\n"
+                                   + format_spread(report.spread, alpha))
+    saved = {k.replace("/", "__"): v for k, v in report.particles.items()}
+    if report.reference is not None:
+        saved["reference"] = report.reference
+    np.savez(out / "arm_ik_particles.npz", **saved)
+
+
 def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
                p_particle_counts: Sequence[int] = (10, 50),
                ablation_particles: Optional[int] = 50, alpha: float = DEFAULT_ALPHA,
@@ -332,14 +406,6 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
     particles: Dict[str, np.ndarray] = {}
     done: Dict[tuple, IkRow] = {}  # identical runs (same options object) are not repeated
 
-    def _log(row: IkRow):
-        if log is not None:
-            stf = "-" if row.steps_to_feasible is None else row.steps_to_feasible
-            log(f"  {row.label:48s} n={row.num_particles:<4d} feasible after {stf} steps; "
-                f"final feasible {row.feasible_fraction:.2f} ({row.restored} restored), "
-                f"mean alpha f {row.alpha_f_mean:.2f}, {row.gradient_steps} steps, "
-                f"{row.wall_time:.1f} s")
-
     # SNOPT and the reference first: every SVGD row then carries its KS distance.
     snopt = None
     if num_snopt:
@@ -348,24 +414,8 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
         if log is not None and snopt is not None:
             log(f"  SNOPT: {snopt.num_checked}/{snopt.num_solves} solves feasible, "
                 f"{snopt.num_distinct} distinct, {snopt.wall_time:.1f} s")
-    reference = acceptance = reference_af = None
-    if reference_steps and snopt is not None and len(snopt.solutions):
-        t0 = time.perf_counter()
-        # Chains start at the solutions near the target's mode (alpha f <= 3, the 90 %
-        # quantile of chi2_3 / 2): a chain started in a local minimum of f (a few SNOPT
-        # solutions sit at alpha f ~7) stays there for the whole walk and over-weights a
-        # region of relative density ~exp(-7).
-        starts = snopt.solutions
-        near = alpha * problem.cost_batch(starts)[0] <= 3.0
-        if near.sum() >= 5:
-            starts = starts[near]
-        reference, acceptance = reference_samples(problem, starts, alpha,
-                                                  int(reference_steps), seed=seed)
-        reference_af = alpha * problem.cost_batch(reference)[0]
-        if log is not None:
-            log(f"  reference: {len(starts)} chains x {reference_steps} steps, "
-                f"acceptance {acceptance:.2f}, mean alpha f {reference_af.mean():.2f}, "
-                f"{time.perf_counter() - t0:.0f} s")
+    reference, acceptance, reference_af = _reference_run(problem, snopt, alpha,
+                                                         reference_steps, seed, log)
 
     for method, formulation, n in cells:
         label = f"{method}/{formulation} ({design})"
@@ -375,54 +425,22 @@ def run_arm_ik(particle_counts: Sequence[int] = (10, 50, 100),
         rows.append(row)
         done[(method, formulation, n, fraction, id(ov))] = row
         particles[f"{method}/{formulation}/{n}"] = Q
-        _log(row)
+        _log_row(log, row)
     ablation: List[IkRow] = []
-    if ablation_particles:
-        for label, method, formulation, frac, ov in ABLATION:
-            same = done.get((method, formulation, ablation_particles, frac, id(ov)))
-            if same is not None:
-                ablation.append(dataclasses.replace(same, label=label))
-                continue
-            row, _ = run_cell(problem, label, method, formulation, ablation_particles, frac,
-                              ov, alpha, max_steps, seed, verbose, reference_af)
-            ablation.append(row)
-            _log(row)
+    for label, method, formulation, frac, ov in (ABLATION if ablation_particles else ()):
+        same = done.get((method, formulation, ablation_particles, frac, id(ov)))
+        if same is not None:
+            ablation.append(dataclasses.replace(same, label=label))
+            continue
+        row, _ = run_cell(problem, label, method, formulation, ablation_particles, frac,
+                          ov, alpha, max_steps, seed, verbose, reference_af)
+        ablation.append(row)
+        _log_row(log, row)
     report = ArmIkReport(alpha, max_steps, rows, ablation, snopt, particles,
                          reference=reference, reference_acceptance=acceptance)
-    if reference is not None:
-        report.spread.append(spread_row(problem, "reference (random walk)", reference,
-                                        alpha))
-    for key, Q in particles.items():
-        method, formulation, n = key.split("/")
-        if formulation == "augmented_lagrangian":
-            report.spread.append(spread_row(problem, f"{method}/AL ({design})", Q, alpha,
-                                            reference_af))
-    if snopt is not None and len(snopt.solutions):
-        report.spread.append(spread_row(problem, "SNOPT solutions", snopt.solutions, alpha,
-                                        reference_af))
+    _spread_rows(report, problem, design, alpha, reference_af)
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        if make_figure:
-            report.figure = str(plot_arm_ik(report, problem, out / "arm_ik.png"))
-            if meshcat:
-                key = _figure_key(report)
-                if key is not None:
-                    Q = report.particles[key]
-                    try:
-                        report.meshcat_html = problem.export_meshcat_html(
-                            Q[farthest_points(Q)], str(out / "arm_ik_four_solutions.html"))
-                    except Exception as err:  # a Meshcat server may not start in a sandbox
-                        if log is not None:
-                            log(f"  meshcat export failed: {err}")
-        (out / "arm_ik.json").write_text(json.dumps(report.to_json(), indent=2))
-        (out / "arm_ik.md").write_text(format_table(report) + "\n" + format_ablation(report)
-                                       + "\n" + format_snopt(report.snopt) + "\n"
-                                       + format_spread(report.spread, alpha))
-        saved = {k.replace("/", "__"): v for k, v in report.particles.items()}
-        if report.reference is not None:
-            saved["reference"] = report.reference
-        np.savez(out / "arm_ik_particles.npz", **saved)
+        _write_outputs(report, problem, out_dir, make_figure, meshcat, alpha, log)
     return report
 
 
