@@ -142,7 +142,10 @@ def to_inference_data(result: "SvgdResult") -> Any:
     only where the run's program is at hand to evaluate them: not for a loaded or unpickled
     result). With Metropolis chains there is one chain per particle (its draws after the
     burn-in), else one chain of the n particles. ``posterior.attrs["draws"]`` says which
-    (``"metropolis_chains"`` or ``"particles"``).
+    (``"metropolis_chains"`` or ``"particles"``). ArviZ's ``r_hat`` compares chains that
+    start at different particles: it nears 1 only once each chain crosses the whole
+    distribution, which the finish's few moves per particle do not aim at (their pooled
+    draws are the sample; ``ess`` per chain says how far each moved).
     """
     try:
         with warnings.catch_warnings():
@@ -174,5 +177,9 @@ def to_inference_data(result: "SvgdResult") -> Any:
                     {"cost": cost, "violation": violation, "lp": -alpha * cost})
     attrs = {"inference_library": "drake_svgd", "draws": kind, "alpha": alpha,
              "status": result.status.value, "num_particles": int(result.particles.shape[0])}
-    return arviz.from_dict(posterior=posterior, sample_stats=sample_stats,
-                           posterior_attrs=attrs)
+    with warnings.catch_warnings():
+        # One chain per particle with fewer draws than particles is this layout, not the
+        # transposed array ArviZ's warning suspects.
+        warnings.filterwarnings("ignore", r"More chains \(\d+\) than draws", UserWarning)
+        return arviz.from_dict(posterior=posterior, sample_stats=sample_stats,
+                               posterior_attrs=attrs)

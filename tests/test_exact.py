@@ -1,6 +1,7 @@
 """Metropolis-adjusted constrained moves (stein/exact.py): they restore the exact law from a
 bad start, leave it invariant (detailed balance, stationarity on a curve whose tangent spaces
 differ from point to point), never move an infeasible start, and are seeded."""
+import dataclasses
 import subprocess
 import sys
 
@@ -154,6 +155,32 @@ def test_moves_restore_the_variance_of_a_collapsed_gaussian_in_d10():
     assert moment_scores(target, X0)["variance_ratio"] < 0.45
     assert abs(moment_scores(target, X)["variance_ratio"] - 1.0) < 0.1
     _five_se_moments(target, X, np.random.default_rng(2))
+
+
+def test_moves_that_have_not_mixed_go_on_until_they_have():
+    # Exact draws of N(0, I) in d = 2 and a random walk with a fixed short step (0.15, no
+    # burn-in): 20 moves carry a particle about sqrt(20 * 0.15^2 * acceptance) ~ 0.6 per
+    # coordinate, a jump ratio ~0.2 < MIXING_LIMIT. Not extended, the check says "did not
+    # mix"; by default the same kernel runs on until it has, and the set is still exact.
+    target, problem = _adapter("gaussian", num_vars=2)
+    X0 = np.random.default_rng(0).standard_normal((300, 2))
+    moves = MetropolisMoves(alpha=1.0, num_moves=20, burn_in=0, step_size=0.15,
+                            search_step=False, proposal="random_walk")
+    _, once = dataclasses.replace(moves, max_sampling_factor=1)(
+        problem, X0, TOLERANCE, np.random.default_rng(1))
+    assert once["num_extra_moves"] == 0
+    assert not once["trust"].trusted
+    assert any("did not mix" in r for r in once["trust"].reasons), once["trust"].reasons
+    X, more = moves(problem, X0, TOLERANCE, np.random.default_rng(1))
+    assert more["num_extra_moves"] in (20, 40, 60)
+    assert more["trust"].trusted, more["trust"]
+    assert more["trust"].num_moves == 20 + more["num_extra_moves"]
+    assert more["chains"].shape == (300, 20 + more["num_extra_moves"], 2)
+    _five_se_moments(target, X, np.random.default_rng(2))
+    # A step that mixes within the first 20 moves is not extended.
+    _, mixed = dataclasses.replace(moves, step_size=1.5)(problem, X0, TOLERANCE,
+                                                          np.random.default_rng(1))
+    assert mixed["num_extra_moves"] == 0 and mixed["trust"].trusted, mixed["trust"]
 
 
 @pytest.mark.parametrize("name", ["von_mises_circle", "half_circle_von_mises"])
@@ -383,6 +410,9 @@ def test_bad_options_are_refused_by_name():
         MetropolisMoves(alpha=0.0)
     with pytest.raises(ValueError, match="`adaptation` of MetropolisMoves must be one of"):
         MetropolisMoves(adaptation="own")
+    with pytest.raises(ValueError, match=r"`max_sampling_factor` of MetropolisMoves must be "
+                                         r"an int >= 1, got 0"):
+        MetropolisMoves(max_sampling_factor=0)
     _, problem = _adapter("von_mises_circle")
     with pytest.raises(ValueError, match="'langevin' is for targets without equality"):
         MetropolisMoves(alpha=1.0, proposal="langevin")(problem, _on_arc(np.zeros(3)),

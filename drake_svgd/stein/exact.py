@@ -59,7 +59,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .discrepancy import move_trust
+from .discrepancy import DRIFT_LIMIT, MIXING_LIMIT, STUCK_LIMIT, move_trust
 from .linalg import solve_batched
 from .modes import ModeJumps
 from .problem import BatchedProblem, max_violation
@@ -1007,6 +1007,13 @@ class MetropolisMoves:
         1e-12) by default, so a moved particle satisfies the equalities well within the
         run's tolerance.
 
+    max_sampling_factor : int
+        While the fixed-step moves have not mixed (the smallest jump ratio below
+        ``discrepancy.MIXING_LIMIT`` or more than ``STUCK_LIMIT`` of the particles never
+        moved, the set not drifting), as many again are run with the same kernel, up to this
+        many times the first number: a set in a tight corner of the feasible set gets the
+        moves it needs, a set that mixes pays nothing more. 1 never extends.
+
     A particle whose start violates the constraints by more than the run's tolerance, or
     that cannot be put on ``{h = 0}`` to the projection tolerance, is left where it is and
     counted in the report; a particle is never left less feasible than the tolerance.
@@ -1028,6 +1035,7 @@ class MetropolisMoves:
     search_step: bool = True
     adaptation: str = "jump_distance"
     jumps: Optional[ModeJumps] = ModeJumps()
+    max_sampling_factor: int = 4
     name = "metropolis"
 
     def __post_init__(self):
@@ -1053,6 +1061,10 @@ class MetropolisMoves:
                                                and self.step_size > 0):
             raise ValueError(f"`step_size` of MetropolisMoves must be positive, got "
                              f"{self.step_size!r}")
+        if not (isinstance(self.max_sampling_factor, (int, np.integer))
+                and self.max_sampling_factor >= 1):
+            raise ValueError(f"`max_sampling_factor` of MetropolisMoves must be an int >= 1, "
+                             f"got {self.max_sampling_factor!r}")
 
     def __call__(self, problem, X, tolerance, rng=None):
         rng = rng if rng is not None else np.random.default_rng(0)
@@ -1161,12 +1173,19 @@ class MetropolisMoves:
             stretches.append((run, _MetricScale(metric), mixture))
         run, scale, mixture = stretches[-1]
         metric = scale.metric
+        sampling = int(self.num_moves) - burn_in
+        run, extra = self._extended(chain, run, metric, mixture, sampling, eligible, rng,
+                                    proposal, accept_goal, projection_tolerance)
+        if extra:
+            stretches[-1] = (run, scale, mixture)
+            current = np.where(eligible[:, None], metric.to_problem(run.state.X), current)
+        num_moves = int(self.num_moves) + extra
+        sampling += extra
         X_new = np.where(eligible[:, None], current, X)
         # Every accepted point is in the support; this guards the contract regardless.
         worse = target.violation(X_new) > np.maximum(tolerance, target.violation(X))
         X_new[worse] = X[worse]
         moved = np.linalg.norm(X_new - X, axis=1)
-        sampling = int(self.num_moves) - burn_in
         keep = eligible & ~worse
         jumped = (run.jumps.num_accepted if run.jumps is not None else np.zeros(n, int))
         accepted = np.where(keep, run.num_accepted + (jumped if sampling else 0), 0)
@@ -1174,7 +1193,7 @@ class MetropolisMoves:
         accepted_all = np.where(keep, local_all + sum(
             r.jumps.num_accepted if r.jumps is not None else 0 for r, _, _ in stretches), 0)
         all_rate = (np.sum(np.where(keep, local_all, 0))
-                    / max(eligible.sum() * int(self.num_moves), 1))
+                    / max(eligible.sum() * num_moves, 1))
         first = np.where(keep[:, None], metric.to_problem(run.start_of_sampling), X)
         modes = start_modes = None
         if mixture is not None and run.jumps is not None and sampling:
@@ -1192,7 +1211,8 @@ class MetropolisMoves:
             from .modes import unchecked_modes
             modes = start_modes = unchecked_modes(unjumped)
         chains = _fixed_step_draws(run.samples, burn_in - first_stretch,
-                                   _record_every(sampling), metric, keep, X)
+                                   _record_every(int(self.num_moves) - burn_in), metric, keep,
+                                   X)
         return X_new, {**report,
                        "chains": chains,
                        # The final set under the fixed-step moves, and the set they started
@@ -1200,11 +1220,12 @@ class MetropolisMoves:
                        "trust": move_trust(first, X_new, accepted, run.acceptance, sampling,
                                            modes),
                        "start_trust": move_trust(X, X_new, accepted_all, float(all_rate),
-                                                 int(self.num_moves), start_modes),
+                                                 num_moves, start_modes),
+                       "num_extra_moves": extra,
                        "num_moved": int(np.sum(moved > 0)),
                        "acceptance_rate": run.acceptance,
-                       "burn_in_acceptance_rate": float(np.nanmean(
-                           [r.burn_in_acceptance for r, _, _ in stretches])),
+                       "burn_in_acceptance_rate": _mean_of_finite(
+                           [r.burn_in_acceptance for r, _, _ in stretches]),
                        "mean_move_distance": float(moved[eligible].mean()),
                        "max_move_distance": float(moved.max()),
                        "mean_accepted_step": run.mean_accepted_distance,
@@ -1220,6 +1241,36 @@ class MetropolisMoves:
                        "modes": modes,
                        "chain_metric": "diagonal" if metric.diagonal else "full"}
 
+    def _extended(self, chain, run: ChainRun, metric, mixture, sampling: int,
+                  eligible: np.ndarray, rng, proposal: str, accept_goal: float,
+                  projection_tolerance: float) -> Tuple[ChainRun, int]:
+        """``run`` continued with the same fixed kernel, ``sampling`` moves at a time, while
+        its fixed-step moves have not mixed and the set has not drifted (see
+        ``max_sampling_factor``); returns the continued run and the moves added."""
+        extra = 0
+        rows = np.flatnonzero(eligible)
+        every = _record_every(sampling)
+        while sampling and extra + sampling < self.max_sampling_factor * sampling:
+            total = sampling + extra
+            accepted = run.num_accepted + (run.jumps.num_accepted if run.jumps is not None
+                                           else 0)
+            trust = move_trust(metric.to_problem(run.start_of_sampling[rows]),
+                               metric.to_problem(run.state.X[rows]), accepted[rows],
+                               run.acceptance, total)
+            mixed = (float(np.min(trust.jump_ratio, initial=1.0)) >= MIXING_LIMIT
+                     and trust.never_moved <= STUCK_LIMIT)
+            if mixed or trust.mean_drift >= DRIFT_LIMIT or trust.spread_drift >= DRIFT_LIMIT:
+                break
+            more = run_chains(chain, run.state, self.alpha, sampling, rng, burn_in=0,
+                              proposal=proposal, target_acceptance=accept_goal,
+                              projection_tolerance=projection_tolerance,
+                              max_newton=self.max_newton, active=eligible,
+                              reflect=self.reflect, adaptation=self.adaptation,
+                              jumps=mixture, record_every=every)
+            run = _continued(run, more, total, sampling)
+            extra += sampling
+        return run, extra
+
     def _parts(self, target: ConstrainedTarget, X: np.ndarray, hessian):
         """The chain's coordinates, the target in them and the mode mixture, fitted to the
         eligible particles ``X``."""
@@ -1232,6 +1283,35 @@ class MetropolisMoves:
         if self.jumps is not None and labels.max(initial=0) > 0:
             mixture = self.jumps.fit(chain, metric.to_chain(X), labels)
         return chain, metric, mixture
+
+
+def _continued(run: ChainRun, more: ChainRun, done: int, added: int) -> ChainRun:
+    """``run`` (``done`` fixed-step moves) followed by ``more`` (``added`` of them, no
+    burn-in) as one run: counts added, rates weighted by moves, records appended."""
+    def weighted(a: float, b: float) -> float:
+        return float((a * done + b * added) / (done + added))
+
+    samples = (np.concatenate([run.samples, more.samples[1:]]) if len(run.samples)
+               else run.samples)
+    jumps = run.jumps
+    if jumps is not None and more.jumps is not None:
+        jumps = JumpRecord(weighted(jumps.acceptance, more.jumps.acceptance),
+                           np.concatenate([jumps.log_weights, more.jumps.log_weights]),
+                           np.concatenate([jumps.proposal_modes, more.jumps.proposal_modes]),
+                           more.jumps.final_modes, jumps.num_accepted + more.jumps.num_accepted)
+    return run._replace(state=more.state, samples=samples,
+                        acceptance=weighted(run.acceptance, more.acceptance),
+                        num_accepted=run.num_accepted + more.num_accepted,
+                        mean_accepted_distance=weighted(run.mean_accepted_distance,
+                                                        more.mean_accepted_distance),
+                        num_reverse_rejected=run.num_reverse_rejected
+                        + more.num_reverse_rejected, jumps=jumps)
+
+
+def _mean_of_finite(values) -> float:
+    values = np.asarray(values, float)
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else float("nan")
 
 
 def _record_every(num_fixed_step_moves: int) -> Optional[int]:
@@ -1254,8 +1334,10 @@ def _fixed_step_draws(samples: np.ndarray, burn_in: int, every: Optional[int],
     n, d = X.shape
     if every is None:
         return np.zeros((n, 0, d))
-    draws = metric.to_problem(samples[-(-(burn_in + 1) // every):])
-    draws = np.where(keep[None, :, None], draws, X[None])
+    draws = samples[-(-(burn_in + 1) // every):]
+    if len(draws) > MAX_RECORDED_DRAWS:      # an extended run: thinned evenly again
+        draws = draws[np.linspace(0, len(draws) - 1, MAX_RECORDED_DRAWS).round().astype(int)]
+    draws = np.where(keep[None, :, None], metric.to_problem(draws), X[None])
     return np.ascontiguousarray(np.swapaxes(draws, 0, 1))
 
 
