@@ -508,6 +508,22 @@ class SvgdResult:
                                          meshcat=meshcat, num_shown=num_shown,
                                          opacity=opacity, path=path)
 
+    def show_paths_in_meshcat(self, plant, scene_graph, configurations, frame, *,
+                              num_shown: int = 8, meshcat=None,
+                              path: Optional[str] = None, point=None):
+        """The paths of a plant ``frame`` (its origin in the world) along the particles'
+        trajectories in Meshcat
+        (:func:`drake_svgd.pictures.show_particle_paths_in_meshcat`): ``configurations``
+        maps the particles (n, d) to joint configurations (n, T, num_positions), e.g.
+        :func:`drake_svgd.pictures.kinematic_trajectory_configurations`; the best path, with
+        the robot ghosted at its end, and ``num_shown - 1`` far from each other; ``point``
+        (3,) in ``frame`` is drawn instead of its origin; ``path`` writes the scene as a
+        static HTML page. Returns the Meshcat."""
+        from .pictures import show_particle_paths_in_meshcat
+        return show_particle_paths_in_meshcat(self, plant, scene_graph, configurations,
+                                              frame, num_shown=num_shown, meshcat=meshcat,
+                                              path=path, point=point)
+
     def summary(self) -> str:
         notes = []
         if self.num_restored:

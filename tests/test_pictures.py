@@ -1,5 +1,6 @@
-"""drake_svgd.pictures: the pair plot of any program's particles, and the iiwa's particle
-set ghosted in Meshcat, exported as a page that a headless Chromium draws."""
+"""drake_svgd.pictures: the pair plot of any program's particles, the iiwa's particle set
+ghosted in Meshcat and the acrobot's trajectories as paths of its tip, exported as pages that
+a headless Chromium draws."""
 import base64
 import os
 import re
@@ -7,6 +8,7 @@ import shutil
 import signal
 import subprocess
 
+import msgpack  # Meshcat's command encoding (a dependency of the test extra's distributed)
 import numpy as np
 import pytest
 from matplotlib.image import imread
@@ -20,8 +22,14 @@ from pydrake.symbolic import Variable
 from pydrake.systems.framework import DiagramBuilder
 
 from drake_svgd import SvgdOptions, SvgdSolver
-from drake_svgd.pictures import show_configurations_in_meshcat
+from drake_svgd.pictures import (
+    PATH_COLOURS,
+    kinematic_trajectory_configurations,
+    show_configurations_in_meshcat,
+    show_paths_in_meshcat,
+)
 from drake_svgd.problems.arm_ik import EE_FRAME, build_arm_scene
+from drake_svgd.problems.drake_programs import build
 from drake_svgd.result import SvgdResult
 
 
@@ -228,3 +236,180 @@ def test_the_exported_page_draws_the_robot_in_chromium(arm, tmp_path):
     warm = (image[..., 0] - image[..., 2] > 0.2) & (image[..., 0] > image[..., 1])
     assert colours > 2000, colours
     assert warm.sum() > 3000, warm.sum()
+
+
+# --- end-effector paths -----------------------------------------------------------------------
+#: The acrobot's tip: the end of its 2.1 m lower link, in the link's frame. (Acrobot.sdf's
+#: "hand" frame has no attached_to, so SDFormat attaches it to the canonical base_link: it
+#: never moves.)
+TIP = np.array([0.0, 0.0, -2.1])
+
+
+@pytest.fixture(scope="module")
+def acrobot():
+    """drake_programs' acrobot_obstacle (KinematicTrajectoryOptimization around a box),
+    solved with 6 particles from its own starts (~2 s)."""
+    program = build("acrobot_obstacle")
+    trajopt, _, diagram, _, plant, _ = program.keepalive
+    scene_graph = diagram.GetSubsystemByName("scene_graph")
+    starts = program.draw_starts(6, np.random.default_rng(0))
+    result = SvgdSolver().Solve(program.prog, starts, SvgdOptions(
+        num_particles=6, alpha=program.alpha, seed=0))
+    return result, program, trajopt, plant, scene_graph
+
+
+def page_lines(html: str):
+    """Every line a ``StaticHtml`` page draws: {Meshcat path: (3, T) vertices (float32)}."""
+    lines = {}
+    for command in page_commands(html):
+        if b"set_object" not in command:
+            continue
+        message = msgpack.unpackb(command, strict_map_key=False,
+                                  ext_hook=lambda code, data: data)
+        if message["object"]["object"]["type"] != "Line":
+            continue
+        buffer = message["object"]["geometries"][0]["data"]["attributes"]["position"]["array"]
+        lines[message["path"]] = np.frombuffer(buffer, dtype="<f4").reshape(-1, 3).T
+    return lines
+
+
+def tip_positions(plant, configurations: np.ndarray) -> np.ndarray:
+    """The tip's world positions (3, T) at each configuration (T, 2), by CalcPointsPositions."""
+    context = plant.CreateDefaultContext()
+    frame, out = plant.GetFrameByName("lower_link"), []
+    for q in configurations:
+        plant.SetPositions(context, q)
+        out.append(plant.CalcPointsPositions(context, frame, TIP[:, None],
+                                             plant.world_frame()).ravel())
+    return np.array(out).T
+
+
+def test_each_path_is_a_line_through_the_frames_world_positions(acrobot, tmp_path):
+    _, _, _, plant, scene_graph = acrobot
+    # Three swings up, the elbow held at 0, +1 and -1 rad; 25 configurations each.
+    paths = np.stack([np.linspace([0.0, 0.0], [np.pi, e], 25) for e in (0.0, 1.0, -1.0)])
+    meshcat = show_paths_in_meshcat(plant, scene_graph, paths, plant.GetFrameByName(
+        "lower_link"), point=TIP)
+    html = tmp_path / "paths.html"
+    html.write_text(meshcat.StaticHtml())
+    lines = page_lines(html.read_text())
+    assert sorted(lines) == ["/paths/0", "/paths/1", "/paths/2"]
+    for i in range(3):
+        np.testing.assert_allclose(lines[f"/paths/{i}"], tip_positions(plant, paths[i]),
+                                   rtol=0, atol=1e-6)
+    # The first path swings the straight arm: its tip stays 3.1 m from the shoulder.
+    np.testing.assert_allclose(np.linalg.norm(lines["/paths/0"][[0, 2]], axis=0), 3.1,
+                               atol=1e-6)
+    # Welded to the world, drawn once: the acrobot's base and the collision-only obstacle.
+    assert meshcat.HasPath("/paths/fixed/Acrobot/base_link/0")
+    assert meshcat.HasPath("/paths/fixed/WorldModelInstance/world/0")
+    assert not meshcat.HasPath("/paths/robot")
+    # A frame by name (its origin: the elbow, 1 m out) and the robot ghosted at path 1's end,
+    # the earlier drawing deleted.
+    show_paths_in_meshcat(plant, scene_graph, paths[:2], "lower_link", meshcat, highlight=1)
+    assert not meshcat.HasPath("/paths/2")
+    assert meshcat.HasPath("/paths/robot/Acrobot/lower_link/0")
+    assert not meshcat.HasPath("/paths/robot/Acrobot/base_link")
+    lines = page_lines(meshcat.StaticHtml())
+    np.testing.assert_allclose(np.linalg.norm(lines["/paths/1"][[0, 2]], axis=0), 1.0,
+                               atol=1e-6)
+    ghost = [c for c in page_commands(meshcat.StaticHtml())
+             if b"set_object" in c and b"/paths/robot/Acrobot/lower_link/0" in c]
+    assert len(ghost) == 1 and b"transparent\xc3" in ghost[0]
+
+
+def test_the_particle_paths_are_the_best_trajectory_and_far_apart_others(acrobot, tmp_path):
+    result, program, trajopt, plant, scene_graph = acrobot
+    configurations = kinematic_trajectory_configurations(trajopt, num_samples=30)
+    Q = configurations(result.particles)
+    assert Q.shape == (6, 30, 2)
+    # The helper's B-spline is Drake's own: the best particle's reconstructed trajectory at
+    # times s * duration.
+    spline = trajopt.ReconstructTrajectory(result.ToMathematicalProgramResult(program.prog))
+    times = np.linspace(0.0, spline.end_time(), 30)
+    np.testing.assert_allclose(Q[result.best_index], np.array(
+        [spline.value(t).ravel() for t in times]), rtol=0, atol=1e-9)
+    # Start hanging, end upright: every particle is feasible.
+    np.testing.assert_allclose(Q[:, 0], 0.0, atol=1e-5)
+    np.testing.assert_allclose(Q[:, -1], [[np.pi, 0.0]] * 6, atol=1e-5)
+    html = tmp_path / "particle_paths.html"
+    meshcat = result.show_paths_in_meshcat(plant, scene_graph, configurations, "lower_link",
+                                           num_shown=4, path=html, point=TIP)
+    lines = page_lines(html.read_text())
+    assert sorted(lines) == [f"/paths/{i}" for i in range(4)]
+    np.testing.assert_allclose(lines["/paths/0"], tip_positions(plant, Q[result.best_index]),
+                               rtol=0, atol=1e-6)
+    # Each other line is the tip's path of a different particle.
+    tips = [tip_positions(plant, q) for q in Q]
+    shown = [int(np.argmin([np.abs(lines[f"/paths/{i}"] - t).max() for t in tips]))
+             for i in range(4)]
+    assert len(set(shown)) == 4 and shown[0] == result.best_index
+    for i, k in enumerate(shown):
+        np.testing.assert_allclose(lines[f"/paths/{i}"], tips[k], rtol=0, atol=1e-6)
+    assert meshcat.HasPath("/paths/robot/Acrobot/upper_link/0")  # the best one's end
+
+
+def test_bad_paths_and_frames_are_errors(acrobot):
+    result, _, trajopt, plant, scene_graph = acrobot
+    paths = np.zeros((2, 5, 2))
+    meshcat = show_paths_in_meshcat(plant, scene_graph, paths[0], "lower_link")  # one path
+    with pytest.raises(ValueError, match=r"`paths` must be \(n >= 1, T >= 2, 2\).*\(2, 5, 3\)"):
+        show_paths_in_meshcat(plant, scene_graph, np.zeros((2, 5, 3)), "lower_link", meshcat)
+    with pytest.raises(ValueError, match=r"`paths` must be \(n >= 1, T >= 2, 2\)"):
+        show_paths_in_meshcat(plant, scene_graph, np.zeros((2, 1, 2)), "lower_link", meshcat)
+    bad = paths.copy()
+    bad[1, 3, 0] = np.nan
+    with pytest.raises(ValueError, match=r"`paths` must be finite; paths \[1\] are not"):
+        show_paths_in_meshcat(plant, scene_graph, bad, "lower_link", meshcat)
+    with pytest.raises(ValueError, match="no frame named 'gripper'.*lower_link"):
+        show_paths_in_meshcat(plant, scene_graph, paths, "gripper", meshcat)
+    other, _ = pendulum(with_geometry=True)
+    with pytest.raises(ValueError, match="'bob' is a frame of another plant"):
+        show_paths_in_meshcat(plant, scene_graph, paths, other.GetFrameByName("bob"), meshcat)
+    with pytest.raises(TypeError, match="`frame` must be a Frame of the plant"):
+        show_paths_in_meshcat(plant, scene_graph, paths, 3, meshcat)
+    with pytest.raises(ValueError, match="`point` must be 3 finite coordinates"):
+        show_paths_in_meshcat(plant, scene_graph, paths, "lower_link", meshcat, point=[0, 1])
+    with pytest.raises(ValueError, match=r"`highlight` must be a path's index in \[0, 2\)"):
+        show_paths_in_meshcat(plant, scene_graph, paths, "lower_link", meshcat, highlight=2)
+    with pytest.raises(ValueError, match="`line_width` must be a positive number"):
+        show_paths_in_meshcat(plant, scene_graph, paths, "lower_link", meshcat, line_width=0)
+    with pytest.raises(TypeError, match="`plant` must be a pydrake MultibodyPlant"):
+        show_paths_in_meshcat(None, scene_graph, paths, "lower_link", meshcat)
+    # The result's entry: what `configurations` gives is checked against the particles.
+    with pytest.raises(ValueError, match=r"map the \(6, 21\) particles to \(6, T >= 2, 2\) "
+                                         r"configurations, got shape \(6, 2\)"):
+        result.show_paths_in_meshcat(plant, scene_graph, lambda X: X[:, :2], "lower_link",
+                                     meshcat=meshcat)
+    with pytest.raises(TypeError, match="`configurations` must be a function"):
+        result.show_paths_in_meshcat(plant, scene_graph, paths, "lower_link", meshcat=meshcat)
+    with pytest.raises(ValueError, match="`num_shown` must be an int >= 1"):
+        result.show_paths_in_meshcat(plant, scene_graph, kinematic_trajectory_configurations(
+            trajopt), "lower_link", num_shown=0, meshcat=meshcat)
+    with pytest.raises(ValueError, match="`num_samples` must be an int >= 2"):
+        kinematic_trajectory_configurations(trajopt, num_samples=1)
+    with pytest.raises(ValueError, match=r"the particles must be \(n, 21\)"):
+        kinematic_trajectory_configurations(trajopt)(np.zeros((3, 4)))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install "
+                                             "chromium)")
+def test_the_exported_paths_page_draws_the_coloured_paths_in_chromium(acrobot, tmp_path):
+    result, _, trajopt, plant, scene_graph = acrobot
+    html = tmp_path / "paths.html"
+    result.show_paths_in_meshcat(plant, scene_graph, kinematic_trajectory_configurations(
+        trajopt), "lower_link", num_shown=4, path=html, point=TIP)
+    png = tmp_path / "paths.png"
+    screenshot(str(html), str(png), str(tmp_path / "profile"))
+    image = imread(png)[..., :3]
+    assert image.shape == (600, 800, 3)
+    # Meshcat's empty scene is grey but for its axes triad, ~200 saturated pixels (max - min
+    # channel > 0.25) and almost none within 0.1 of a path colour; the four coloured paths
+    # (1-3 px wide, overlapping near the start and goal) give ~1100 saturated pixels and
+    # 30-150 of each path's colour.
+    saturated = image.max(axis=-1) - image.min(axis=-1) > 0.25
+    assert saturated.sum() > 600, saturated.sum()
+    per_colour = [int((np.abs(image - np.array(rgb)).max(axis=-1) < 0.1).sum())
+                  for rgb in PATH_COLOURS[:4]]
+    assert min(per_colour) > 10, per_colour
