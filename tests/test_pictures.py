@@ -8,7 +8,7 @@ import shutil
 import signal
 import subprocess
 
-import msgpack  # Meshcat's command encoding (a dependency of the test extra's distributed)
+import msgpack  # Meshcat's command encoding (the test extra)
 import numpy as np
 import pytest
 from matplotlib.image import imread
