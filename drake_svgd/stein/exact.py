@@ -1010,9 +1010,10 @@ class MetropolisMoves:
     max_sampling_factor : int
         While the fixed-step moves have not mixed (the smallest jump ratio below
         ``discrepancy.MIXING_LIMIT`` or more than ``STUCK_LIMIT`` of the particles never
-        moved, the set not drifting), as many again are run with the same kernel, up to this
-        many times the first number: a set in a tight corner of the feasible set gets the
-        moves it needs, a set that mixes pays nothing more. 1 never extends.
+        moved, the set not drifting) and the rate so far says this many times the first
+        number of moves would, as many again are run with the same kernel: a set in a tight
+        corner of the feasible set gets the moves it needs, a set that mixes, or that could
+        not in the budget, pays nothing more. 1 never extends.
 
     A particle whose start violates the constraints by more than the run's tolerance, or
     that cannot be put on ``{h = 0}`` to the projection tolerance, is left where it is and
@@ -1247,7 +1248,7 @@ class MetropolisMoves:
         """``run`` continued with the same fixed kernel, ``sampling`` moves at a time, while
         its fixed-step moves have not mixed and the set has not drifted (see
         ``max_sampling_factor``); returns the continued run and the moves added."""
-        extra = 0
+        extra, stuck_before = 0, np.inf
         rows = np.flatnonzero(eligible)
         every = _record_every(sampling)
         while sampling and extra + sampling < self.max_sampling_factor * sampling:
@@ -1257,10 +1258,20 @@ class MetropolisMoves:
             trust = move_trust(metric.to_problem(run.start_of_sampling[rows]),
                                metric.to_problem(run.state.X[rows]), accepted[rows],
                                run.acceptance, total)
-            mixed = (float(np.min(trust.jump_ratio, initial=1.0)) >= MIXING_LIMIT
-                     and trust.never_moved <= STUCK_LIMIT)
-            if mixed or trust.mean_drift >= DRIFT_LIMIT or trust.spread_drift >= DRIFT_LIMIT:
+            # Whether the budget can mix the set at the rate seen so far: a jump ratio
+            # grows about linearly in the moves while it is small, a stuck fraction s
+            # falls to about s^k over k times the moves; one that did not fall will not.
+            room = self.max_sampling_factor * sampling / total
+            smallest = float(np.min(trust.jump_ratio, initial=1.0))
+            jumps_short = smallest < MIXING_LIMIT
+            stuck_short = trust.never_moved > STUCK_LIMIT
+            if (not (jumps_short or stuck_short)
+                    or trust.mean_drift >= DRIFT_LIMIT or trust.spread_drift >= DRIFT_LIMIT
+                    or (jumps_short and smallest * room < MIXING_LIMIT)
+                    or (stuck_short and (trust.never_moved ** room > STUCK_LIMIT
+                                         or trust.never_moved >= stuck_before))):
                 break
+            stuck_before = trust.never_moved
             more = run_chains(chain, run.state, self.alpha, sampling, rng, burn_in=0,
                               proposal=proposal, target_acceptance=accept_goal,
                               projection_tolerance=projection_tolerance,
