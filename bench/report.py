@@ -64,9 +64,9 @@ def _distributions(d: dict) -> str:
 
 #: name -> (command that writes the JSON, renderer of the loaded JSON)
 SECTIONS: Dict[str, tuple] = {
-    "toy_2d": ("python -m bench --only toy_2d  (--full: n = 2000)", _toy_2d),
+    "toy_2d": ("python -m bench --only toy_2d", _toy_2d),
     "distributions": ("python -m bench --only distributions", _distributions),
-    "drake_programs": ("python bench/bench_drake_programs.py --full --repeat 3",
+    "drake_programs": ("python -m bench --only drake_programs",
                        lambda d: _fn("bench_drake_programs", "table")(d["rows"])),
     "time_to_quality": ("python -m bench --only time_to_quality",
                         lambda d: _fn("bench_time_to_quality", "markdown")(d["rows"])),
