@@ -12,7 +12,7 @@ import msgpack  # Meshcat's command encoding (the test extra)
 import numpy as np
 import pytest
 from matplotlib.image import imread
-from pydrake.geometry import SceneGraph, Sphere
+from pydrake.geometry import SceneGraph, Sphere, StartMeshcat
 from pydrake.math import RigidTransform
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
@@ -24,6 +24,7 @@ from pydrake.systems.framework import DiagramBuilder
 from drake_svgd import SvgdOptions, SvgdSolver
 from drake_svgd.pictures import (
     PATH_COLOURS,
+    export_meshcat_html,
     kinematic_trajectory_configurations,
     show_configurations_in_meshcat,
     show_paths_in_meshcat,
@@ -404,12 +405,24 @@ def test_the_exported_paths_page_draws_the_coloured_paths_in_chromium(acrobot, t
     screenshot(str(html), str(png), str(tmp_path / "profile"))
     image = imread(png)[..., :3]
     assert image.shape == (600, 800, 3)
-    # Meshcat's empty scene is grey but for its axes triad, ~200 saturated pixels (max - min
-    # channel > 0.25) and almost none within 0.1 of a path colour; the four coloured paths
-    # (1-3 px wide, overlapping near the start and goal) give ~1100 saturated pixels and
-    # 30-150 of each path's colour.
-    saturated = image.max(axis=-1) - image.min(axis=-1) > 0.25
-    assert saturated.sum() > 600, saturated.sum()
-    per_colour = [int((np.abs(image - np.array(rgb)).max(axis=-1) < 0.1).sum())
-                  for rgb in PATH_COLOURS[:4]]
-    assert min(per_colour) > 10, per_colour
+    # The same Meshcat page with nothing drawn, as the background to beat: grey but for its
+    # axes triad (~200 saturated pixels, none of the path colours here).
+    empty_html = tmp_path / "empty.html"
+    export_meshcat_html(StartMeshcat(), str(empty_html))
+    empty_png = tmp_path / "empty.png"
+    screenshot(str(empty_html), str(empty_png), str(tmp_path / "profile_empty"))
+    empty = imread(empty_png)[..., :3]
+
+    def colour_counts(picture):
+        return [int((np.abs(picture - np.array(rgb)).max(axis=-1) < 0.1).sum())
+                for rgb in PATH_COLOURS[:4]]
+
+    # Four coloured paths (1-3 px wide) add some 500 saturated pixels over the background's.
+    saturated = [int((p.max(axis=-1) - p.min(axis=-1) > 0.25).sum()) for p in (image, empty)]
+    assert saturated[0] > saturated[1] + 300, saturated
+    # Each path's colour is on the page and not on the empty one. Paths of particles in one
+    # homotopy class overlap and the one drawn later covers the other (here the best path
+    # is mostly under the second: 9 pixels of its colour against 68-167 of the others').
+    per_colour, background = colour_counts(image), colour_counts(empty)
+    assert all(c > b for c, b in zip(per_colour, background)), (per_colour, background)
+    assert sum(per_colour) > sum(background) + 100, (per_colour, background)
