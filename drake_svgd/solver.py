@@ -81,7 +81,9 @@ def _sample(problem, initial_guess, options, program_guess, inequality_names,
     costs, violation = _verdict(problem, particles)
     all_feasible = bool(np.all(violation <= options.tolerance))
     check = None
-    if all_feasible and out.inner_converged:
+    # A run a budget ended is not converged, even where its last inner loop was.
+    converged = out.inner_converged and out.stop_reason not in ("max_steps", "max_wall_time")
+    if all_feasible and converged:
         check = _check(problem, particles, options, moves, rng)
         status = SvgdStatus.SUCCESS if check.trusted else SvgdStatus.FEASIBLE_UNTRUSTED
     elif all_feasible:

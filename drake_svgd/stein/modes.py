@@ -244,6 +244,21 @@ def _gaussian_log_density(V: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> 
             - 0.5 * k * np.log(2.0 * np.pi))
 
 
+def _per_component(matrices: np.ndarray, comp: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``matrices[comp[i]] @ vectors[i]`` for every row, one product per component (never
+    the (n, d, k) stack of each row's matrix: 1.4 GB at n = 2000, d = k = 300)."""
+    out = np.empty((vectors.shape[0], matrices.shape[1]))
+    for c in np.unique(comp):
+        rows = comp == c
+        out[rows] = vectors[rows] @ matrices[c].T
+    return out
+
+
+def _from_charts(mixture: ModeMixture, comp: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """The points with chart coordinates ``V`` (n, k) in the components ``comp`` (n,)."""
+    return mixture.centers[comp] + _per_component(mixture.bases, comp, V)
+
+
 def sample_modes(target, mixture: ModeMixture, num: int, rng: np.random.Generator,
                  projection_tolerance: float = 1e-10, max_newton: int = 30
                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -254,8 +269,8 @@ def sample_modes(target, mixture: ModeMixture, num: int, rng: np.random.Generato
     weights = np.exp(mixture.log_weights - mixture.log_weights.max())
     comp = rng.choice(K, size=num, p=weights / weights.sum())
     xi = rng.standard_normal((num, k))
-    V = mixture.means[comp] + np.einsum("nij,nj->ni", mixture.chols[comp], xi)
-    Y0 = mixture.centers[comp] + np.einsum("ndk,nk->nd", mixture.bases[comp], V)
+    Y0 = _from_charts(mixture, comp, mixture.means[comp] + _per_component(
+        mixture.chols, comp, xi))
     if mixture.normals.shape[1] == 0:
         return Y0, np.ones(num, dtype=bool), comp
     # Full Newton, not the chord iteration: a jump's projection starts far from the set,
@@ -297,8 +312,7 @@ def log_mode_density(target, mixture: ModeMixture, Z: np.ndarray,
             check[np.arange(n), source] = False
         rows, comps = np.nonzero(check)
         if rows.size:
-            Y0 = mixture.centers[comps] + np.einsum("pdk,pk->pd", mixture.bases[comps],
-                                                    V[rows, comps])
+            Y0 = _from_charts(mixture, comps, V[rows, comps])
             back, ok = project_along_normals(target.equalities, Y0, mixture.normals[comps],
                                              projection_tolerance, max_newton)
             scale = 1.0 + np.max(np.abs(Z[rows]), axis=1)
