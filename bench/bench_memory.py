@@ -80,28 +80,36 @@ def build_program(case: str, d: int, m: int, seed: int = 0):
     return prog
 
 
-def measure(case: str, n: int, d: int, m: int, steps: int) -> Dict[str, float]:
-    """Run one Solve here and return its tracemalloc peak and this process's max RSS."""
+def _measured_solve(prog, X0, options):
+    """One Solve here: the result, its wall seconds, the tracemalloc peak (bytes) and the
+    process's max RSS (kB)."""
     import resource
     import time
     import tracemalloc
 
-    import numpy as np
+    from drake_svgd import SvgdSolver
 
-    from drake_svgd import SvgdOptions, SvgdSolver
-
-    prog = build_program(case, d, m)
-    # Feasible initial particles (|A x| ~ 0.1 against bounds beyond 1): the peak is the SVGD
-    # phase's and the finish's, not the restoration of a feasible start.
-    X0 = 0.1 * np.random.default_rng(1).normal(size=(n, d))
-    options = SvgdOptions(num_particles=n, alpha=1.0, seed=0, max_steps=steps)
     tracemalloc.start()
     start = time.perf_counter()
     result = SvgdSolver().Solve(prog, X0, options)
     seconds = time.perf_counter() - start
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return result, seconds, peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def measure(case: str, n: int, d: int, m: int, steps: int) -> Dict[str, float]:
+    """Run one Solve here and return its tracemalloc peak and this process's max RSS."""
+    import numpy as np
+
+    from drake_svgd import SvgdOptions
+
+    prog = build_program(case, d, m)
+    # Feasible initial particles (|A x| ~ 0.1 against bounds beyond 1): the peak is the SVGD
+    # phase's and the finish's, not the restoration of a feasible start.
+    X0 = 0.1 * np.random.default_rng(1).normal(size=(n, d))
+    options = SvgdOptions(num_particles=n, alpha=1.0, seed=0, max_steps=steps)
+    result, seconds, peak, rss_kb = _measured_solve(prog, X0, options)
     rows = {"one-sided": m, "plus a nonlinear row": 2 * m + 1}.get(case, 2 * m)
     return {"case": case, "n": n, "d": d, "m": m, "inequality_rows": rows, "steps": steps,
             "peak_mb": peak / 1e6, "max_rss_mb": rss_kb / 1e3,
@@ -131,25 +139,15 @@ def measure_metric(n: int, d: int, m: int, nonlinear: bool, steps: int) -> Dict[
     """One default Solve of :func:`metric_program` here: its peaks, from spread feasible
     particles (most inside, a tenth just outside the rows, so the penalty's curvature is
     in the metric)."""
-    import resource
-    import time
-    import tracemalloc
-
     import numpy as np
 
-    from drake_svgd import SvgdOptions, SvgdSolver
+    from drake_svgd import SvgdOptions
 
     prog = metric_program(d, m, nonlinear)
     X0 = 0.3 * np.random.default_rng(1).normal(size=(n, d))
     X0[::10] *= 8.0
     options = SvgdOptions(num_particles=n, alpha=1.0, seed=0, max_steps=steps)
-    tracemalloc.start()
-    start = time.perf_counter()
-    result = SvgdSolver().Solve(prog, X0, options)
-    seconds = time.perf_counter() - start
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    result, seconds, peak, rss_kb = _measured_solve(prog, X0, options)
     return {"case": "metric" + (", nonlinear row" if nonlinear else ", linear rows"), "n": n,
             "d": d, "m": m, "steps": int(result.num_gradient_steps), "peak_mb": peak / 1e6,
             "max_rss_mb": rss_kb / 1e3, "kernel_matrix_mb": n * n * 8 / 1e6,

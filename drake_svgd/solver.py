@@ -73,7 +73,7 @@ def _sample(problem, initial_guess, options, program_guess, inequality_names,
                            initial_guess, options.num_particles, rng, 1.0, program_guess)
     # One BLAS thread for the run: its products and solves are small and batched (a
     # kernel tile, a metric or Newton matrix per particle), and a threaded BLAS on a shared
-    # small machine spends more on its threads than on them (bench_drake_programs).
+    # small machine spends more on its threads than on them.
     with _run_mode(problem, X0, options.alpha), _single_threaded_blas():
         particles, out, moves = _run_phases(problem, X0, options, recipe, parts, rng,
                                             inequality_names, start,

@@ -20,7 +20,7 @@ Two designs are compared (the ablation table adds one change at a time):
 
 * ``"paper"``: the paper's plain form: one shared backtracking step, inner loops of up to
   200 steps, penalties from 1, initial particles uniform in the whole joint box.
-* ``"ours"``: one backtracking step per particle (a stiff particle no longer sets everyone's
+* ``"ours"``: one backtracking step per particle (a stiff particle does not set everyone's
   step), short inner loops (20 steps) with penalties from 10 growing 4x to 1e8 (the
   schedule, not the inner convergence test, drives feasibility), and initial particles
   uniform in the central half of every joint range (the repulsion then does not start

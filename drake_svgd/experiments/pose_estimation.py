@@ -24,9 +24,9 @@ Choices the paper leaves open, and why:
   costs in the result, a best particle) would favour poses that see nothing.
 * ``alpha = 1000``: a 1 cm sideways offset of the can then costs a few e-folds of density,
   so the distribution is millimetres wide in x, y, as a 1 mm-noise depth view warrants
-  (the README gives the cost increments). In z it stays broad: at the true x, y the density
-  peaks with the model's top on the can's top and decays slowly down to the table top,
-  where the bound cuts it off.
+  (docs/measurements.md gives the cost increments). In z it stays broad: at the true x, y
+  the density peaks with the model's top on the can's top and decays slowly down to the
+  table top, where the bound cuts it off.
 * The step rule: the core's :class:`Adam` with ``normalisation="block"``
   (:func:`annealed_block_adam`). The objective changes every step, so a line search would
   compare different functions; Adam scales the noisy Stein direction. A constant rate
@@ -370,7 +370,7 @@ def near_position_box(p_WO: Sequence[float], table_height: float,
 #: Penalty caps (x4 per outer iteration from 1). The quadratic penalty needs c ~ 1e8 for an
 #: offset s / 2c below 1e-6. The augmented Lagrangian gets the same cap: with a lower cap
 #: its multipliers integrate the stochastic jitter of h (2 c h per update) and the tilts
-#: left at the end grow as the cap falls (README: the cap study).
+#: left at the end grow as the cap falls (docs/measurements.md: the cap study).
 MAX_PENALTY = {"quadratic_penalty": 1e8, "augmented_lagrangian": 1e8}
 
 

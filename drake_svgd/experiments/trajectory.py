@@ -21,7 +21,7 @@ second differences of a path with ``d = 2T`` coordinates; under exp(-alpha f) th
 excess cost over a local optimum is about ``d / (2 alpha)`` (a Gaussian in d dimensions),
 0.02 for T = 20: small beside the spread of good classes (0.03 - 0.3), so the target
 concentrates on low-cost paths without being an optimiser. At alpha = 10 the excess is 2,
-beyond that spread, so the target no longer prefers the good classes. Initial penalty 0.1,
+beyond that spread, so the target does not prefer the good classes. Initial penalty 0.1,
 growth 4.
 
 Initial particles are clipped 0.05 inside the workspace box (the builder's perturbed draw

@@ -31,11 +31,11 @@ Nearest neighbours: scipy's cKDTree with ``distance_upper_bound=d_max``. On a br
 set most transformed points are far from the scene, and the bound makes their queries cheap
 (without it they dominate); with it cKDTree keeps pace with open3d's batched
 ``NearestNeighborSearch`` single-threaded on shared cores, and the truncation comes for free
-(the README gives the per-query times). open3d is used where it is the right tool: voxel
+(docs/measurements.md gives the per-query times). open3d is used where it is the right tool: voxel
 down-sampling (and optional normals) of the scene cloud.
 
 A render with RenderEngineVtk (EGL, headless) is cheap once warm; the first render of a new
-diagram pays VTK's set-up (the README gives the times of ``render_scene_cloud``).
+diagram pays VTK's set-up (docs/measurements.md gives the times of ``render_scene_cloud``).
 """
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ __all__ = [
 ]
 
 MODELS_DIR = Path(models_dir()) / "pose_scene"
-#: Numbers from models/pose_scene/*.sdf (the README lists them).
+#: Numbers from models/pose_scene/*.sdf.
 TABLE_RADIUS = 0.40
 TABLE_HEIGHT = 0.75
 CAN_RADIUS = 0.033

@@ -62,7 +62,7 @@ def default_obstacles() -> Tuple[np.ndarray, np.ndarray]:
     cut the straight line, so it is infeasible and every path must choose a side of each,
     and all gaps are several margins wide. The stagger gives several comparably good
     homotopy classes rather than one dominant one (a symmetric layout gives two equal best
-    classes and much worse others); the README lists the classes SNOPT finds from
+    classes and much worse others); docs/measurements.md lists the classes SNOPT finds from
     perturbed starts and their costs.
 
     Returns

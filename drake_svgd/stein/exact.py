@@ -373,7 +373,7 @@ def chain_metric(target: ConstrainedTarget, X: np.ndarray,
                  cost_hessian: Optional[np.ndarray] = None,
                  alpha: float = 1.0) -> ChainMetric:
     """Coordinates in which the target is close to isotropic, so one step size fits every
-    direction (a stiff direction no longer sets the step of a wide one).
+    direction (a stiff direction does not set the step of a wide one).
 
     With a constant cost Hessian (linear and quadratic costs) positive definite on the
     tangent space of an affine (or absent) equality set, L^T (alpha H) L is the identity
@@ -767,7 +767,7 @@ def adapt_to_jump_distance(step: float, gain_signs: np.ndarray, probability: np.
     half by at most ``rate / sqrt(t + 1)`` times the split (halved when no proposal of either
     half was accepted). Unlike a target acceptance rate
     it does not ask every particle to accept equally: particles on an inequality's face or
-    in a corner, which reject about half of all proposals at any step, no longer shrink the
+    in a corner, which reject about half of all proposals at any step, do not shrink the
     step of the rest to nothing (the optimum it finds on a smooth target is the usual one,
     about 0.23 acceptance for a random walk and 0.57 for Langevin)."""
     jump = probability * proposal_distance ** 2

@@ -216,7 +216,7 @@ def _single_threaded_blas():
 
     Why: the tiles' products are small (block x block x (2d + 1)); OpenBLAS threads them
     once they pass its size threshold, and on a small shared machine the threads' start-up
-    and contention cost more than such a product (README: the Stein-step benchmark). One
+    and contention cost more than such a product (bench: stein_step). One
     thread per tile is also what the other core's work (a second process, an evaluation
     worker) wants.
     """

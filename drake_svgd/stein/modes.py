@@ -245,8 +245,8 @@ def _gaussian_log_density(V: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> 
 
 
 def _per_component(matrices: np.ndarray, comp: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """``matrices[comp[i]] @ vectors[i]`` for every row, one product per component (never
-    the (n, d, k) stack of each row's matrix: 1.4 GB at n = 2000, d = k = 300)."""
+    """``matrices[comp[i]] @ vectors[i]`` for every row, one product per component, so no
+    (n, d, k) stack of each row's matrix is formed."""
     out = np.empty((vectors.shape[0], matrices.shape[1]))
     for c in np.unique(comp):
         rows = comp == c

@@ -191,7 +191,7 @@ class PerParticleLineSearch(BacktrackingLineSearch):
 
     The objective sum_i U_i is separable in the particles (the kernel is not in it), so each
     particle can run the acceptance test on its own U_i with its own eps_i. A stiff particle
-    (near a barrier, on a steep penalty) then no longer sets the step of all the others;
+    (near a barrier, on a steep penalty) then does not set the step of all the others;
     the direction is still the coupled Stein direction. Trials re-evaluate only the
     particles not yet accepted. The ``objective`` callable must accept a subset: it is
     called as ``objective(X_subset, indices)``. A particle that no trial accepts keeps the
